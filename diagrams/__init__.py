@@ -1,0 +1,1 @@
+"""Scenario configs and the Drake Diagrams built from them."""

@@ -1,0 +1,64 @@
+# Shared set-up for scripts/demo and scripts/test (sourced, not run).
+# Creates .venv when missing, installs the package, and checks that headless
+# rendering (Mesa EGL) is available.
+set -euo pipefail
+
+UVS_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+UVS_VENV="${UVS_VENV:-$UVS_ROOT/.venv}"
+
+uvs_pick_python() {
+    # drake needs CPython 3.11 or newer; take the first such interpreter.
+    local candidate
+    for candidate in "${UVS_PYTHON:-}" python3 python3.12 python3.11 python3.13; do
+        [ -n "$candidate" ] || continue
+        command -v "$candidate" >/dev/null 2>&1 || continue
+        if "$candidate" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' 2>/dev/null; then
+            echo "$candidate"
+            return 0
+        fi
+    done
+    echo "uvs: no Python >= 3.11 found (set UVS_PYTHON to one)" >&2
+    return 1
+}
+
+uvs_check_egl() {
+    # RenderEngineVtk renders headless through Mesa EGL.
+    local missing=()
+    ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || missing+=(libegl1)
+    ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
+    if ! ls /usr/lib/*/dri/swrast_dri.so /usr/lib/dri/swrast_dri.so >/dev/null 2>&1 \
+        && ! ls /usr/lib/*/dri/libdril_dri.so >/dev/null 2>&1; then
+        missing+=(libgl1-mesa-dri)
+    fi
+    [ ${#missing[@]} -eq 0 ] && return 0
+    local cmd="apt-get update && apt-get install -y --no-install-recommends ${missing[*]}"
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+        echo "uvs: installing Mesa EGL for headless rendering: ${missing[*]}" >&2
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
+    else
+        echo "uvs: headless rendering needs Mesa EGL (${missing[*]}). Install it with:" >&2
+        echo "    sudo sh -c '$cmd'" >&2
+        return 1
+    fi
+}
+
+uvs_ensure_venv() {
+    # $1: pip extras, e.g. "[test]" or "".
+    local extras="${1:-}"
+    if [ ! -x "$UVS_VENV/bin/python" ]; then
+        local py
+        py="$(uvs_pick_python)"
+        echo "uvs: creating $UVS_VENV with $("$py" --version 2>&1)" >&2
+        "$py" -m venv "$UVS_VENV"
+    fi
+    # Reinstall only when the package metadata or the requested extras change.
+    local stamp="$UVS_VENV/.uvs-installed"
+    local want
+    want="$(cat "$UVS_ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1)${extras}"
+    if [ ! -f "$stamp" ] || ! grep -qxF "$want" "$stamp" ; then
+        echo "uvs: installing uvs$extras into $UVS_VENV" >&2
+        "$UVS_VENV/bin/python" -m pip install -q --upgrade pip >&2
+        "$UVS_VENV/bin/python" -m pip install -q -e "$UVS_ROOT$extras" >&2
+        echo "$want" >> "$stamp"
+    fi
+}

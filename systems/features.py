@@ -1,0 +1,73 @@
+"""The feature set passed between the detector, the estimators and the servo."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ImageFeatures:
+    """Features detected in one image, in a fixed identity order.
+
+    Identity is the index: row i of ``points`` is always plane mark i, and
+    segment j always belongs to 3-D direction ``segment_direction[j]``, so two
+    ImageFeatures of the same target correspond row by row. A feature that was
+    not found is kept in place with ``valid`` False (its coordinates are NaN),
+    never dropped.
+
+    Attributes:
+        points: (N, 2) pixel centres [u, v] of the coplanar marks (for H).
+        point_valid: (N,) True where the mark was found.
+        segments: (M, 2, 2) pixel end points of the rig edges (for H_inf).
+        segment_valid: (M,) True where the edge was found.
+        segment_direction: (M,) index of the 3-D direction each edge follows;
+            edges sharing an index are parallel in 3-D.
+        image_size: (width, height) of the image the features come from.
+    """
+
+    points: np.ndarray
+    point_valid: np.ndarray
+    segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    segment_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    segment_direction: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    image_size: tuple[int, int] = (640, 480)
+
+    def __post_init__(self) -> None:
+        points = np.asarray(self.points, dtype=float).reshape(-1, 2)
+        point_valid = np.asarray(self.point_valid, dtype=bool).reshape(-1)
+        segments = np.asarray(self.segments, dtype=float).reshape(-1, 2, 2)
+        segment_valid = np.asarray(self.segment_valid, dtype=bool).reshape(-1)
+        segment_direction = np.asarray(self.segment_direction, dtype=int).reshape(-1)
+        if point_valid.shape[0] != points.shape[0]:
+            raise ValueError(
+                f"ImageFeatures.point_valid has {point_valid.shape[0]} entries for {points.shape[0]} points"
+            )
+        if not (segment_valid.shape[0] == segment_direction.shape[0] == segments.shape[0]):
+            raise ValueError(
+                "ImageFeatures.segment_valid / segment_direction must have one entry per segment "
+                f"({segments.shape[0]}), got {segment_valid.shape[0]} / {segment_direction.shape[0]}"
+            )
+        for name, value in (
+            ("points", points),
+            ("point_valid", point_valid),
+            ("segments", segments),
+            ("segment_valid", segment_valid),
+            ("segment_direction", segment_direction),
+        ):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
+
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def num_segments(self) -> int:
+        return int(self.segments.shape[0])
+
+    def homogeneous_points(self) -> np.ndarray:
+        """(N, 3) homogeneous pixels [u, v, 1] (NaN rows where invalid)."""
+        return np.hstack([self.points, np.ones((self.num_points, 1))])

@@ -1,0 +1,28 @@
+"""The package imports as installed, with one `uvs` namespace."""
+
+import importlib
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    "module, folder",
+    [("uvs", "scripts"), ("uvs.systems", "systems"), ("uvs.diagrams", "diagrams"), ("uvs.models", "models")],
+)
+def test_subpackage_is_served_from_its_top_level_folder(module: str, folder: str) -> None:
+    mod = importlib.import_module(module)
+    assert Path(mod.__file__).resolve().parent.name == folder
+
+
+def test_no_sys_path_edits_in_the_code() -> None:
+    offenders = [
+        str(p.relative_to(REPO))
+        for folder in ("systems", "diagrams", "scripts", "tests", "models")
+        for p in (REPO / folder).rglob("*.py")
+        if p.name != "test_package.py"
+        and ("sys.path.insert" in p.read_text() or "sys.path.append" in p.read_text())
+    ]
+    assert offenders == []
