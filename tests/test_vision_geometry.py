@@ -1,0 +1,601 @@
+"""Vision geometry and the homography planner against ground truth.
+
+Every expected value comes from synthetic cameras and poses (tests/synthetic.py:
+pinhole projection of true straight-line + geodesic motions), never from the
+code under test.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import synthetic as syn
+from uvs.systems import vision_geometry as vg
+
+S = np.linspace(0.0, 1.0, 21)
+AXES_2 = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.3]])
+
+
+def estimate(case: syn.Case) -> tuple[np.ndarray, np.ndarray, syn.View, syn.View]:
+    v0, v1 = syn.view(case.scene, case.X_WC0), syn.view(case.scene, case.X_WC1)
+    H, H_inf = syn.estimate_pair(vg, case.scene, v1, v0)
+    return H, H_inf, v0, v1
+
+
+def calibration(case: syn.Case, v0: syn.View, axes: np.ndarray, angle: float = 30.0) -> list:
+    views = [syn.view(case.scene, X) for X in syn.calibration_poses(case.X_WF0, case.scene, axes, angle)]
+    return [syn.estimate_pair(vg, case.scene, v0, vr) for vr in views]
+
+
+def random_cases(seed: int, n: int) -> list[syn.Case]:
+    rng = np.random.default_rng(seed)
+    return [syn.random_case(rng) for _ in range(n)]
+
+
+CASES = random_cases(11, 30)
+LARGE = [syn.random_large_rotation_case(np.random.default_rng(int(a)), a) for a in (120.0, 150.0, 165.0, 170.0)]
+
+
+def test_random_cases_cover_large_rotations() -> None:
+    angles = [c.angle_deg for c in CASES + LARGE]
+    assert max(angles) >= 169.9 and min(angles) < 60
+
+
+# --------------------------------------------------------------------------
+# Noise-free: eq. 12 and eq. 20 match the true image trajectories.
+
+
+@pytest.mark.parametrize("case", CASES + LARGE, ids=lambda c: f"{c.angle_deg:.0f}deg")
+def test_camera_plan_matches_true_camera_motion(case: syn.Case) -> None:
+    H, H_inf, v0, v1 = estimate(case)
+    P = vg.plan_camera_trajectory(H, H_inf, v1.points, S)
+    P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, S)
+    assert P.shape == (S.size, 8, 2)
+    assert np.abs(P - P_true).max() <= 1e-6
+
+
+@pytest.mark.parametrize("case", CASES + LARGE, ids=lambda c: f"{c.angle_deg:.0f}deg")
+def test_tool_plan_matches_true_tool_motion(case: syn.Case) -> None:
+    H, H_inf, v0, v1 = estimate(case)
+    x = vg.estimate_hand_eye_term(H, calibration(case, v0, AXES_2), v1.points)
+    x_true = syn.true_hand_eye_term(case.scene, case.X_WC1)
+    assert np.linalg.norm(x - x_true) <= 1e-8 * np.linalg.norm(x_true)
+    P = vg.plan_tool_trajectory(H, H_inf, v1.points, x, S)
+    P_true, _ = syn.true_tool_trajectory(case.scene, case.X_WF0, case.X_WF1, S)
+    assert np.abs(P - P_true).max() <= 1e-6
+
+
+def test_the_two_frames_give_different_trajectories() -> None:
+    # The tool plan is not the camera plan with a new name: with a hand-eye
+    # offset the images of the two shortest motions differ.
+    case = CASES[0]
+    H, H_inf, v0, v1 = estimate(case)
+    x = vg.estimate_hand_eye_term(H, calibration(case, v0, AXES_2), v1.points)
+    diff = vg.plan_tool_trajectory(H, H_inf, v1.points, x, S) - vg.plan_camera_trajectory(H, H_inf, v1.points, S)
+    assert np.abs(diff).max() > 1.0
+
+
+@pytest.mark.parametrize("case", CASES[:8] + LARGE[-1:], ids=lambda c: f"{c.angle_deg:.0f}deg")
+def test_endpoints_are_exact(case: syn.Case) -> None:
+    H, H_inf, v0, v1 = estimate(case)
+    x = vg.estimate_hand_eye_term(H, calibration(case, v0, AXES_2), v1.points)
+    for plan in (vg.make_trajectory_plan(H, H_inf, v1.points), vg.make_trajectory_plan(H, H_inf, v1.points, x)):
+        assert np.abs(plan.evaluate_at(0.0) - v0.points).max() <= 1e-9
+        assert np.abs(plan.evaluate_at(1.0) - v1.points).max() <= 1e-9
+
+
+def test_end_point_is_the_desired_image_even_with_bad_estimates() -> None:
+    # s = 1 gives P1 for any H, H_inf, x (algebraically), not only exact ones.
+    rng = np.random.default_rng(5)
+    case = CASES[1]
+    H, H_inf, v0, v1 = estimate(case)
+    for _ in range(5):
+        Hn = H @ (np.eye(3) + rng.normal(scale=1e-3, size=(3, 3)))
+        Hin = H_inf @ (np.eye(3) + rng.normal(scale=1e-3, size=(3, 3)))
+        x = syn.true_hand_eye_term(case.scene, case.X_WC1) + rng.normal(scale=[5.0, 5.0, 0.01], size=(8, 3))
+        assert np.abs(vg.plan_tool_trajectory(Hn, Hin, v1.points, x, 1.0)[0] - v1.points).max() <= 1e-9
+        assert np.abs(vg.plan_camera_trajectory(Hn, Hin, v1.points, 1.0)[0] - v1.points).max() <= 1e-9
+
+
+@pytest.mark.parametrize("frame", ["camera", "tool"])
+def test_plan_derivative_matches_the_true_image_velocity(frame: str) -> None:
+    case = LARGE[1]
+    H, H_inf, v0, v1 = estimate(case)
+    if frame == "camera":
+        plan = vg.make_trajectory_plan(H, H_inf, v1.points)
+        true = lambda s: syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, s)[0]  # noqa: E731
+    else:
+        x = vg.estimate_hand_eye_term(H, calibration(case, v0, AXES_2), v1.points)
+        plan = vg.make_trajectory_plan(H, H_inf, v1.points, x)
+        true = lambda s: syn.true_tool_trajectory(case.scene, case.X_WF0, case.X_WF1, s)[0]  # noqa: E731
+    s = np.linspace(0.05, 0.95, 10)
+    h = 1e-5
+    dP_true = (true(s + h) - true(s - h)) / (2 * h)
+    dP = plan.derivative(s)
+    assert np.abs(dP - dP_true).max() <= 1e-4 * max(1.0, np.abs(dP_true).max())
+    for k, sk in enumerate(s):
+        p, dp = plan.evaluate_with_derivative_at(sk)
+        assert np.allclose(dp, dP[k], rtol=1e-12, atol=1e-9)
+        assert np.allclose(plan.derivative_at(sk), dP[k], rtol=1e-12, atol=1e-9)
+        assert np.allclose(p, plan.evaluate(sk)[0], rtol=1e-12, atol=1e-9)
+
+
+def test_max_image_speed_matches_a_dense_true_trajectory() -> None:
+    case = LARGE[0]
+    H, H_inf, v0, v1 = estimate(case)
+    plan = vg.make_trajectory_plan(H, H_inf, v1.points)
+    s = np.linspace(0.0, 1.0, 2001)
+    P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, s)
+    speed_true = (np.linalg.norm(np.diff(P_true, axis=0), axis=2) / np.diff(s)[:, None]).max()
+    assert vg.max_image_speed(plan) == pytest.approx(speed_true, rel=1e-4)
+
+
+# --------------------------------------------------------------------------
+# The pieces.
+
+
+def test_homographies_match_their_physical_definition() -> None:
+    for case in CASES[:10]:
+        H, H_inf, v0, v1 = estimate(case)
+        H_true, H_inf_true = syn.true_homographies(case.scene, case.X_WC0, case.X_WC1)
+        assert np.linalg.det(H_inf) == pytest.approx(1.0, abs=1e-12)
+        assert np.abs(H_inf - H_inf_true).max() <= 1e-9 * np.abs(H_inf_true).max()
+        # The scaled H is the metric K (R - t n^T / d) K^-1, sign and scale.
+        assert np.abs(H - H_true).max() <= 1e-9 * np.abs(H_true).max()
+        assert np.linalg.matrix_rank(H - H_inf, tol=1e-9 * np.abs(H).max()) == 1
+
+
+def test_scale_homography_ignores_the_input_scales() -> None:
+    case = CASES[2]
+    H_true, H_inf_true = syn.true_homographies(case.scene, case.X_WC0, case.X_WC1)
+    p1 = syn.view(case.scene, case.X_WC1).points
+    for a, b in ((1.0, 1.0), (-3.0, 0.2), (1e-4, -7.0)):
+        for p in (None, p1):
+            H = vg.scale_homography(a * H_true, b * H_inf_true, p)
+            assert np.abs(H - H_true).max() <= 1e-9 * np.abs(H_true).max()
+
+
+def test_scale_refinement_lowers_the_plan_error_under_noise() -> None:
+    # The least-squares rank-1 scale (with p_desired) against the plain mean
+    # of the two closest eigenvalues, both from the same noisy H, H_inf.
+    rng = np.random.default_rng(77)
+    plain, refined = [], []
+    for _ in range(60):
+        case = syn.random_case(rng, max_angle_deg=150.0, visible=True, **syn.NOISE_SCENE)
+        v0 = syn.view(case.scene, case.X_WC0, 0.5, rng)
+        v1 = syn.view(case.scene, case.X_WC1, 0.5, rng)
+        H, H_inf = syn.estimate_pair(vg, case.scene, v1, v0)
+        P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, S)
+        for p, out in ((None, plain), (v1.points, refined)):
+            Hs = vg.scale_homography(H, H_inf, p)
+            plan = vg._PrincipalPower.of(H_inf, 179.0)
+            P1 = np.c_[v1.points, np.ones(8)].T
+            q = np.array([np.linalg.solve(plan.power(s), ((1 - s) * Hs + s * H_inf) @ P1) for s in S])
+            out.append(np.linalg.norm((q[:, :2] / q[:, 2:3]).transpose(0, 2, 1) - P_true, axis=2).max())
+    assert np.median(refined) < 0.8 * np.median(plain)
+
+
+def test_vanishing_point_matches_the_true_one() -> None:
+    case = CASES[3]
+    v = syn.view(case.scene, case.X_WC0)
+    for d in range(case.scene.directions_W.shape[0]):
+        est = vg.vanishing_point(v.segments[case.scene.segment_direction == d])
+        assert np.linalg.norm(np.cross(est, v.vanishing[d])) <= 1e-9
+        assert np.linalg.norm(est) == pytest.approx(1.0)
+
+
+def test_vanishing_points_at_infinity_stay_homogeneous() -> None:
+    # Directions parallel to the image plane of the desired camera have their
+    # vanishing points at infinity (w = 0); H_inf must still be exact.
+    rng = np.random.default_rng(3)
+    K = syn.random_K(rng)
+    R_C0C1 = syn.rot([0.2, -0.4, 0.9])
+    dirs_C1 = np.array([[1, 0, 0], [0, 1, 0], [1, 1, 0], [0.3, -0.2, 1], [-0.5, 0.4, 1], [0.2, 0.9, 0.5]], float)
+    v1 = dirs_C1 @ K.T
+    v0 = dirs_C1 @ R_C0C1.T @ K.T
+    # Parallel image segments for direction 0: two lines, vanishing point (1,0,0)-like.
+    segs = np.array([[[10, 20], [300, 20]], [[15, 200], [400, 200]]], float)
+    vp = vg.vanishing_point(segs)
+    assert abs(vp[2]) <= 1e-12 and abs(vp[1]) <= 1e-12
+    H_inf = vg.estimate_infinite_homography(v1, v0)
+    truth = K @ R_C0C1 @ np.linalg.inv(K)
+    assert np.abs(H_inf - truth).max() <= 1e-9 * np.abs(truth).max()
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 3.0, 90.0, 170.0])
+def test_principal_power_is_the_interpolated_rotation(angle: float) -> None:
+    rng = np.random.default_rng(int(angle * 10) + 1)
+    K = syn.random_K(rng)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    K_inv = np.linalg.inv(K)
+    H_inf = 5.0 * K @ syn.rot(np.radians(angle) * axis) @ K_inv  # any scale
+    s = np.array([0.0, 0.25, 0.5, 1.0])
+    out = vg.infinite_homography_power(H_inf, s)
+    for k, sk in enumerate(s):
+        truth = K @ syn.rot(sk * np.radians(angle) * axis) @ K_inv
+        assert np.abs(out[k] - truth).max() <= 1e-9 * np.abs(truth).max()
+    assert vg.infinite_homography_power(H_inf, 0.5).shape == (3, 3)
+    assert vg.rotation_angle_deg(H_inf) == pytest.approx(angle, abs=1e-6)
+
+
+def test_principal_power_of_a_defective_matrix() -> None:
+    # A Jordan block (what a noisy near-identity H_inf can be close to): the
+    # eigendecomposition is useless, the logm/expm fallback is exact.
+    J = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    out = vg.infinite_homography_power(J, 0.5)
+    assert np.allclose(out, [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], atol=1e-12)
+    # And a plan through it still evaluates (with a derivative).
+    plan = vg.make_trajectory_plan(np.eye(3) + 0.1 * np.outer([1, 0, 0], [0, 0, 1]), J, [[1, 2], [3, 1], [0, 0]])
+    assert np.all(np.isfinite(plan.evaluate(S))) and np.all(np.isfinite(plan.derivative_at(0.3)))
+
+
+# --------------------------------------------------------------------------
+# The hand-eye term: one rotation loses the axis component, two recover it.
+
+
+def test_single_rotation_error_lies_along_the_rotation_axis_and_two_remove_it() -> None:
+    case = CASES[4]
+    H, H_inf, v0, v1 = estimate(case)
+    x_true = syn.true_hand_eye_term(case.scene, case.X_WC1)
+    axis_F = np.array([0.3, -0.5, 0.8])
+    axis_F /= np.linalg.norm(axis_F)
+    with pytest.warns(vg.HandEyeRankWarning):
+        x1 = vg.estimate_hand_eye_term(H, calibration(case, v0, axis_F[None]), v1.points)
+    est = vg.solve_hand_eye_term(H, calibration(case, v0, axis_F[None]), v1.points)
+    assert est.truncated and est.rank == 2 and est.num_rotations == 1
+    # The lost direction is the image of the rotation axis, K R_CF k.
+    axis_img = case.scene.K @ case.scene.X_CF.R @ axis_F
+    axis_img /= np.linalg.norm(axis_img)
+    assert np.linalg.norm(np.cross(est.unresolved_direction, axis_img)) <= 1e-8
+    err = x_true - x1
+    assert np.linalg.norm(err) > 1e-3 * np.linalg.norm(x_true)
+    assert np.all(np.linalg.norm(np.cross(err, axis_img), axis=1) <= 1e-8 * np.linalg.norm(x_true))
+    # That error shows in the plan; a second rotation removes both.
+    P_true, _ = syn.true_tool_trajectory(case.scene, case.X_WF0, case.X_WF1, S)
+    assert np.abs(vg.plan_tool_trajectory(H, H_inf, v1.points, x1, S) - P_true).max() > 1.0
+    axes = np.vstack([axis_F, [1.0, 0.2, 0.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        est2 = vg.solve_hand_eye_term(H, calibration(case, v0, axes), v1.points)
+    assert not est2.truncated and est2.rank == 3 and est2.unresolved_direction is None
+    assert np.linalg.norm(est2.x - x_true) <= 1e-8 * np.linalg.norm(x_true)
+    assert np.abs(vg.plan_tool_trajectory(H, H_inf, v1.points, est2.x, S) - P_true).max() <= 1e-6
+
+
+def test_single_rotation_is_exact_when_its_axis_is_the_task_axis() -> None:
+    # DESIGN 3.6: a lucky calibration axis equal to the task's rotation axis
+    # hides the rank loss (unknowable in practice, hence two rotations).
+    case = CASES[5]
+    H, H_inf, v0, v1 = estimate(case)
+    from scipy.spatial.transform import Rotation
+
+    w = Rotation.from_matrix(case.X_WF0.R.T @ case.X_WF1.R).as_rotvec()
+    with pytest.warns(vg.HandEyeRankWarning):
+        x1 = vg.estimate_hand_eye_term(H, calibration(case, v0, (w / np.linalg.norm(w))[None]), v1.points)
+    P_true, _ = syn.true_tool_trajectory(case.scene, case.X_WF0, case.X_WF1, S)
+    assert np.abs(vg.plan_tool_trajectory(H, H_inf, v1.points, x1, S) - P_true).max() <= 1e-6
+
+
+def test_parallel_calibration_axes_are_rank_two() -> None:
+    case = CASES[6]
+    H, H_inf, v0, v1 = estimate(case)
+    axes = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    rots = calibration(case, v0, axes[:1], 20.0) + calibration(case, v0, axes[1:], 35.0)
+    with pytest.warns(vg.HandEyeRankWarning):
+        vg.estimate_hand_eye_term(H, rots, v1.points)
+
+
+def test_hand_eye_accepts_unscaled_h_with_its_h_inf() -> None:
+    case = CASES[7]
+    H, H_inf, v0, v1 = estimate(case)
+    rots = [(3.0 * a, -2.0 * b) for a, b in calibration(case, v0, AXES_2)]
+    x = vg.estimate_hand_eye_term(-5.0 * H, rots, v1.points, H_inf=H_inf)
+    x_true = syn.true_hand_eye_term(case.scene, case.X_WC1)
+    assert np.linalg.norm(x - x_true) <= 1e-8 * np.linalg.norm(x_true)
+
+
+# --------------------------------------------------------------------------
+# Noise statistics (sigma = 0.5 px, 200 trials), kept as regression bounds.
+# Measured with seed 20240603 (see the report of issue 3): camera median
+# 7.4 px / p95 31.3 px, tool median 13.4 px / p95 47.3 px, none refused.
+
+
+def test_noise_statistics_stay_within_their_regression_bounds() -> None:
+    r = syn.run_noise_trials(num_trials=200, sigma=0.5)
+    summary = r.summary()
+    assert summary["camera_refused"] + summary["tool_refused"] <= 4, r.failures
+    assert summary["camera_median_px"] <= 1.3 * 7.4
+    assert summary["camera_p95_px"] <= 1.3 * 31.3
+    assert summary["tool_median_px"] <= 1.3 * 13.4
+    assert summary["tool_p95_px"] <= 1.3 * 47.3
+    # Noise does reach the plan (the bound is not vacuous).
+    assert summary["camera_median_px"] > 1.0
+
+
+# --------------------------------------------------------------------------
+# Every documented ValueError.
+
+SQUARE = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
+
+
+def test_too_few_points() -> None:
+    with pytest.raises(ValueError, match="at least 4 point pairs"):
+        vg.estimate_homography(SQUARE[:3], SQUARE[:3])
+
+
+def test_three_of_four_points_collinear() -> None:
+    bad = SQUARE.copy()
+    bad[2] = [50.0, 0.0]  # on the line through points 0 and 1
+    with pytest.raises(ValueError, match=r"\(0, 1, 2\) are collinear"):
+        vg.estimate_homography(bad, SQUARE + 3.0)
+
+
+def test_coincident_points() -> None:
+    pts = np.vstack([SQUARE, SQUARE[1]])
+    with pytest.raises(ValueError, match="points 1 and 4 coincide"):
+        vg.estimate_homography(pts, pts * 1.1)
+
+
+def test_all_points_on_one_line_among_many() -> None:
+    pts = np.c_[np.arange(6.0), 2.0 * np.arange(6.0)]
+    with pytest.raises(ValueError, match="collinear|general position"):
+        vg.estimate_homography(pts, pts + 1.0)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_input(bad: float) -> None:
+    pts = SQUARE.copy()
+    pts[1, 0] = bad
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.estimate_homography(pts, SQUARE)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.estimate_infinite_homography(np.c_[pts, np.ones(4)], np.c_[SQUARE, np.ones(4)])
+    segs = np.array([[[0, 0], [1, 1]], [[0, 1], [bad, 2]]], float)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.vanishing_point(segs)
+    M = np.eye(3)
+    M[0, 1] = bad
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.plan_camera_trajectory(M, np.eye(3), SQUARE, S)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.plan_camera_trajectory(np.eye(3), M, SQUARE, S)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.infinite_homography_power(M, 0.5)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.scale_homography(M, np.eye(3))
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.plan_tool_trajectory(np.eye(3), np.eye(3), SQUARE, np.full((4, 3), bad), S)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.estimate_hand_eye_term(M, [(np.eye(3), np.eye(3))], SQUARE)
+    with pytest.raises(ValueError, match="non-finite"):
+        vg.plan_camera_trajectory(np.eye(3), np.eye(3), SQUARE, [0.0, bad])
+
+
+def _directions_to_vanishing(K: np.ndarray, R: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    return dirs @ R.T @ K.T
+
+
+def test_too_few_vanishing_points() -> None:
+    v = np.eye(3)
+    with pytest.raises(ValueError, match="at least 4 vanishing-point pairs"):
+        vg.estimate_infinite_homography(v, v)
+
+
+def test_three_coplanar_vanishing_directions() -> None:
+    K = syn.random_K(np.random.default_rng(0))
+    dirs = np.array([[1.0, 0.0, 0.2], [0.0, 1.0, 0.2], [1.0, 1.0, 0.4], [0.1, 0.2, 1.0]])  # 2 = 0 + 1
+    v1 = _directions_to_vanishing(K, np.eye(3), dirs)
+    v0 = _directions_to_vanishing(K, syn.rot([0.1, 0.2, 0.3]), dirs)
+    with pytest.raises(ValueError, match=r"\(0, 1, 2\) are collinear.*coplanar"):
+        vg.estimate_infinite_homography(v1, v0)
+
+
+def test_coincident_vanishing_points() -> None:
+    K = syn.random_K(np.random.default_rng(1))
+    dirs = np.array([[1.0, 0.0, 0.2], [0.0, 1.0, 0.2], [0.3, 0.1, 1.0], [-2.0, 0.0, -0.4], [1.0, 1.0, 1.0]])
+    v = _directions_to_vanishing(K, np.eye(3), dirs)  # direction 3 = -direction 0
+    with pytest.raises(ValueError, match="vanishing points 0 and 3 coincide"):
+        vg.estimate_infinite_homography(v, v)
+
+
+def test_zero_vanishing_point() -> None:
+    v = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]])
+    with pytest.raises(ValueError, match="zero vector"):
+        vg.estimate_infinite_homography(v, v)
+
+
+def test_vanishing_point_degenerate_segments() -> None:
+    with pytest.raises(ValueError, match="at least 2 segments"):
+        vg.vanishing_point(np.array([[[0, 0], [1, 1]]], float))
+    with pytest.raises(ValueError, match="segment 1 has coincident end points"):
+        vg.vanishing_point(np.array([[[0, 0], [10, 1]], [[5, 5], [5, 5]]], float))
+    with pytest.raises(ValueError, match="one image line"):
+        vg.vanishing_point(np.array([[[0, 0], [10, 10]], [[20, 20], [30, 30]], [[-5, -5], [-1, -1]]], float))
+    with pytest.raises(ValueError, match=r"shape \(M, 2, 2\)"):
+        vg.vanishing_point(np.zeros((3, 2)))
+
+
+@pytest.mark.parametrize("angle", [176.0, 179.9, 180.0])
+def test_rotation_too_close_to_180_degrees(angle: float) -> None:
+    rng = np.random.default_rng(2)
+    K = syn.random_K(rng)
+    H_inf = K @ syn.rot(np.radians(angle) * np.array([0.2, 0.1, 1.0]) / np.linalg.norm([0.2, 0.1, 1.0])) @ np.linalg.inv(K)
+    with pytest.raises(ValueError, match="180 deg"):
+        vg.infinite_homography_power(H_inf, 0.5)
+    with pytest.raises(ValueError, match="180 deg"):
+        vg.plan_camera_trajectory(H_inf, H_inf, SQUARE, S)
+
+
+def test_negative_real_eigenvalues_are_refused() -> None:
+    # What noise does to a rotation near 180 deg: the complex pair splits
+    # into two negative reals and the principal power is complex.
+    K = syn.random_K(np.random.default_rng(4))
+    H_inf = K @ np.diag([-1.02, -0.98, 1.0 / (1.02 * 0.98)]) @ np.linalg.inv(K)
+    with pytest.raises(ValueError, match="negative real eigenvalues"):
+        vg.infinite_homography_power(H_inf, 0.3)
+
+
+def test_the_rotation_limit_is_configurable() -> None:
+    K = syn.random_K(np.random.default_rng(6))
+    H_inf = K @ syn.rot([0.0, 0.0, np.radians(120.0)]) @ np.linalg.inv(K)
+    with pytest.raises(ValueError, match="limit 100.0 deg"):
+        vg.infinite_homography_power(H_inf, 0.5, max_rotation_deg=100.0)
+
+
+def test_s_outside_the_unit_interval() -> None:
+    with pytest.raises(ValueError, match=r"s must lie in \[0, 1\]"):
+        vg.plan_camera_trajectory(np.eye(3), np.eye(3), SQUARE, [0.0, 1.5])
+    plan = vg.make_trajectory_plan(np.eye(3), np.eye(3), SQUARE)
+    with pytest.raises(ValueError, match=r"s must lie in \[0, 1\]"):
+        plan.evaluate_at(-0.1)
+
+
+def test_singular_matrices() -> None:
+    with pytest.raises(ValueError, match="singular"):
+        vg.infinite_homography_power(np.diag([1.0, 1.0, 0.0]), 0.5)
+    with pytest.raises(ValueError, match="zero matrix"):
+        vg.scale_homography(np.zeros((3, 3)), np.eye(3))
+    with pytest.raises(ValueError, match="3x3"):
+        vg.scale_homography(np.eye(2), np.eye(3))
+
+
+def test_point_behind_the_camera_along_the_plan() -> None:
+    # Camera translating through the plane of a point: the true path puts it
+    # behind the camera, the plan must say so rather than return garbage.
+    rng = np.random.default_rng(8)
+    K = syn.random_K(rng)
+    scene = syn.random_scene(rng)
+    X_WC1 = syn.look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    X_WC0 = syn.Pose(X_WC1.R @ syn.rot([0.0, np.radians(100.0), 0.0]), np.array([0.1, 0.0, 0.6]))
+    scene = syn.Scene(K, scene.X_FC, scene.plane_W, scene.directions_W, scene.segments_W, scene.segment_direction)
+    H, H_inf = syn.true_homographies(scene, X_WC0, X_WC1)
+    _, z = syn.true_camera_trajectory(scene, X_WC0, X_WC1, np.linspace(0, 1, 101))
+    assert z.min() < 0  # ground truth agrees
+    with pytest.raises(ValueError, match="behind the camera"):
+        vg.make_trajectory_plan(H, H_inf, syn.project(K, X_WC1, scene.plane_W)[0])
+
+
+def test_hand_eye_degenerate_inputs() -> None:
+    case = CASES[8]
+    H, H_inf, v0, v1 = estimate(case)
+    with pytest.raises(ValueError, match="at least one calibration rotation"):
+        vg.estimate_hand_eye_term(H, [], v1.points)
+    with pytest.raises(ValueError, match="too small"):
+        vg.estimate_hand_eye_term(H, [(np.eye(3), np.eye(3)), (np.eye(3), np.eye(3))], v1.points)
+    with pytest.raises(ValueError, match="pair"):
+        vg.estimate_hand_eye_term(H, [np.eye(3)], v1.points)
+    with pytest.raises(ValueError, match=r"x must have shape \(8, 3\)"):
+        vg.plan_tool_trajectory(H, H_inf, v1.points, np.zeros((7, 3)), S)
+
+
+def test_shapes_and_point_formats() -> None:
+    case = CASES[9]
+    H, H_inf, v0, v1 = estimate(case)
+    P2 = vg.plan_camera_trajectory(H, H_inf, v1.points, S)
+    P3 = vg.plan_camera_trajectory(H, H_inf, 2.0 * np.c_[v1.points, np.ones(8)], S)  # homogeneous, w = 2
+    assert np.allclose(P2, P3, atol=1e-9)
+    assert vg.plan_camera_trajectory(H, H_inf, v1.points, 0.5).shape == (1, 8, 2)
+    H2 = vg.estimate_homography(np.c_[v1.points, np.ones(8)], v0.points)
+    assert np.allclose(vg.scale_homography(H2, H_inf), H, atol=1e-9 * np.abs(H).max())
+    with pytest.raises(ValueError, match="point at infinity"):
+        vg.estimate_homography(np.c_[v1.points, np.r_[np.zeros(1), np.ones(7)]], v0.points)
+    with pytest.raises(ValueError, match="p_from has 8 points but p_to has 7"):
+        vg.estimate_homography(v1.points, v0.points[:7])
+
+
+def test_fit_reports_conditioning_and_residuals() -> None:
+    case = CASES[10]
+    v0, v1 = syn.view(case.scene, case.X_WC0), syn.view(case.scene, case.X_WC1)
+    fit = vg.fit_homography(v1.points, v0.points)
+    assert fit.num_points == 8 and fit.residual_max_px <= 1e-9 and 1.0 <= fit.condition < 1e4
+    rng = np.random.default_rng(0)
+    noisy = vg.fit_homography(v1.points, v0.points + rng.normal(scale=0.5, size=(8, 2)))
+    assert 0.05 < noisy.residual_rms_px < 1.0
+
+
+# --------------------------------------------------------------------------
+# Property test: random valid and invalid input never crashes other than with
+# ValueError, and never returns NaN.
+
+_coord = st.one_of(
+    st.floats(-1e3, 1e3, allow_nan=False),
+    st.sampled_from([0.0, 1.0, 2.0, 100.0, np.nan, np.inf, 1e200, -1e-300]),
+)
+
+
+def _pixels(n_max: int = 9, cols: int = 2):
+    return st.integers(0, n_max).flatmap(lambda n: hnp.arrays(float, (n, cols), elements=_coord))
+
+
+_matrix = st.one_of(
+    hnp.arrays(float, (3, 3), elements=_coord),
+    hnp.arrays(float, (3, 3), elements=st.floats(-2, 2)).map(lambda m: np.eye(3) + 0.3 * m),
+)
+
+
+def _finite(out) -> bool:
+    if isinstance(out, np.ndarray):
+        return bool(np.all(np.isfinite(out)))
+    return True
+
+
+_PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@_PROPERTY
+@given(a=_pixels(), b=_pixels(), homogeneous=st.booleans())
+def test_property_homography_estimators(a, b, homogeneous) -> None:
+    if homogeneous:
+        a, b = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
+        fns = [vg.estimate_infinite_homography, vg.estimate_homography]
+    else:
+        fns = [vg.estimate_homography]
+    for fn in fns:
+        try:
+            out = fn(a, b)
+        except ValueError:
+            continue
+        assert _finite(out)
+
+
+@_PROPERTY
+@given(seg=st.integers(0, 5).flatmap(lambda m: hnp.arrays(float, (m, 2, 2), elements=_coord)))
+def test_property_vanishing_point(seg) -> None:
+    try:
+        out = vg.vanishing_point(seg)
+    except ValueError:
+        return
+    assert _finite(out) and out.shape == (3,)
+
+
+@_PROPERTY
+@given(
+    H=_matrix,
+    H_inf=_matrix,
+    p=_pixels(6),
+    x=st.none() | hnp.arrays(float, (4, 3), elements=_coord),
+    s=st.one_of(st.floats(-0.5, 1.5), st.just(np.nan), hnp.arrays(float, (3,), elements=st.floats(0, 1))),
+)
+def test_property_planner(H, H_inf, p, x, s) -> None:
+    for call in (
+        lambda: vg.scale_homography(H, H_inf),
+        lambda: vg.infinite_homography_power(H_inf, s),
+        lambda: vg.plan_camera_trajectory(H, H_inf, p, s),
+        lambda: vg.plan_tool_trajectory(H, H_inf, p, x, s),
+        lambda: vg.estimate_hand_eye_term(H, [(H, H_inf), (H_inf, H)], p),
+        lambda: vg.max_image_speed(vg.make_trajectory_plan(H, H_inf, p)),
+    ):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", vg.HandEyeRankWarning)
+                out = call()
+        except ValueError:
+            continue
+        assert _finite(out)
