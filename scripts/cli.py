@@ -16,14 +16,23 @@ def build_parser() -> argparse.ArgumentParser:
             "(IBUVS-R) path, compared with classical IBUVS."
         ),
     )
-    parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    from uvs import demo, render
+
+    render.add_parser(subparsers)
+    demo.add_parser(subparsers)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        # Config and input errors name the bad field; show them without a traceback.
+        print(f"uvs {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

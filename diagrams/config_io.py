@@ -1,0 +1,109 @@
+"""Strict conversion of YAML mappings into (nested) config dataclasses.
+
+Every error names the offending field by its dotted path, e.g.
+``camera.focal_px: expected a list of 2 numbers, got 'wide'``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config value is unknown, mistyped or out of range; the message names it."""
+
+
+def _type_name(value: Any) -> str:
+    return type(value).__name__
+
+
+def _convert(value: Any, hint: Any, path: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        non_none = [a for a in args if a is not type(None)]
+        if len(non_none) == 1:
+            return _convert(value, non_none[0], path)
+        raise ConfigError(f"{path}: unsupported union type {hint}")
+    if dataclasses.is_dataclass(hint):
+        return from_mapping(hint, value, path)
+    if origin is tuple:
+        if args and args[-1] is Ellipsis:
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{path}: expected a list, got {_type_name(value)} {value!r}")
+            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            kind = "numbers" if all(a is float for a in args) else "values"
+            raise ConfigError(f"{path}: expected a list of {len(args)} {kind}, got {value!r}")
+        return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: expected a number, got {_type_name(value)} {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {_type_name(value)} {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {_type_name(value)} {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {_type_name(value)} {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported field type {hint}")
+
+
+def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
+    """Builds dataclass ``cls`` from a mapping, refusing unknown keys and wrong types.
+
+    Missing keys take the dataclass defaults. Each dataclass may define
+    ``validate(self, path)`` to check ranges; it is called after construction.
+    """
+    where = path or cls.__name__
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {_type_name(data)} {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        prefix = f"{path}." if path else ""
+        raise ConfigError(
+            f"{prefix}{unknown[0]}: unknown key (known keys: {', '.join(sorted(fields))})"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _convert(value, hints[name], f"{path}.{name}" if path else name)
+    obj = cls(**kwargs)
+    validate = getattr(obj, "validate", None)
+    if callable(validate):
+        validate(path)
+    return obj
+
+
+def to_mapping(obj: Any) -> Any:
+    """Plain YAML/JSON-ready data (dicts, lists, numbers) from a config dataclass."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_mapping(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_mapping(v) for v in obj]
+    return obj
+
+
+def require(condition: bool, path: str, message: str) -> None:
+    """Raises ConfigError ``"<path>: <message>"`` unless ``condition``."""
+    if not condition:
+        raise ConfigError(f"{path}: {message}")

@@ -1,0 +1,299 @@
+"""The scenario: a typed config for one servo task, loaded from YAML.
+
+Public keys (honoured exactly, see the README):
+  camera.width, camera.height, camera.focal_px [fx, fy], camera.principal_px [cx, cy]
+  hand_eye.xyz_m, hand_eye.rpy_deg        camera pose C in the tool frame F (X_FC)
+  initial_offset.xyz_mm, initial_offset.rotvec_deg
+                                          start tool pose in the desired tool frame
+                                          (X_F1F0, the paper's [X, theta k])
+  feature_noise_px, seed
+Other keys have defaults. Angles in degrees; ``rpy_deg`` is Drake's RollPitchYaw
+(R = Rz(yaw) Ry(pitch) Rx(roll)); ``rotvec_deg`` is an axis-angle vector.
+
+Built-in scenarios ``case1`` and ``case2`` (the paper's two cases) load by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.common.eigen_geometry import AngleAxis
+
+from uvs.diagrams.config_io import ConfigError, from_mapping, require, to_mapping
+from uvs.models import model_path
+
+BUILT_IN_SCENARIOS = ("case1", "case2")
+
+
+def _finite_vector(values: tuple[float, ...], path: str) -> None:
+    require(all(np.isfinite(values)), path, f"must be finite, got {list(values)}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera: image size, intrinsics and how pixels integrate light.
+
+    Pixel (i, j) covers u in [i, i+1), v in [j, j+1): the continuous coordinates
+    in which ``u = fx x/z + cx``. ``supersampling`` s > 1 renders s x s samples
+    per pixel and averages them (a sensor integrating over the pixel area),
+    which gives the anti-aliased edges a real camera has.
+    """
+
+    width: int = 640
+    height: int = 480
+    focal_px: tuple[float, float] = (340.0, 340.0)
+    principal_px: tuple[float, float] = (320.0, 240.0)
+    supersampling: int = 2
+    clip_near_m: float = 0.02
+    clip_far_m: float = 6.0
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        require(16 <= self.width <= 4096, f"{p}width", f"must be in [16, 4096], got {self.width}")
+        require(16 <= self.height <= 4096, f"{p}height", f"must be in [16, 4096], got {self.height}")
+        require(
+            all(f > 0 for f in self.focal_px), f"{p}focal_px", f"must be positive, got {list(self.focal_px)}"
+        )
+        cx, cy = self.principal_px
+        require(
+            0 < cx < self.width and 0 < cy < self.height,
+            f"{p}principal_px",
+            f"must lie inside the {self.width}x{self.height} image, got {list(self.principal_px)}",
+        )
+        require(1 <= self.supersampling <= 4, f"{p}supersampling", f"must be 1..4, got {self.supersampling}")
+        require(
+            0 < self.clip_near_m < self.clip_far_m,
+            f"{p}clip_near_m",
+            f"need 0 < clip_near_m < clip_far_m, got {self.clip_near_m}, {self.clip_far_m}",
+        )
+
+    def intrinsics(self) -> np.ndarray:
+        """K (3x3) in this camera's pixel coordinates."""
+        (fx, fy), (cx, cy) = self.focal_px, self.principal_px
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """A rigid transform as translation (m) and Drake roll-pitch-yaw (deg)."""
+
+    xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        _finite_vector(self.xyz_m, f"{p}xyz_m")
+        _finite_vector(self.rpy_deg, f"{p}rpy_deg")
+
+    def rigid_transform(self) -> RigidTransform:
+        return RigidTransform(RollPitchYaw(np.radians(self.rpy_deg)), np.array(self.xyz_m))
+
+
+@dataclass(frozen=True)
+class InitialOffsetConfig:
+    """Start tool pose in the desired tool frame, X_F1F0 (the paper's [X, theta k])."""
+
+    xyz_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotvec_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        _finite_vector(self.xyz_mm, f"{p}xyz_mm")
+        _finite_vector(self.rotvec_deg, f"{p}rotvec_deg")
+        angle = float(np.linalg.norm(self.rotvec_deg))
+        require(angle < 180.0, f"{p}rotvec_deg", f"rotation angle must be below 180 deg, got {angle:.2f}")
+        require(
+            float(np.linalg.norm(self.xyz_mm)) <= 1500.0,
+            f"{p}xyz_mm",
+            f"offset longer than the arm's reach (1500 mm), got {list(self.xyz_mm)}",
+        )
+
+    def rigid_transform(self) -> RigidTransform:
+        """X_F1F0."""
+        rotvec = np.radians(self.rotvec_deg)
+        angle = float(np.linalg.norm(rotvec))
+        R = RotationMatrix() if angle == 0.0 else RotationMatrix(AngleAxis(angle, rotvec / angle))
+        return RigidTransform(R, np.array(self.xyz_mm) / 1000.0)
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """The target model file and its pose in the world, X_WT."""
+
+    model: str = "target.sdf"
+    pose: PoseConfig = field(default_factory=lambda: PoseConfig((0.40, 0.35, -0.55), (0.0, 0.0, 180.0)))
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        found = Path(self.model).is_file()
+        if not found:
+            try:
+                model_path(self.model)
+                found = True
+            except FileNotFoundError:
+                pass
+        require(found, f"{p}model", f"no such target model file {self.model!r}")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The arm model and the seed for placing it by inverse kinematics."""
+
+    model: str = "ur10e.urdf"
+    ik_seed_deg: tuple[float, float, float, float, float, float] = (114.0, -87.0, -108.0, -85.0, 88.0, 189.0)
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        _finite_vector(self.ik_seed_deg, f"{p}ik_seed_deg")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Plant and actuation settings (simulator side only)."""
+
+    time_step_s: float = 1e-3
+    position_gain: float = 400.0  # InverseDynamicsController kp (1/s^2)
+    velocity_gain: float = 40.0  # kd (1/s)
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        require(1e-5 <= self.time_step_s <= 0.01, f"{p}time_step_s", f"must be in [1e-5, 0.01], got {self.time_step_s}")
+        require(self.position_gain > 0, f"{p}position_gain", f"must be positive, got {self.position_gain}")
+        require(self.velocity_gain > 0, f"{p}velocity_gain", f"must be positive, got {self.velocity_gain}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One servo task: camera, mount, target, the taught view and the start offset.
+
+    ``desired_camera`` is the camera pose in the target frame at the taught
+    (desired) image, X_TC1; the desired tool pose follows from the hand-eye
+    transform, and the start tool pose from ``initial_offset``.
+    """
+
+    name: str = "custom"
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    hand_eye: PoseConfig = field(default_factory=lambda: PoseConfig((0.06, 0.04, -0.10), (-8.0, 6.0, 15.0)))
+    # Looking straight down on the target from 1.05 m, with the target off centre
+    # (near pixel (140, 140) at f = 340 px) so that the start views of both paper
+    # cases still contain every mark.
+    desired_camera: PoseConfig = field(
+        default_factory=lambda: PoseConfig((0.5559, -0.3088, 1.05), (180.0, 0.0, 0.0))
+    )
+    initial_offset: InitialOffsetConfig = field(default_factory=InitialOffsetConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    feature_noise_px: float = 0.0
+    seed: int = 0
+    visibility_margin_px: float = 3.0
+
+    def validate(self, path: str) -> None:
+        p = f"{path}." if path else ""
+        require(
+            0.0 <= self.feature_noise_px <= 10.0,
+            f"{p}feature_noise_px",
+            f"must be in [0, 10] px, got {self.feature_noise_px}",
+        )
+        require(0 <= self.seed < 2**32, f"{p}seed", f"must be in [0, 2^32), got {self.seed}")
+        require(
+            0.0 <= self.visibility_margin_px < min(self.camera.width, self.camera.height) / 4,
+            f"{p}visibility_margin_px",
+            f"must be in [0, {min(self.camera.width, self.camera.height) / 4:g}), got {self.visibility_margin_px}",
+        )
+
+    # Ground-truth poses (simulator side and metrics only).
+    def X_WT(self) -> RigidTransform:
+        return self.target.pose.rigid_transform()
+
+    def X_FC(self) -> RigidTransform:
+        return self.hand_eye.rigid_transform()
+
+    def X_WC_desired(self) -> RigidTransform:
+        return self.X_WT() @ self.desired_camera.rigid_transform()
+
+    def X_WF_desired(self) -> RigidTransform:
+        return self.X_WC_desired() @ self.X_FC().inverse()
+
+    def X_WF_start(self) -> RigidTransform:
+        return self.X_WF_desired() @ self.initial_offset.rigid_transform()
+
+    def X_WC_start(self) -> RigidTransform:
+        return self.X_WF_start() @ self.X_FC()
+
+    def to_mapping(self) -> dict:
+        return to_mapping(self)
+
+    def with_changes(self, **changes) -> "Scenario":
+        """A copy with some top-level fields replaced (validated again)."""
+        new = dataclasses.replace(self, **changes)
+        new.validate("")
+        return new
+
+
+def scenario_from_mapping(data: dict, name: str = "custom") -> Scenario:
+    """A validated Scenario from plain data (as loaded from YAML)."""
+    data = dict(data or {})
+    data.setdefault("name", name)
+    return from_mapping(Scenario, data)
+
+
+def load_scenario(name_or_path: str | Path, check_views: bool = True) -> Scenario:
+    """Loads a built-in scenario by name (``case1``, ``case2``) or a YAML file.
+
+    Args:
+        name_or_path: a built-in name or a path to a YAML file.
+        check_views: refuse a scenario whose desired or start view misses a feature.
+
+    Raises:
+        ConfigError: naming the unknown key, mistyped or out-of-range value, or the
+            features out of view.
+        FileNotFoundError: when neither a built-in name nor an existing file.
+    """
+    text = str(name_or_path)
+    if text in BUILT_IN_SCENARIOS:
+        path = model_path(f"scenarios/{text}.yaml")
+    else:
+        path = Path(text)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"scenario {text!r}: not a built-in ({', '.join(BUILT_IN_SCENARIOS)}) and no such file"
+            )
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of scenario keys, got {type(data).__name__}")
+    scenario = scenario_from_mapping(data or {}, name=path.stem)
+    if check_views:
+        from uvs.diagrams.views import check_views as _check
+
+        _check(scenario)
+    return scenario
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    """YAML text that load_scenario reads back into an equal Scenario."""
+    return yaml.safe_dump(scenario.to_mapping(), sort_keys=False)
+
+
+__all__ = [
+    "BUILT_IN_SCENARIOS",
+    "CameraConfig",
+    "ConfigError",
+    "InitialOffsetConfig",
+    "PoseConfig",
+    "RobotConfig",
+    "Scenario",
+    "SimulationConfig",
+    "TargetConfig",
+    "dump_scenario",
+    "load_scenario",
+    "scenario_from_mapping",
+]

@@ -1,0 +1,263 @@
+"""The simulated world: a 6-DOF arm with an eye-in-hand camera looking at the target.
+
+Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
+
+  input  ``joint_velocity_command`` (6)  sampled every control period, integrated
+                                          into the desired state of an
+                                          InverseDynamicsController
+  output ``color_image``   (ImageRgba8U)  what the camera sees (sensor resolution)
+  output ``joint_state``   (12)           [q, v] of the arm
+  output ``X_WF``, ``X_WC`` (RigidTransform) true tool and camera poses, for metrics
+                                          and tests only: the servo must not read them
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.geometry import (
+    Box,
+    ClippingRange,
+    DepthRange,
+    LightParameter,
+    MakeRenderEngineVtk,
+    MeshcatVisualizer,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    SceneGraph,
+)
+from pydrake.geometry import ColorRenderCamera, DepthRenderCamera
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.tree import FixedOffsetFrame, Frame, ModelInstanceIndex
+from pydrake.systems.controllers import InverseDynamicsController
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
+
+from uvs.diagrams.arm_kinematics import solve_frame_ik
+from uvs.diagrams.scenario import Scenario
+from uvs.models import model_path
+from uvs.models.target_model import TargetModel, load_target_model
+from uvs.systems.frame_pose_sensor import FramePoseSensor
+from uvs.systems.image_binning import ImageBinning
+from uvs.systems.joint_velocity_integrator import JointVelocityIntegrator
+
+RENDERER_NAME = "uvs_vtk"
+TOOL_FRAME = "tool"
+CAMERA_FRAME = "camera"
+_GREY_FLOOR = [0.35, 0.35, 0.35, 1.0]
+_GREY_STAND = [0.45, 0.45, 0.46, 1.0]
+_GREY_CAMERA = [0.15, 0.15, 0.15, 1.0]
+
+
+def _soft_lights() -> list[LightParameter]:
+    lights = [LightParameter(type="directional", frame="camera", direction=[0.0, 0.0, 1.0], intensity=0.3)]
+    for angle in np.radians(np.arange(0.0, 360.0, 45.0)):
+        direction = [np.cos(angle), np.sin(angle), 0.25]
+        lights.append(LightParameter(type="directional", frame="camera", direction=direction, intensity=0.18))
+    return lights
+
+
+def _add_arm(plant: MultibodyPlant, scenario: Scenario) -> ModelInstanceIndex:
+    (arm,) = Parser(plant).AddModels(str(model_path(scenario.robot.model)))
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm))
+    return arm
+
+
+def _arm_control_plant(scenario: Scenario) -> MultibodyPlant:
+    """The controller's copy of the arm (same model, no scene)."""
+    plant = MultibodyPlant(0.0)
+    _add_arm(plant, scenario)
+    plant.Finalize()
+    return plant
+
+
+def _render_camera(scenario: Scenario) -> tuple[ColorRenderCamera, DepthRenderCamera]:
+    cam = scenario.camera
+    s = cam.supersampling
+    (fx, fy), (cx, cy) = cam.focal_px, cam.principal_px
+    # Pixel (i, j) covers [i, i+1) x [j, j+1) in Drake's camera model, so an s x s
+    # block of the supersampled image covers exactly one sensor pixel.
+    info = CameraInfo(cam.width * s, cam.height * s, fx * s, fy * s, cx * s, cy * s)
+    core = RenderCameraCore(RENDERER_NAME, info, ClippingRange(cam.clip_near_m, cam.clip_far_m), RigidTransform())
+    depth_core = RenderCameraCore(
+        RENDERER_NAME, info, ClippingRange(cam.clip_near_m, cam.clip_far_m), RigidTransform()
+    )
+    return ColorRenderCamera(core, False), DepthRenderCamera(
+        depth_core, DepthRange(cam.clip_near_m * 1.01, cam.clip_far_m * 0.99)
+    )
+
+
+@dataclass
+class ArmCameraSimulation:
+    """The simulation Diagram and handles into it (simulator side)."""
+
+    diagram: Diagram
+    plant: MultibodyPlant
+    scene_graph: SceneGraph
+    arm: ModelInstanceIndex
+    tool_frame: Frame
+    camera_frame: Frame
+    integrator: JointVelocityIntegrator
+    sensor: RgbdSensor
+    scenario: Scenario
+    target: TargetModel
+    _ik_cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def num_joints(self) -> int:
+        return self.plant.num_positions(self.arm)
+
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_lower, q_upper, v_limit) of the arm's joints."""
+        return (
+            self.plant.GetPositionLowerLimits(),
+            self.plant.GetPositionUpperLimits(),
+            self.plant.GetVelocityUpperLimits(),
+        )
+
+    def solve_tool_ik(self, X_WF: RigidTransform, q_seed: np.ndarray | None = None, what: str = "pose") -> np.ndarray:
+        """Joint positions placing the tool frame F at X_WF (nearest to the seed)."""
+        seed = np.radians(self.scenario.robot.ik_seed_deg) if q_seed is None else q_seed
+        return solve_frame_ik(self.plant, self.tool_frame, X_WF, seed, what=what)
+
+    def desired_positions(self) -> np.ndarray:
+        """Joint positions at the desired (taught) tool pose."""
+        if "desired" not in self._ik_cache:
+            self._ik_cache["desired"] = self.solve_tool_ik(
+                self.scenario.X_WF_desired(), what=f"scenario {self.scenario.name!r}: desired tool pose"
+            )
+        return self._ik_cache["desired"]
+
+    def start_positions(self) -> np.ndarray:
+        """Joint positions at the start tool pose (seeded from the desired ones)."""
+        if "start" not in self._ik_cache:
+            self._ik_cache["start"] = self.solve_tool_ik(
+                self.scenario.X_WF_start(),
+                self.desired_positions(),
+                what=f"scenario {self.scenario.name!r}: start tool pose",
+            )
+        return self._ik_cache["start"]
+
+    def set_arm_positions(self, root_context: Context, q: np.ndarray) -> None:
+        """Puts the arm at rest at ``q`` and holds it there."""
+        plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
+        self.plant.SetPositions(plant_context, self.arm, q)
+        self.plant.SetVelocities(plant_context, self.arm, np.zeros(self.num_joints))
+        self.integrator.set_position(self.integrator.GetMyMutableContextFromRoot(root_context), q)
+
+
+def build_simulation(
+    scenario: Scenario,
+    target: TargetModel | None = None,
+    meshcat=None,
+    control_period_s: float = 0.05,
+) -> ArmCameraSimulation:
+    """Builds the arm + camera + target simulation Diagram for a scenario.
+
+    Args:
+        scenario: the task (camera, mount, target placement, plant settings).
+        target: the target model (read from ``scenario.target.model`` if None).
+        meshcat: a Meshcat instance to visualise into, or None.
+        control_period_s: period at which the velocity command is sampled.
+    """
+    target = target or load_target_model(scenario.target.model)
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(time_step=scenario.simulation.time_step_s), builder
+    )
+    params = RenderEngineVtkParams()
+    params.default_clear_color = [0.30, 0.30, 0.30]
+    # Diffuse light from several directions around the view: no visible side of a
+    # mark is left dark, so its whole outline has colour.
+    params.lights = _soft_lights()
+    scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
+
+    arm = _add_arm(plant, scenario)
+    tool_body_frame = plant.GetFrameByName(TOOL_FRAME, arm)
+    X_FC = scenario.X_FC()
+    camera_frame = plant.AddFrame(FixedOffsetFrame(CAMERA_FRAME, tool_body_frame, X_FC))
+    # Camera housing behind the optical centre (outside its own view).
+    plant.RegisterVisualGeometry(
+        tool_body_frame.body(), X_FC @ RigidTransform([0.0, 0.0, -0.03]), Box(0.08, 0.03, 0.05),
+        "camera_housing", _GREY_CAMERA,
+    )
+
+    (target_instance,) = Parser(plant).AddModels(str(target.source))
+    X_WT = scenario.X_WT()
+    target_link = plant.GetBodyByName("target", target_instance)
+    plant.WeldFrames(plant.world_frame(), target_link.body_frame(), X_WT)
+    floor_z = X_WT.translation()[2] - 0.011
+    plant.RegisterVisualGeometry(
+        plant.world_body(), RigidTransform([0.5, 0.0, floor_z - 0.01]), Box(4.0, 4.0, 0.02), "floor", _GREY_FLOOR
+    )
+    if floor_z < -0.02:
+        plant.RegisterVisualGeometry(
+            plant.world_body(), RigidTransform([0.0, 0.0, floor_z / 2]), Box(0.3, 0.3, -floor_z), "pedestal",
+            _GREY_STAND,
+        )
+    plant.Finalize()
+
+    q_lower = plant.GetPositionLowerLimits()
+    q_upper = plant.GetPositionUpperLimits()
+    v_limit = plant.GetVelocityUpperLimits()
+    integrator = builder.AddSystem(JointVelocityIntegrator(q_lower, q_upper, v_limit, control_period_s))
+    integrator.set_name("joint_velocity_integrator")
+    n = plant.num_positions(arm)
+    sim = scenario.simulation
+    controller = builder.AddSystem(
+        InverseDynamicsController(
+            _arm_control_plant(scenario),
+            np.full(n, sim.position_gain),
+            np.zeros(n),
+            np.full(n, sim.velocity_gain),
+            False,
+        )
+    )
+    controller.set_name("inverse_dynamics_controller")
+    builder.Connect(plant.get_state_output_port(arm), controller.get_input_port_estimated_state())
+    builder.Connect(integrator.get_output_port(), controller.get_input_port_desired_state())
+    builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(arm))
+
+    color_camera, depth_camera = _render_camera(scenario)
+    sensor = builder.AddSystem(
+        RgbdSensor(plant.GetBodyFrameIdOrThrow(tool_body_frame.body().index()), X_FC, color_camera, depth_camera)
+    )
+    sensor.set_name("eye_in_hand_camera")
+    builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+    cam = scenario.camera
+    if cam.supersampling > 1:
+        binning = builder.AddSystem(ImageBinning(cam.width, cam.height, cam.supersampling))
+        binning.set_name("pixel_area_integration")
+        builder.Connect(sensor.color_image_output_port(), binning.get_input_port())
+        image_port = binning.get_output_port()
+    else:
+        image_port = sensor.color_image_output_port()
+
+    poses = builder.AddSystem(FramePoseSensor(plant, {"F": tool_body_frame, "C": camera_frame}))
+    poses.set_name("ground_truth_poses")
+    builder.Connect(plant.get_body_poses_output_port(), poses.get_input_port())
+
+    builder.ExportInput(integrator.get_input_port(), "joint_velocity_command")
+    builder.ExportOutput(image_port, "color_image")
+    builder.ExportOutput(plant.get_state_output_port(arm), "joint_state")
+    builder.ExportOutput(poses.GetOutputPort("X_WF"), "X_WF")
+    builder.ExportOutput(poses.GetOutputPort("X_WC"), "X_WC")
+    if meshcat is not None:
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
+    diagram = builder.Build()
+    diagram.set_name("arm_camera_simulation")
+    return ArmCameraSimulation(
+        diagram=diagram,
+        plant=plant,
+        scene_graph=scene_graph,
+        arm=arm,
+        tool_frame=tool_body_frame,
+        camera_frame=camera_frame,
+        integrator=integrator,
+        sensor=sensor,
+        scenario=scenario,
+        target=target,
+    )

@@ -1,0 +1,28 @@
+# The paper's Case II: a 104 deg rotation, where classical IBUVS is reported to fail
+# (Fu et al., Sec. IV). Lengths in m unless the key says mm, angles in degrees.
+name: case2
+
+# Public keys -----------------------------------------------------------------
+camera:
+  width: 640
+  height: 480
+  focal_px: [340.0, 340.0]        # ~86 x 70 deg field of view
+  principal_px: [320.0, 240.0]
+hand_eye:                          # camera pose C in the tool frame F (X_FC)
+  xyz_m: [0.06, 0.04, -0.10]
+  rpy_deg: [-8.0, 6.0, 15.0]
+initial_offset:                    # start tool pose in the desired tool frame (X_F1F0)
+  xyz_mm: [-350.0, -200.0, 100.0]
+  rotvec_deg: [20.0, -20.0, 100.0]
+feature_noise_px: 0.0
+seed: 0
+
+# Scene (simulator side) -------------------------------------------------------
+desired_camera:                    # camera pose in the target frame at the taught image
+  xyz_m: [0.5559, -0.3088, 1.05]   # 1.05 m above the plate, target seen off centre
+  rpy_deg: [180.0, 0.0, 0.0]       # looking straight down
+target:
+  model: target.sdf
+  pose:                            # X_WT: on the floor, 0.55 m below the arm's base
+    xyz_m: [0.40, 0.35, -0.55]
+    rpy_deg: [0.0, 0.0, 180.0]
