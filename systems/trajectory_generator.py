@@ -1,0 +1,365 @@
+"""TrajectoryGenerator: freezes an image-space plan on request and plays it
+back as reference features y*(t) and their velocity ydot*(t).
+
+A thin LeafSystem over ``make_trajectory_plan`` (eq. 12 / eq. 20) and the
+pure time-scaling functions below (tested without a simulator).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from .features import ImageFeatures
+from .vision_geometry import DEFAULT_MAX_ROTATION_DEG, ImageTrajectoryPlan, make_trajectory_plan, max_image_speed
+
+__all__ = [
+    "PlanStatus",
+    "TimeScaling",
+    "TrajectoryGenerator",
+    "TrajectoryGeneratorConfig",
+    "plan_duration",
+    "time_scaling",
+    "time_scaling_peak_rate",
+]
+
+TimeScaling = Literal["quintic", "cubic"]
+
+
+def time_scaling(kind: TimeScaling, tau: float) -> tuple[float, float]:
+    """Path parameter s(tau) and ds/dtau on normalized time tau in [0, 1]
+    (clamped outside), both with zero velocity at tau = 0 and tau = 1.
+
+    "quintic": s = 10 tau^3 - 15 tau^4 + 6 tau^5 (zero acceleration at the
+    ends too); "cubic": s = 3 tau^2 - 2 tau^3.
+    """
+    t = min(max(float(tau), 0.0), 1.0)
+    if kind == "quintic":
+        return t**3 * (10.0 - 15.0 * t + 6.0 * t * t), 30.0 * t * t * (1.0 - t) ** 2
+    if kind == "cubic":
+        return t * t * (3.0 - 2.0 * t), 6.0 * t * (1.0 - t)
+    raise ValueError(f"unknown time scaling {kind!r} (use 'quintic' or 'cubic')")
+
+
+def time_scaling_peak_rate(kind: TimeScaling) -> float:
+    """max ds/dtau of ``time_scaling`` (at tau = 1/2)."""
+    if kind == "quintic":
+        return 15.0 / 8.0
+    if kind == "cubic":
+        return 1.5
+    raise ValueError(f"unknown time scaling {kind!r} (use 'quintic' or 'cubic')")
+
+
+@dataclass(frozen=True)
+class TrajectoryGeneratorConfig:
+    """How a frozen plan is played back.
+
+    Attributes:
+        max_image_speed_px_per_s: bound on every feature's image speed; the
+            duration is the shortest that respects it (see ``plan_duration``).
+        min_duration_s: the duration is never shorter than this.
+        time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
+        update_period_s: how often the plan request input is checked (the
+            plan starts at the first check after the request).
+        max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
+    """
+
+    max_image_speed_px_per_s: float = 100.0
+    min_duration_s: float = 2.0
+    time_scaling: TimeScaling = "quintic"
+    update_period_s: float = 0.01
+    max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
+
+    def __post_init__(self) -> None:
+        if not self.max_image_speed_px_per_s > 0:
+            raise ValueError("max_image_speed_px_per_s must be positive")
+        if not (self.min_duration_s > 0 and math.isfinite(self.min_duration_s)):
+            raise ValueError("min_duration_s must be positive and finite")
+        if self.time_scaling not in ("quintic", "cubic"):
+            raise ValueError(f"time_scaling must be 'quintic' or 'cubic', got {self.time_scaling!r}")
+        if not self.update_period_s > 0:
+            raise ValueError("update_period_s must be positive")
+        if not 0 < self.max_rotation_deg < 180:
+            raise ValueError("max_rotation_deg must lie in (0, 180)")
+
+
+def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:
+    """max(min_duration, peak ds/dtau * max |dP/ds| / max image speed): the
+    shortest duration for which no feature exceeds the speed bound (the
+    bound multiplies the two maxima, so it is conservative)."""
+    speed = max_image_speed(plan)
+    return max(
+        config.min_duration_s,
+        time_scaling_peak_rate(config.time_scaling) * speed / config.max_image_speed_px_per_s,
+    )
+
+
+@dataclass(frozen=True)
+class PlanStatus:
+    """What the generator is doing at the context's time.
+
+    Attributes:
+        plan_id: number of plans frozen so far (0: none yet; the reference is
+            then the desired features with zero velocity).
+        request: last plan_request value seen.
+        frame: "camera" or "tool".
+        start_time: when the current plan started (NaN before the first).
+        duration: its duration in s (NaN before the first).
+        s: path parameter now (0 before the first plan, 1 after the end).
+        active: a plan is being played (start <= t < start + duration).
+        finished: the current plan has ended (the reference holds P1).
+        ok: the last request produced a plan.
+        reason: why the last request did not produce a plan ("" if it did).
+        failures: requests that did not produce a plan so far.
+        rotation_angle_deg: rotation of the current plan (NaN before).
+    """
+
+    plan_id: int
+    request: float
+    frame: str
+    start_time: float
+    duration: float
+    s: float
+    active: bool
+    finished: bool
+    ok: bool
+    reason: str
+    failures: int
+    rotation_angle_deg: float
+
+
+@dataclass(frozen=True)
+class _GeneratorState:
+    """The frozen plan, kept in the Context's abstract state."""
+
+    last_request: float = 0.0
+    plan: ImageTrajectoryPlan | None = None
+    plan_id: int = 0
+    start_time: float = math.nan
+    duration: float = math.nan
+    ok: bool = True
+    reason: str = "waiting for a plan request"
+    failures: int = 0
+
+
+def _features_model() -> ImageFeatures:
+    return ImageFeatures(points=np.zeros((0, 2)), point_valid=np.zeros(0, dtype=bool))
+
+
+class TrajectoryGenerator(LeafSystem):
+    """Plays back an image-space plan of the shortest camera or tool motion.
+
+    .. pydrake_system::
+
+        name: TrajectoryGenerator
+        input_ports:
+        - homography
+        - infinite_homography
+        - desired_features
+        - hand_eye_term
+        - plan_request
+        output_ports:
+        - reference_features
+        - reference_velocity
+        - plan_status
+
+    Inputs: ``homography`` and ``infinite_homography`` (3x3 ndarrays,
+    desired -> current, e.g. from HomographyEstimator), ``desired_features``
+    (ImageFeatures, all N points valid), ``hand_eye_term`` ((N, 3) ndarray x,
+    only read when frame="tool"; may stay unconnected for "camera"), and
+    ``plan_request`` (vector of size 1).
+
+    Planning: every ``update_period_s`` (and at initialization) an
+    unrestricted update reads ``plan_request``; when its value *increases*
+    (a rising 0 -> 1 edge, or a new, larger request id) it freezes a new plan
+    from the present H, H_inf (eq. 12 for frame="camera", eq. 20 for
+    frame="tool") and starts it at that time. That is how re-planning from the
+    current image works: request again and the new plan starts from the image
+    seen now. A request that cannot be planned (non-finite H, rotation near
+    180 deg, point behind the camera, missing hand-eye term...) does not raise:
+    the previous plan (if any) keeps playing and ``plan_status`` says why.
+
+    Outputs: ``reference_features`` y*(t) = [u0, v0, u1, v1, ...] (2N) and
+    ``reference_velocity`` ydot*(t) in px/s, from s(t) = time_scaling((t -
+    start) / duration); ``plan_status`` (PlanStatus). Before the first plan
+    both hold the desired features with zero velocity; after a plan ends they
+    hold its end point (the desired features) with zero velocity. Note the
+    plan starts at H P1, which equals the current image up to H's residual.
+
+    The frozen plan lives in the Context (abstract state), so contexts are
+    independent; the system holds no mutable Python state. The outputs depend
+    on time, state and desired_features only (no direct feedthrough from
+    homography, infinite_homography, hand_eye_term or plan_request).
+    """
+
+    def __init__(
+        self,
+        num_points: int,
+        frame: Literal["camera", "tool"] = "camera",
+        config: TrajectoryGeneratorConfig | None = None,
+    ) -> None:
+        super().__init__()
+        if frame not in ("camera", "tool"):
+            raise ValueError(f"frame must be 'camera' (IBUVS-C, eq. 12) or 'tool' (IBUVS-R, eq. 20), got {frame!r}")
+        if int(num_points) < 1:
+            raise ValueError("num_points must be at least 1")
+        self._n = int(num_points)
+        self._frame = frame
+        self._config = config or TrajectoryGeneratorConfig()
+        nan33 = np.full((3, 3), np.nan)
+        self._H = self.DeclareAbstractInputPort("homography", AbstractValue.Make(nan33))
+        self._H_inf = self.DeclareAbstractInputPort("infinite_homography", AbstractValue.Make(nan33.copy()))
+        self._desired = self.DeclareAbstractInputPort("desired_features", AbstractValue.Make(_features_model()))
+        self._hand_eye = self.DeclareAbstractInputPort(
+            "hand_eye_term", AbstractValue.Make(np.zeros((self._n, 3)))
+        )
+        self._request = self.DeclareVectorInputPort("plan_request", 1)
+        self._state_index = self.DeclareAbstractState(AbstractValue.Make(_GeneratorState()))
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._config.update_period_s, 0.0, self._update)
+        deps = {self.time_ticket(), self.abstract_state_ticket(self._state_index), self._desired.ticket()}
+        self.DeclareVectorOutputPort(
+            "reference_features", BasicVector(2 * self._n), self._calc_reference, prerequisites_of_calc=deps
+        )
+        self.DeclareVectorOutputPort(
+            "reference_velocity", BasicVector(2 * self._n), self._calc_velocity, prerequisites_of_calc=deps
+        )
+        self.DeclareAbstractOutputPort(
+            "plan_status",
+            lambda: AbstractValue.Make(self._status(_GeneratorState(), 0.0)),
+            self._calc_status,
+            prerequisites_of_calc={self.time_ticket(), self.abstract_state_ticket(self._state_index)},
+        )
+
+    @property
+    def frame(self) -> str:
+        return self._frame
+
+    @property
+    def config(self) -> TrajectoryGeneratorConfig:
+        return self._config
+
+    @property
+    def num_points(self) -> int:
+        return self._n
+
+    # ---- planning (unrestricted update) -------------------------------
+
+    def _request_value(self, context) -> float:
+        if not self._request.HasValue(context):
+            return 0.0
+        value = float(self._request.Eval(context)[0])
+        return value if math.isfinite(value) else 0.0
+
+    def _desired_features(self, context) -> ImageFeatures:
+        desired = self._desired.Eval(context)
+        if desired.num_points != self._n:
+            raise ValueError(f"desired_features has {desired.num_points} points, the generator was built for {self._n}")
+        return desired
+
+    def _freeze(self, context) -> ImageTrajectoryPlan:
+        """A new plan from the present inputs (raises ValueError if impossible)."""
+        for port in (self._H, self._H_inf, self._desired):
+            if not port.HasValue(context):
+                raise ValueError(f"input port {port.get_name()} is not connected")
+        desired = self._desired_features(context)
+        if not np.all(desired.point_valid):
+            bad = np.flatnonzero(~np.asarray(desired.point_valid))
+            raise ValueError(f"desired features {bad.tolist()} are invalid; the plan needs all {self._n}")
+        x = None
+        if self._frame == "tool":
+            if not self._hand_eye.HasValue(context):
+                raise ValueError("input port hand_eye_term is not connected (needed for frame='tool')")
+            x = np.asarray(self._hand_eye.Eval(context), dtype=float)
+        return make_trajectory_plan(
+            np.asarray(self._H.Eval(context), dtype=float),
+            np.asarray(self._H_inf.Eval(context), dtype=float),
+            desired.points,
+            x,
+            max_rotation_deg=self._config.max_rotation_deg,
+        )
+
+    def _update(self, context, state) -> None:
+        old: _GeneratorState = context.get_abstract_state(self._state_index).get_value()
+        request = self._request_value(context)
+        if request == old.last_request:
+            return
+        if request < old.last_request:
+            new = replace(old, last_request=request)
+        else:
+            try:
+                plan = self._freeze(context)
+                duration = plan_duration(plan, self._config)
+            except ValueError as e:
+                new = replace(
+                    old, last_request=request, ok=False, reason=f"plan request {request:g}: {e}", failures=old.failures + 1
+                )
+            else:
+                new = _GeneratorState(
+                    last_request=request,
+                    plan=plan,
+                    plan_id=old.plan_id + 1,
+                    start_time=float(context.get_time()),
+                    duration=float(duration),
+                    ok=True,
+                    reason="",
+                    failures=old.failures,
+                )
+        state.get_mutable_abstract_state(self._state_index).set_value(new)
+
+    # ---- playback (outputs) -------------------------------------------
+
+    def _s(self, st: _GeneratorState, t: float) -> tuple[float, float]:
+        """s and ds/dt of the frozen plan at time t."""
+        if st.plan is None:
+            return 0.0, 0.0
+        s, ds_dtau = time_scaling(self._config.time_scaling, (t - st.start_time) / st.duration)
+        if not st.start_time <= t <= st.start_time + st.duration:
+            ds_dtau = 0.0
+        return s, ds_dtau / st.duration
+
+    def _state(self, context) -> _GeneratorState:
+        return context.get_abstract_state(self._state_index).get_value()
+
+    def _calc_reference(self, context, output) -> None:
+        st = self._state(context)
+        if st.plan is None:
+            y = self._desired_features(context).points
+        else:
+            y = st.plan.evaluate_at(self._s(st, context.get_time())[0])
+        output.SetFromVector(np.asarray(y, dtype=float).reshape(-1))
+
+    def _calc_velocity(self, context, output) -> None:
+        st = self._state(context)
+        ydot = np.zeros(2 * self._n)
+        if st.plan is not None:
+            s, ds_dt = self._s(st, context.get_time())
+            if ds_dt != 0.0:
+                ydot = (st.plan.derivative_at(s) * ds_dt).reshape(-1)
+        output.SetFromVector(ydot)
+
+    def _status(self, st: _GeneratorState, t: float) -> PlanStatus:
+        s, _ = self._s(st, t)
+        has = st.plan is not None
+        return PlanStatus(
+            plan_id=st.plan_id,
+            request=st.last_request,
+            frame=self._frame,
+            start_time=st.start_time,
+            duration=st.duration,
+            s=s if has else 0.0,
+            active=bool(has and st.start_time <= t < st.start_time + st.duration),
+            finished=bool(has and t >= st.start_time + st.duration),
+            ok=st.ok,
+            reason=st.reason,
+            failures=st.failures,
+            rotation_angle_deg=st.plan.rotation_angle_deg if has else math.nan,
+        )
+
+    def _calc_status(self, context, output) -> None:
+        output.set_value(self._status(self._state(context), float(context.get_time())))

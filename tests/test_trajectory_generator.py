@@ -1,0 +1,330 @@
+"""TrajectoryGenerator: plays back the plan of the true shortest motion, re-plans
+on request, reports what it cannot plan, keeps its plan in the Context."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+import synthetic as syn
+from uvs.systems import (
+    TrajectoryGenerator,
+    TrajectoryGeneratorConfig,
+    time_scaling,
+    time_scaling_peak_rate,
+)
+from uvs.systems.features import ImageFeatures
+from uvs.systems import vision_geometry as vg
+
+CONFIG = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, update_period_s=0.01)
+
+
+@pytest.fixture(scope="module")
+def case() -> syn.Case:
+    return syn.random_large_rotation_case(np.random.default_rng(31), 120.0)
+
+
+@pytest.fixture(scope="module")
+def truth(case):
+    H, H_inf = syn.true_homographies(case.scene, case.X_WC0, case.X_WC1)
+    v0, v1 = syn.view(case.scene, case.X_WC0), syn.view(case.scene, case.X_WC1)
+    return H, H_inf, v0, v1
+
+
+def desired_features(v: syn.View) -> ImageFeatures:
+    return ImageFeatures(points=v.points, point_valid=np.ones(v.points.shape[0], bool))
+
+
+def build(frame="camera", config=CONFIG, n=8):
+    system = TrajectoryGenerator(n, frame, config)
+    simulator = Simulator(system)
+    return system, simulator, simulator.get_mutable_context()
+
+
+def fix(system, context, H, H_inf, desired, request=0.0, x=None) -> None:
+    system.GetInputPort("homography").FixValue(context, np.asarray(H))
+    system.GetInputPort("infinite_homography").FixValue(context, np.asarray(H_inf))
+    system.GetInputPort("desired_features").FixValue(context, desired)
+    system.GetInputPort("plan_request").FixValue(context, [request])
+    if x is not None:
+        system.GetInputPort("hand_eye_term").FixValue(context, np.asarray(x))
+
+
+def outputs(system, context, t=None):
+    if t is not None:
+        context.SetTime(t)
+    y = system.GetOutputPort("reference_features").Eval(context).reshape(-1, 2)
+    ydot = system.GetOutputPort("reference_velocity").Eval(context).reshape(-1, 2)
+    return y, ydot, system.GetOutputPort("plan_status").Eval(context)
+
+
+# --------------------------------------------------------------------------
+# Time scaling and config (pure).
+
+
+@pytest.mark.parametrize("kind", ["quintic", "cubic"])
+def test_time_scaling_is_smooth_and_at_rest_at_both_ends(kind: str) -> None:
+    assert time_scaling(kind, 0.0) == (0.0, 0.0)
+    s1, v1 = time_scaling(kind, 1.0)
+    assert s1 == pytest.approx(1.0) and v1 == pytest.approx(0.0)
+    assert time_scaling(kind, -1.0) == (0.0, 0.0) and time_scaling(kind, 2.0)[1] == 0.0
+    tau = np.linspace(0.01, 0.99, 50)
+    s = np.array([time_scaling(kind, t)[0] for t in tau])
+    v = np.array([time_scaling(kind, t)[1] for t in tau])
+    h = 1e-6
+    fd = np.array([(time_scaling(kind, t + h)[0] - time_scaling(kind, t - h)[0]) / (2 * h) for t in tau])
+    assert np.allclose(v, fd, atol=1e-6)
+    assert np.all(np.diff(s) > 0)
+    assert max(v) <= time_scaling_peak_rate(kind) + 1e-12
+    assert time_scaling(kind, 0.5)[1] == pytest.approx(time_scaling_peak_rate(kind))
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="max_image_speed"):
+        TrajectoryGeneratorConfig(max_image_speed_px_per_s=0.0)
+    with pytest.raises(ValueError, match="min_duration"):
+        TrajectoryGeneratorConfig(min_duration_s=-1.0)
+    with pytest.raises(ValueError, match="time_scaling"):
+        TrajectoryGeneratorConfig(time_scaling="linear")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="frame"):
+        TrajectoryGenerator(8, "world")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown time scaling"):
+        time_scaling("linear", 0.5)  # type: ignore[arg-type]
+
+
+def test_ports_are_named() -> None:
+    system = TrajectoryGenerator(8)
+    assert [system.get_input_port(i).get_name() for i in range(system.num_input_ports())] == [
+        "homography",
+        "infinite_homography",
+        "desired_features",
+        "hand_eye_term",
+        "plan_request",
+    ]
+    assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] == [
+        "reference_features",
+        "reference_velocity",
+        "plan_status",
+    ]
+    assert system.GetOutputPort("reference_features").size() == 16
+
+
+def test_outputs_feed_through_only_from_the_desired_features() -> None:
+    system = TrajectoryGenerator(8)
+    ref = system.GetOutputPort("reference_features").get_index()
+    for name in ("homography", "infinite_homography", "hand_eye_term", "plan_request"):
+        assert not system.HasDirectFeedthrough(system.GetInputPort(name).get_index(), ref)
+    assert system.HasDirectFeedthrough(system.GetInputPort("desired_features").get_index(), ref)
+
+
+# --------------------------------------------------------------------------
+# Playback against ground truth.
+
+
+def test_holds_the_desired_features_before_the_first_plan(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build()
+    fix(system, context, H, H_inf, desired_features(v1), request=0.0)
+    simulator.Initialize()
+    simulator.AdvanceTo(0.3)
+    y, ydot, status = outputs(system, context)
+    assert np.array_equal(y, v1.points) and not ydot.any()
+    assert status.plan_id == 0 and not status.active and not status.finished and math.isnan(status.start_time)
+
+
+@pytest.mark.parametrize("kind", ["quintic", "cubic"])
+def test_camera_plan_plays_the_true_camera_motion(case, truth, kind) -> None:
+    H, H_inf, v0, v1 = truth
+    config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, time_scaling=kind)
+    system, simulator, context = build(config=config)
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()  # the request is already up: planned at t = 0
+    _, _, status = outputs(system, context)
+    assert status.plan_id == 1 and status.start_time == 0.0 and status.ok and status.active
+    T = status.duration
+    assert T > config.min_duration_s  # the speed bound, not the minimum, set it here
+    for t in np.linspace(0.0, T, 13):
+        y, ydot, status = outputs(system, context, t)
+        s, ds_dtau = time_scaling(kind, t / T)
+        P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([s]))
+        assert np.abs(y - P_true[0]).max() <= 1e-6
+        assert status.s == pytest.approx(s)
+        h = 1e-5
+        lo, hi = max(s - h, 0.0), min(s + h, 1.0)
+        P_lo, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([lo]))
+        P_hi, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([hi]))
+        ydot_true = (P_hi[0] - P_lo[0]) / (hi - lo) * ds_dtau / T
+        assert np.abs(ydot - ydot_true).max() <= 1e-4 * max(1.0, np.abs(ydot_true).max())
+    y, ydot, status = outputs(system, context, T + 0.5)
+    assert np.abs(y - v1.points).max() <= 1e-9 and not ydot.any()
+    assert status.finished and not status.active and status.s == 1.0
+    y, _, _ = outputs(system, context, 0.0)
+    assert np.abs(y - v0.points).max() <= 1e-9
+
+
+def test_duration_respects_the_image_speed_bound(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build()
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()
+    T = outputs(system, context)[2].duration
+    speeds = [np.linalg.norm(outputs(system, context, t)[1], axis=1).max() for t in np.linspace(0, T, 201)]
+    assert max(speeds) <= CONFIG.max_image_speed_px_per_s * (1 + 1e-9)
+    assert max(speeds) >= 0.5 * CONFIG.max_image_speed_px_per_s  # and is not needlessly slow
+    # A generous bound leaves the minimum duration.
+    fast = TrajectoryGeneratorConfig(max_image_speed_px_per_s=1e6, min_duration_s=2.5)
+    system, simulator, context = build(config=fast)
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()
+    assert outputs(system, context)[2].duration == 2.5
+
+
+def test_tool_plan_plays_the_true_tool_motion(case, truth) -> None:
+    H, H_inf, v0, v1 = truth
+    x_true = syn.true_hand_eye_term(case.scene, case.X_WC1)
+    system, simulator, context = build(frame="tool")
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0, x=x_true)
+    simulator.Initialize()
+    T = outputs(system, context)[2].duration
+    for t in np.linspace(0.0, T, 9):
+        y, _, status = outputs(system, context, t)
+        P_true, _ = syn.true_tool_trajectory(case.scene, case.X_WF0, case.X_WF1, np.array([status.s]))
+        assert np.abs(y - P_true[0]).max() <= 1e-6
+    assert status.frame == "tool"
+
+
+# --------------------------------------------------------------------------
+# Requests, re-planning, failures, contexts.
+
+
+def test_replans_from_the_current_image_on_request(case, truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build()
+    fix(system, context, H, H_inf, desired_features(v1), request=0.0)
+    simulator.Initialize()
+    simulator.AdvanceTo(0.2)
+    system.GetInputPort("plan_request").FixValue(context, [1.0])
+    simulator.AdvanceTo(0.25)
+    status = outputs(system, context)[2]
+    assert status.plan_id == 1 and 0.2 <= status.start_time <= 0.2 + CONFIG.update_period_s + 1e-12
+    # Midway the robot is somewhere else (here: a new true pose); the estimator
+    # would now give H, H_inf of that image. Request again.
+    X_mid = syn.geodesic(case.X_WC0, case.X_WC1, 0.4)
+    H2, H_inf2 = syn.true_homographies(case.scene, X_mid, case.X_WC1)
+    system.GetInputPort("homography").FixValue(context, H2)
+    system.GetInputPort("infinite_homography").FixValue(context, H_inf2)
+    simulator.AdvanceTo(0.6)
+    assert outputs(system, context)[2].plan_id == 1  # no request, no new plan
+    system.GetInputPort("plan_request").FixValue(context, [2.0])
+    simulator.AdvanceTo(0.65)
+    y, ydot, status = outputs(system, context, None)
+    assert status.plan_id == 2 and 0.6 <= status.start_time <= 0.61 + 1e-12
+    y0, _, _ = outputs(system, context, status.start_time)
+    P_mid, _ = syn.project(case.scene.K, X_mid, case.scene.plane_W)
+    assert np.abs(y0 - P_mid).max() <= 1e-6
+    # The new plan is the shortest motion from the new pose.
+    y, _, status = outputs(system, context, status.start_time + 0.5 * status.duration)
+    P_true, _ = syn.true_camera_trajectory(case.scene, X_mid, case.X_WC1, np.array([0.5]))
+    assert np.abs(y - P_true[0]).max() <= 1e-6
+
+
+def test_request_edges(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build()
+    fix(system, context, H, H_inf, desired_features(v1), request=0.0)
+    simulator.Initialize()
+    t = 0.0
+    for request, expected_id in ((1.0, 1), (1.0, 1), (0.0, 1), (1.0, 2), (5.0, 3), (4.0, 3), (4.0, 3), (4.5, 4)):
+        system.GetInputPort("plan_request").FixValue(context, [request])
+        t += 0.05
+        simulator.AdvanceTo(t)
+        status = outputs(system, context)[2]
+        assert status.plan_id == expected_id, (request, status)
+        assert status.request == request
+
+
+def test_unplannable_request_is_reported_and_the_old_plan_kept(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build()
+    fix(system, context, np.full((3, 3), np.nan), H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()
+    y, ydot, status = outputs(system, context)
+    assert not status.ok and status.failures == 1 and status.plan_id == 0 and "non-finite" in status.reason
+    assert np.array_equal(y, v1.points) and not ydot.any()
+    # A good request plans; a later bad one keeps playing the good plan.
+    system.GetInputPort("homography").FixValue(context, H)
+    system.GetInputPort("plan_request").FixValue(context, [2.0])
+    simulator.AdvanceTo(0.05)
+    status = outputs(system, context)[2]
+    assert status.ok and status.plan_id == 1
+    system.GetInputPort("infinite_homography").FixValue(context, np.eye(3) * np.nan)
+    system.GetInputPort("plan_request").FixValue(context, [3.0])
+    simulator.AdvanceTo(0.1)
+    status = outputs(system, context)[2]
+    assert not status.ok and status.plan_id == 1 and status.failures == 2 and status.active
+
+
+def test_tool_frame_without_hand_eye_term_is_reported(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build(frame="tool")
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()
+    status = outputs(system, context)[2]
+    assert not status.ok and "hand_eye_term" in status.reason
+
+
+def test_invalid_desired_features_are_reported(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    valid = np.ones(8, bool)
+    valid[3] = False
+    desired = ImageFeatures(points=v1.points, point_valid=valid)
+    system, simulator, context = build()
+    fix(system, context, H, H_inf, desired, request=1.0)
+    simulator.Initialize()
+    status = outputs(system, context)[2]
+    assert not status.ok and "[3]" in status.reason
+
+
+def test_rotation_near_180_is_reported(case) -> None:
+    K = case.scene.K
+    H_inf = K @ syn.rot([0.0, 0.0, np.radians(178.0)]) @ np.linalg.inv(K)
+    v1 = syn.view(case.scene, case.X_WC1)
+    system, simulator, context = build()
+    fix(system, context, H_inf, H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()
+    status = outputs(system, context)[2]
+    assert not status.ok and "180 deg" in status.reason
+
+
+def test_contexts_are_independent(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    system = TrajectoryGenerator(8, "camera", CONFIG)
+    a, b = system.CreateDefaultContext(), system.CreateDefaultContext()
+    for ctx, request in ((a, 1.0), (b, 0.0)):
+        fix(system, ctx, H, H_inf, desired_features(v1), request=request)
+    Simulator(system, a).Initialize()
+    Simulator(system, b).Initialize()
+    assert outputs(system, a)[2].plan_id == 1
+    y, ydot, status = outputs(system, b)
+    assert status.plan_id == 0 and np.array_equal(y, v1.points)
+    # A clone carries the plan, and advancing the clone leaves the original.
+    c = a.Clone()
+    system.GetInputPort("plan_request").FixValue(c, [2.0])
+    sim_c = Simulator(system, c)
+    sim_c.Initialize()
+    assert outputs(system, c)[2].plan_id == 2 and outputs(system, a)[2].plan_id == 1
+
+
+def test_reference_matches_the_pure_plan(truth) -> None:
+    # The system is a thin wrapper: same numbers as the pure plan object.
+    H, H_inf, v0, v1 = truth
+    system, simulator, context = build()
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    simulator.Initialize()
+    plan = vg.make_trajectory_plan(H, H_inf, v1.points)
+    T = outputs(system, context)[2].duration
+    y, _, status = outputs(system, context, 0.37 * T)
+    assert np.allclose(y, plan.evaluate_at(status.s), atol=1e-12)
