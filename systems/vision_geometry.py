@@ -1116,7 +1116,8 @@ def solve_hand_eye_term(
         H: (3, 3) desired -> current homography at the calibration pose,
             already scaled by ``scale_homography`` (or pass ``H_inf``).
         rotations: sequence of (H_r, H_r_inf) pairs, any scale (each is
-            normalized: det(H_r_inf) = 1, H_r scaled against it).
+            normalized: det(H_r_inf) = 1, H_r scaled against it by
+            ``scale_homography`` conditioned on the image-0 marks ``H P1``).
         p_desired: (N, 2) or (N, 3) desired pixels.
         H_inf: optional desired -> current infinite homography; if given H is
             rescaled with it.
@@ -1143,6 +1144,11 @@ def solve_hand_eye_term(
     T = _hartley_transform(p1, "p_desired") if n > 1 else _similarity(p1[0], 1.0)
     T_inv = np.linalg.inv(T)
     HP1 = Hm @ _homogeneous(p1).T  # (3, N)
+    # The marks in image 0 (where the rotations start), to condition the
+    # rank-1 scale of each H_r as scale_homography(H_r, H_r_inf, p_0) does.
+    p0 = (HP1[:2] / HP1[2]).T if np.all(np.abs(HP1[2]) > 1e-12 * np.abs(HP1).max()) else None
+    if p0 is not None and not np.all(np.isfinite(p0)):
+        p0 = None
     A_rows, B_rows = [], []
     for r, pair in enumerate(pairs):
         try:
@@ -1150,7 +1156,7 @@ def solve_hand_eye_term(
         except (TypeError, ValueError) as e:
             raise ValueError(f"rotations[{r}] must be a pair (H_r, H_r_inf)") from e
         Ar_inf = normalize_infinite_homography(_as_matrix(H_r_inf, f"rotations[{r}] H_r_inf"))
-        Ar = scale_homography(_as_matrix(H_r, f"rotations[{r}] H_r"), Ar_inf)
+        Ar = scale_homography(_as_matrix(H_r, f"rotations[{r}] H_r"), Ar_inf, p0 if n >= 2 else None)
         A_r = T @ (Ar_inf - np.eye(3)) @ T_inv
         if not np.linalg.norm(A_r, 2) > min_rotation:
             raise ValueError(

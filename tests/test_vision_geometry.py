@@ -303,8 +303,8 @@ def test_hand_eye_accepts_unscaled_h_with_its_h_inf() -> None:
 
 # --------------------------------------------------------------------------
 # Noise statistics (sigma = 0.5 px, 200 trials), kept as regression bounds.
-# Measured with seed 20240603 (see the report of issue 3): camera median
-# 7.4 px / p95 31.3 px, tool median 13.4 px / p95 47.3 px, none refused.
+# Measured with seed 20240603 (python -m uvs.bench_geometry --noise): camera
+# median 7.4 px / p95 31.3 px, tool median 12.7 px / p95 46.2 px, none refused.
 
 
 def test_noise_statistics_stay_within_their_regression_bounds() -> None:
@@ -313,8 +313,8 @@ def test_noise_statistics_stay_within_their_regression_bounds() -> None:
     assert summary["camera_refused"] + summary["tool_refused"] <= 4, r.failures
     assert summary["camera_median_px"] <= 1.3 * 7.4
     assert summary["camera_p95_px"] <= 1.3 * 31.3
-    assert summary["tool_median_px"] <= 1.3 * 13.4
-    assert summary["tool_p95_px"] <= 1.3 * 47.3
+    assert summary["tool_median_px"] <= 1.3 * 12.7
+    assert summary["tool_p95_px"] <= 1.3 * 46.2
     # Noise does reach the plan (the bound is not vacuous).
     assert summary["camera_median_px"] > 1.0
 
