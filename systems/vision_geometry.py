@@ -6,7 +6,8 @@ sections 2 and 3, which were checked against ground truth:
 - ``H`` and ``H_inf`` map the **desired** image to the **current** one,
   ``P0 ~ H P1``; calibration homographies map image 0 to image r.
 - ``H_inf`` is used at det 1 (``H_inf / cbrt(det H_inf)``) and ``H`` is scaled
-  by the double eigenvalue of ``H_inf^-1 H`` so that ``H - H_inf`` has rank 1.
+  by the double eigenvalue of ``H_inf^-1 H`` so that ``H - H_inf`` has rank 1
+  (under noise: the least-squares rank-1 scale, see ``scale_homography``).
   Every function that needs these scales applies them itself (they are
   idempotent), so callers may pass either at any nonzero scale, except
   ``estimate_hand_eye_term`` whose ``H`` must already be scaled (or be given

@@ -161,6 +161,17 @@ def test_scale_homography_ignores_the_input_scales() -> None:
             assert np.abs(H - H_true).max() <= 1e-9 * np.abs(H_true).max()
 
 
+def test_scale_homography_is_idempotent_under_noise() -> None:
+    # The plan rescales what the estimator already scaled: that must be a no-op.
+    rng = np.random.default_rng(12)
+    case = CASES[3]
+    v0 = syn.view(case.scene, case.X_WC0, 0.5, rng)
+    v1 = syn.view(case.scene, case.X_WC1, 0.5, rng)
+    H, H_inf = syn.estimate_pair(vg, case.scene, v1, v0)
+    assert np.abs(vg.scale_homography(H, H_inf, v1.points) - H).max() <= 1e-12 * np.abs(H).max()
+    assert np.abs(vg.make_trajectory_plan(H, H_inf, v1.points).H - H).max() <= 1e-12 * np.abs(H).max()
+
+
 def test_scale_refinement_lowers_the_plan_error_under_noise() -> None:
     # The least-squares rank-1 scale (with p_desired) against the plain mean
     # of the two closest eigenvalues, both from the same noisy H, H_inf.
