@@ -33,6 +33,10 @@ def _convert(value: Any, hint: Any, path: str) -> Any:
         if len(non_none) == 1:
             return _convert(value, non_none[0], path)
         raise ConfigError(f"{path}: unsupported union type {hint}")
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(f"{path}: must be one of {', '.join(repr(a) for a in args)}, got {value!r}")
+        return value
     if dataclasses.is_dataclass(hint):
         return from_mapping(hint, value, path)
     if origin is tuple:
@@ -87,10 +91,16 @@ def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _convert(value, hints[name], f"{path}.{name}" if path else name)
-    obj = cls(**kwargs)
-    validate = getattr(obj, "validate", None)
-    if callable(validate):
-        validate(path)
+    try:
+        obj = cls(**kwargs)
+        validate = getattr(obj, "validate", None)
+        if callable(validate):
+            validate(path)
+    except ConfigError:
+        raise
+    except ValueError as err:
+        # Component configs validate themselves; say where in the file the value is.
+        raise ConfigError(f"{where}: {err}") from err
     return obj
 
 

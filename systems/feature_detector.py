@@ -49,13 +49,13 @@ class DetectorConfig:
     border_px: float = 1.0
     weight_radius_px: int = 2
 
-    def validate(self) -> None:
+    def validate(self, path: str = "DetectorConfig") -> None:
         if not 0.0 < self.min_chroma < 0.8:
-            raise ValueError(f"DetectorConfig.min_chroma must be in (0, 0.8), got {self.min_chroma}")
+            raise ValueError(f"{path}.min_chroma must be in (0, 0.8), got {self.min_chroma}")
         if not 0.0 < self.hue_tolerance_deg < 90.0:
-            raise ValueError(f"DetectorConfig.hue_tolerance_deg must be in (0, 90), got {self.hue_tolerance_deg}")
+            raise ValueError(f"{path}.hue_tolerance_deg must be in (0, 90), got {self.hue_tolerance_deg}")
         if self.min_area_px < 1:
-            raise ValueError(f"DetectorConfig.min_area_px must be >= 1, got {self.min_area_px}")
+            raise ValueError(f"{path}.min_area_px must be >= 1, got {self.min_area_px}")
 
 
 @dataclass(frozen=True)

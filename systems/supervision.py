@@ -1,0 +1,594 @@
+"""The servo task's state machine, as pure functions (no Drake).
+
+Phases: teach -> probe -> calibrate (IBUVS-R only) -> plan -> track -> settle ->
+done, or failed with a reason at any point. The Supervisor LeafSystem calls
+:meth:`SupervisorLogic.step` at every control period and
+:func:`motion_command` whenever its override velocity is evaluated.
+
+Everything here reads only what the servo may know: image features, the taught
+features, joint positions and velocities, the robot's kinematic model, and the
+outputs of the other servo systems.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+from uvs.systems.features import ImageFeatures
+from uvs.systems.homography_estimator import estimate_homographies
+from uvs.systems.phase import Phase
+from uvs.systems.robot_kinematics import RobotKinematics, twist_between
+from uvs.systems.vision_geometry import solve_hand_eye_term
+
+METHODS = ("ibuvs", "ibuvs-c", "ibuvs-r")
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Phase timing, motion and failure thresholds of a servo task.
+
+    Attributes:
+        time_limit_s: the task fails with "timeout" after this long.
+        probe_step_deg: amplitude of each joint's out-and-back probe motion.
+        probe_leg_s: duration of one joint's out-and-back motion.
+        calibration_axes: tool-frame axes of the pure calibration rotations
+            (IBUVS-R), at least two different ones (DESIGN.md §3.6).
+        calibration_angle_deg: the rotation aimed for about each axis.
+        min_calibration_angle_deg: smaller achievable rotations fail the task.
+        calibration_rate_deg_per_s: rotation speed cap during calibration.
+        keep_in_view_px: calibration rotations keep every feature this far
+            from the image border.
+        motion_gain: 1/s, gain of the Supervisor's own point-to-point moves.
+        max_motion_speed_rad_s: joint speed cap of those moves.
+        rest_speed_rad_s: joints slower than this count as at rest.
+        rest_joint_tol_rad, rest_pose_tol_m, rest_angle_tol_rad: how close a
+            point-to-point move must end before it counts as arrived.
+        move_timeout_s: a point-to-point move that takes longer fails the task.
+        settle_enter_px: IBUVS switches from track to settle below this RMS error.
+        converged_rms_px: settle ends (done) once the RMS feature error stays
+            below this for ``settle_hold_s`` with the arm at rest.
+        settle_hold_s: see above.
+        settle_timeout_s: settle fails the task if it has not converged by then.
+        lost_feature_steps: consecutive control steps a feature may be missing.
+        left_image_px: a lost feature last seen this close to the border has
+            left the image (else it is reported lost, e.g. occluded).
+        diverge_factor, diverge_margin_px, diverge_s: the task fails as
+            diverging when the feature error stays above
+            factor * (best error so far) + margin for diverge_s.
+        max_condition: condition number of the Jacobian above which it is
+            taken as singular.
+        replan_period_s: re-plan from the current image this often during
+            track (receding horizon); 0 disables it.
+        replan_min_remaining_s: do not re-plan when less than this is left.
+    """
+
+    time_limit_s: float = 120.0
+    probe_step_deg: float = 1.5
+    probe_leg_s: float = 0.6
+    calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    calibration_angle_deg: float = 25.0
+    min_calibration_angle_deg: float = 8.0
+    calibration_rate_deg_per_s: float = 20.0
+    keep_in_view_px: float = 15.0
+    motion_gain: float = 5.0
+    max_motion_speed_rad_s: float = 0.6
+    rest_speed_rad_s: float = 2e-3
+    rest_joint_tol_rad: float = 5e-5
+    rest_pose_tol_m: float = 2e-5
+    rest_angle_tol_rad: float = 5e-5
+    move_timeout_s: float = 10.0
+    settle_enter_px: float = 2.0
+    converged_rms_px: float = 0.05
+    settle_hold_s: float = 0.5
+    settle_timeout_s: float = 10.0
+    lost_feature_steps: int = 3
+    left_image_px: float = 15.0
+    diverge_factor: float = 1.5
+    diverge_margin_px: float = 10.0
+    diverge_s: float = 1.5
+    max_condition: float = 1e4
+    replan_period_s: float = 0.0
+    replan_min_remaining_s: float = 1.0
+
+    def validate(self, path: str = "SupervisorConfig") -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"{path}.{name}: {what}, got {getattr(self, name)!r}")
+
+        need(self.time_limit_s > 0, "time_limit_s", "must be positive")
+        need(0 < self.probe_step_deg <= 10, "probe_step_deg", "must be in (0, 10]")
+        need(self.probe_leg_s > 0, "probe_leg_s", "must be positive")
+        axes = np.array(self.calibration_axes, dtype=float).reshape(-1, 3)
+        need(len(axes) >= 1 and np.all(np.linalg.norm(axes, axis=1) > 0), "calibration_axes", "need non-zero axes")
+        need(0 < self.min_calibration_angle_deg <= self.calibration_angle_deg < 90, "calibration_angle_deg",
+             "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
+        need(self.calibration_rate_deg_per_s > 0, "calibration_rate_deg_per_s", "must be positive")
+        need(self.motion_gain > 0, "motion_gain", "must be positive")
+        need(self.max_motion_speed_rad_s > 0, "max_motion_speed_rad_s", "must be positive")
+        need(self.converged_rms_px > 0, "converged_rms_px", "must be positive")
+        need(self.settle_enter_px >= self.converged_rms_px, "settle_enter_px", "must be >= converged_rms_px")
+        need(self.lost_feature_steps >= 1, "lost_feature_steps", "must be >= 1")
+        need(self.max_condition > 1, "max_condition", "must be > 1")
+        need(self.replan_period_s >= 0, "replan_period_s", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A motion the Supervisor commands itself (probe, calibration, return).
+
+    kind: "hold" (zero velocity), "probe" (joint ``joint`` goes out by
+    ``amplitude`` and back over ``duration`` from ``t0``, around ``q_ref``),
+    "joint" (move to ``q_ref``), or "tool" (move the tool frame to ``X_target``,
+    rotation speed capped at ``max_rate``).
+    """
+
+    kind: str = "hold"
+    q_ref: np.ndarray | None = None
+    joint: int = -1
+    t0: float = 0.0
+    duration: float = 0.0
+    amplitude: float = 0.0
+    X_target: np.ndarray | None = None  # 4x4 homogeneous X_WF
+    max_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class SupervisorState:
+    """Everything the Supervisor remembers (kept in the Context)."""
+
+    phase: Phase = Phase.TEACH
+    phase_started: float = 0.0
+    history: tuple[tuple[str, float], ...] = ()
+    reason: str = ""
+    step: str = ""
+    step_started: float = 0.0
+    index: int = 0
+    q_start: np.ndarray | None = None
+    y_start: ImageFeatures | None = None
+    motion: Motion = field(default_factory=Motion)
+    rotations: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    calibration_angles_deg: tuple[float, ...] = ()
+    hand_eye_term: np.ndarray | None = None
+    hand_eye_rank: int = 0
+    plan_request: int = 0
+    last_plan_time: float = math.nan
+    invalid_steps: tuple[int, ...] = ()
+    last_seen: np.ndarray | None = None
+    best_error: float = math.inf
+    diverge_since: float = math.nan
+    settle_since: float = math.nan
+    events: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class SupervisorInputs:
+    """One sample of everything the Supervisor reads."""
+
+    t: float
+    features: ImageFeatures
+    desired: ImageFeatures
+    q: np.ndarray
+    v: np.ndarray
+    jacobian: Any  # JacobianEstimate (J, initialized, condition_number, ...)
+    error_rms_px: float  # feature error against the servo reference
+    plan_status: Any = None  # PlanStatus, for the planned methods
+
+
+@dataclass(frozen=True)
+class SupervisorStatus:
+    """The Supervisor's report (its ``status`` output)."""
+
+    phase: Phase
+    reason: str
+    history: tuple[tuple[str, float], ...]
+    calibration_angles_deg: tuple[float, ...]
+    hand_eye_rank: int
+    plan_requests: int
+    events: tuple[str, ...]
+
+    @property
+    def failed(self) -> bool:
+        return self.phase == Phase.FAILED
+
+    @property
+    def done(self) -> bool:
+        return self.phase == Phase.DONE
+
+    def phase_durations(self, end_time: float) -> dict[str, float]:
+        """Seconds spent in each phase (a phase entered twice adds up)."""
+        out: dict[str, float] = {}
+        for (name, start), nxt in zip(self.history, list(self.history[1:]) + [("", end_time)]):
+            out[name] = out.get(name, 0.0) + max(0.0, nxt[1] - start)
+        return out
+
+
+def _homogeneous(X: RigidTransform) -> np.ndarray:
+    return X.GetAsMatrix4()
+
+
+def motion_command(
+    motion: Motion, q: np.ndarray, t: float, kinematics: RobotKinematics, config: SupervisorConfig
+) -> np.ndarray:
+    """Joint velocities of the Supervisor's own motion at time t and joint positions q."""
+    n = kinematics.num_joints
+    if motion.kind == "hold" or not np.all(np.isfinite(q)):
+        return np.zeros(n)
+    k = config.motion_gain
+    if motion.kind == "probe":
+        # q_ref + a sin^2(pi tau): out and back, zero velocity at both ends.
+        tau = min(max((t - motion.t0) / motion.duration, 0.0), 1.0)
+        offset = motion.amplitude * np.sin(np.pi * tau) ** 2
+        rate = motion.amplitude * np.pi / motion.duration * np.sin(2.0 * np.pi * tau) if tau < 1.0 else 0.0
+        target = motion.q_ref.copy()
+        target[motion.joint] += offset
+        qdot = k * (target - q)
+        qdot[motion.joint] += rate
+        return qdot
+    if motion.kind == "joint":
+        qdot = k * (motion.q_ref - q)
+        peak = np.max(np.abs(qdot))
+        return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
+    if motion.kind == "tool":
+        X_WF = kinematics.tool_pose(q)
+        twist = k * twist_between(X_WF, RigidTransform(motion.X_target))
+        w = np.linalg.norm(twist[:3])
+        if motion.max_rate > 0 and w > motion.max_rate:
+            twist *= motion.max_rate / w
+        qdot = kinematics.joint_velocity_for_tool_twist(q, twist)
+        peak = np.max(np.abs(qdot))
+        return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
+    raise ValueError(f"unknown motion kind {motion.kind!r}")
+
+
+def _border_margin(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    w, h = image_size
+    return np.min(np.stack([points[:, 0], w - points[:, 0], points[:, 1], h - points[:, 1]]), axis=0)
+
+
+def _names(indices) -> str:
+    return ", ".join(f"P{i}" for i in indices)
+
+
+class SupervisorLogic:
+    """The state machine of one servo task.
+
+    Args:
+        method: "ibuvs" (classical regulation), "ibuvs-c" (planned camera path,
+            eq. 12) or "ibuvs-r" (planned tool path, eq. 20, with calibration).
+        kinematics: the robot's own kinematic model.
+        config: thresholds and timing.
+        period_s: the control period (for step-count based checks).
+    """
+
+    def __init__(self, method: str, kinematics: RobotKinematics, config: SupervisorConfig, period_s: float) -> None:
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        config.validate()
+        self.method = method
+        self.kinematics = kinematics
+        self.config = config
+        self.period_s = float(period_s)
+
+    # ---- helpers -------------------------------------------------------
+
+    def _enter(self, state: SupervisorState, phase: Phase, t: float, **changes) -> SupervisorState:
+        return replace(
+            state,
+            phase=phase,
+            phase_started=t,
+            history=state.history + ((phase.name.lower(), t),),
+            step=changes.pop("step", ""),
+            step_started=t,
+            **changes,
+        )
+
+    def _fail(self, state: SupervisorState, t: float, reason: str) -> SupervisorState:
+        return self._enter(
+            state, Phase.FAILED, t, reason=reason, motion=Motion(), events=state.events + (f"{t:.2f}s failed: {reason}",)
+        )
+
+    def _event(self, state: SupervisorState, t: float, text: str) -> SupervisorState:
+        return replace(state, events=state.events + (f"{t:.2f}s {text}",))
+
+    def _at_rest(self, inp: SupervisorInputs) -> bool:
+        return bool(np.all(np.abs(inp.v) < self.config.rest_speed_rad_s))
+
+    def _arrived(self, state: SupervisorState, inp: SupervisorInputs) -> bool:
+        m = state.motion
+        if not self._at_rest(inp):
+            return False
+        if m.kind == "joint":
+            return bool(np.all(np.abs(m.q_ref - inp.q) < self.config.rest_joint_tol_rad))
+        if m.kind == "tool":
+            twist = twist_between(self.kinematics.tool_pose(inp.q), RigidTransform(m.X_target))
+            return bool(
+                np.linalg.norm(twist[3:]) < self.config.rest_pose_tol_m
+                and np.linalg.norm(twist[:3]) < self.config.rest_angle_tol_rad
+            )
+        return True
+
+    def _check_features(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str]:
+        """Counts missing features; returns a failure reason when one is gone for good."""
+        f = inp.features
+        valid = np.asarray(f.point_valid, dtype=bool)
+        last = state.last_seen if state.last_seen is not None else np.full((f.num_points, 2), np.nan)
+        last = np.where(valid[:, None], f.points, last)
+        counts = np.array(state.invalid_steps or (0,) * f.num_points)
+        counts = np.where(valid, 0, counts + 1)
+        state = replace(state, invalid_steps=tuple(int(c) for c in counts), last_seen=last)
+        gone = np.flatnonzero(counts >= self.config.lost_feature_steps)
+        if gone.size == 0:
+            return state, ""
+        margin = _border_margin(last[gone], f.image_size)
+        left = gone[np.nan_to_num(margin, nan=0.0) < self.config.left_image_px]
+        if left.size:
+            where = "; ".join(f"P{i} last at ({last[i, 0]:.0f}, {last[i, 1]:.0f})" for i in left)
+            return state, f"feature left the image: {where}"
+        return state, f"feature lost: {_names(gone)} (not found while inside the image: occluded or unrecognised)"
+
+    def _check_servo(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str]:
+        """Jacobian conditioning and divergence while the servo law drives the arm."""
+        cfg = self.config
+        jac = inp.jacobian
+        if getattr(jac, "initialized", False) and not (jac.condition_number < cfg.max_condition):
+            return state, f"Jacobian singular (condition number {jac.condition_number:.3g} > {cfg.max_condition:g})"
+        e = inp.error_rms_px
+        if not math.isfinite(e):
+            return state, ""
+        best = min(state.best_error, e)
+        if e > cfg.diverge_factor * best + cfg.diverge_margin_px:
+            since = state.diverge_since if math.isfinite(state.diverge_since) else inp.t
+            if inp.t - since >= cfg.diverge_s:
+                return replace(state, best_error=best, diverge_since=since), (
+                    f"diverging: feature error {e:.1f} px against a best of {best:.1f} px for {inp.t - since:.1f} s"
+                )
+            return replace(state, best_error=best, diverge_since=since), ""
+        return replace(state, best_error=best, diverge_since=math.nan), ""
+
+    def _check_joint_limits(self, inp: SupervisorInputs) -> str:
+        k = self.kinematics
+        at = np.flatnonzero((inp.q <= k.q_lower + 1e-4) | (inp.q >= k.q_upper - 1e-4))
+        return f"joint limit reached: joint {', '.join(str(i) for i in at)}" if at.size else ""
+
+    # ---- the machine ---------------------------------------------------
+
+    def initial_state(self) -> SupervisorState:
+        return SupervisorState(history=(("teach", 0.0),))
+
+    def step(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        """The state after one control period."""
+        t = inp.t
+        if state.phase.stopped:
+            return state
+        if t - (state.history[0][1] if state.history else 0.0) > self.config.time_limit_s:
+            return self._fail(state, t, f"timeout after {self.config.time_limit_s:g} s in {state.phase.name.lower()}")
+        if state.phase != Phase.TEACH:
+            state, reason = self._check_features(state, inp)
+            if reason:
+                return self._fail(state, t, reason)
+            if state.motion.kind in ("joint", "tool") and t - state.step_started > self.config.move_timeout_s:
+                return self._fail(state, t, f"{state.phase.name.lower()} move did not arrive in "
+                                             f"{self.config.move_timeout_s:g} s")
+        handler = {
+            Phase.TEACH: self._teach,
+            Phase.PROBE: self._probe,
+            Phase.CALIBRATE: self._calibrate,
+            Phase.PLAN: self._plan,
+            Phase.TRACK: self._track,
+            Phase.SETTLE: self._settle,
+        }[state.phase]
+        return handler(state, inp)
+
+    def _teach(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        d, f = inp.desired, inp.features
+        if not np.all(d.point_valid):
+            return self._fail(state, inp.t, f"the taught image misses {_names(np.flatnonzero(~d.point_valid))}")
+        if not np.all(f.point_valid):
+            return self._fail(state, inp.t, f"the start image misses {_names(np.flatnonzero(~f.point_valid))}")
+        if self.method != "ibuvs":
+            est = estimate_homographies(f, d)
+            if not est.quality.ok:
+                return self._fail(state, inp.t, f"cannot relate the start and taught images: {est.quality.reason}")
+        q0 = np.array(inp.q, dtype=float)
+        state = replace(state, q_start=q0, y_start=f, last_seen=f.points.copy(),
+                        invalid_steps=(0,) * f.num_points)
+        return self._start_probe(self._enter(state, Phase.PROBE, inp.t), 0, inp.t)
+
+    def _start_probe(self, state: SupervisorState, joint: int, t: float) -> SupervisorState:
+        motion = Motion(
+            kind="probe", q_ref=state.q_start, joint=joint, t0=t, duration=self.config.probe_leg_s,
+            amplitude=np.radians(self.config.probe_step_deg),
+        )
+        return replace(state, index=joint, motion=motion, step="probe", step_started=t)
+
+    def _probe(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        t = inp.t
+        if state.step == "probe":
+            if t - state.motion.t0 < state.motion.duration:
+                return state
+            if state.index + 1 < self.kinematics.num_joints:
+                return self._start_probe(state, state.index + 1, t)
+            return replace(state, step="return", step_started=t, motion=Motion(kind="joint", q_ref=state.q_start))
+        if not self._arrived(state, inp):
+            return state
+        if self.method == "ibuvs-r":
+            return self._enter(state, Phase.CALIBRATE, t, step="wait_jacobian", index=0, motion=Motion())
+        if self.method == "ibuvs-c":
+            return self._enter(state, Phase.PLAN, t, motion=Motion())
+        return self._enter(state, Phase.TRACK, t, motion=Motion())
+
+    def _rotation_plan(self, state: SupervisorState, inp: SupervisorInputs, axis: np.ndarray) -> tuple[float, float]:
+        """(signed angle, predicted margin): the calibration rotation about ``axis`` that keeps
+        the features in view, predicted linearly from the estimated Jacobian."""
+        cfg = self.config
+        J = np.asarray(inp.jacobian.J)
+        qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, np.concatenate([axis, np.zeros(3)]))
+        dy = (J @ qdot).reshape(-1, 2)  # px per rad
+        y0 = state.y_start.points
+        best = (0.0, -math.inf)
+        for sign in (1.0, -1.0):
+            reach = 0.0
+            for angle in np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))[1:]:
+                margin = float(np.min(_border_margin(y0 + sign * angle * dy, inp.features.image_size)))
+                if margin < cfg.keep_in_view_px:
+                    break
+                reach = angle
+            margin = float(np.min(_border_margin(y0 + sign * reach * dy, inp.features.image_size)))
+            if reach > abs(best[0]) + 1e-9 or (reach == abs(best[0]) and margin > best[1]):
+                best = (sign * reach, margin)
+        return best
+
+    def _calibrate(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        cfg = self.config
+        t = inp.t
+        axes = np.array(cfg.calibration_axes, dtype=float).reshape(-1, 3)
+        if state.step == "wait_jacobian":
+            if not getattr(inp.jacobian, "initialized", False):
+                return state
+            state = replace(state, step="next", step_started=t)
+        if state.step == "next":
+            if state.index >= len(axes):
+                return self._finish_calibration(state, inp)
+            axis = axes[state.index] / np.linalg.norm(axes[state.index])
+            angle, _ = self._rotation_plan(state, inp, axis)
+            if abs(angle) < np.radians(cfg.min_calibration_angle_deg):
+                # Even the prediction says the features would leave: try at least the minimum.
+                angle = np.radians(cfg.min_calibration_angle_deg)
+            X_target = self.kinematics.rotate_tool(state.q_start, axis, angle)
+            motion = Motion(kind="tool", X_target=_homogeneous(X_target), max_rate=np.radians(cfg.calibration_rate_deg_per_s))
+            state = self._event(state, t, f"calibration rotation {state.index}: {np.degrees(angle):+.1f} deg about "
+                                          f"tool axis {np.round(axis, 3).tolist()}")
+            return replace(state, step="rotate", step_started=t, motion=motion)
+        if state.step == "rotate":
+            margin = float(np.min(_border_margin(inp.features.points, inp.features.image_size)))
+            if margin < cfg.keep_in_view_px and state.motion.kind == "tool":
+                # Stop where we are: the features must stay in view.
+                here = self.kinematics.tool_pose(inp.q)
+                state = self._event(state, t, f"calibration rotation {state.index} stopped early: a feature is "
+                                              f"{margin:.0f} px from the border")
+                state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
+                return state
+            if not self._arrived(state, inp):
+                return state
+            state = replace(state, step="hold_rotated")
+        if state.step == "hold_rotated":
+            if not self._arrived(state, inp):
+                return state
+            X0 = self.kinematics.tool_pose(state.q_start)
+            achieved = twist_between(X0, self.kinematics.tool_pose(inp.q))
+            angle_deg = float(np.degrees(np.linalg.norm(achieved[:3])))
+            if angle_deg < cfg.min_calibration_angle_deg:
+                return self._fail(state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
+                                            f"(< {cfg.min_calibration_angle_deg:g}) with the features in view")
+            est = estimate_homographies(inp.features, state.y_start)
+            if not est.quality.ok:
+                return self._fail(state, t, f"calibration rotation {state.index}: {est.quality.reason}")
+            state = replace(
+                state,
+                rotations=state.rotations + ((np.array(est.H), np.array(est.H_inf)),),
+                calibration_angles_deg=state.calibration_angles_deg + (angle_deg,),
+                step="return",
+                step_started=t,
+                motion=Motion(kind="joint", q_ref=state.q_start),
+            )
+            return self._event(state, t, f"calibration rotation {state.index} done: {angle_deg:.2f} deg")
+        if state.step == "return":
+            if not self._arrived(state, inp):
+                return state
+            return replace(state, step="next", index=state.index + 1, step_started=t, motion=Motion())
+        raise AssertionError(f"unknown calibration step {state.step!r}")
+
+    def _finish_calibration(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        t = inp.t
+        est0 = estimate_homographies(inp.features, inp.desired)
+        if not est0.quality.ok:
+            return self._fail(state, t, f"after calibration: {est0.quality.reason}")
+        try:
+            solution = solve_hand_eye_term(est0.H, state.rotations, inp.desired.points, H_inf=est0.H_inf)
+        except ValueError as err:
+            return self._fail(state, t, f"hand-eye term: {err}")
+        state = replace(state, hand_eye_term=np.array(solution.x), hand_eye_rank=int(solution.rank))
+        state = self._event(state, t, f"hand-eye term from {len(state.rotations)} rotations (rank {solution.rank})")
+        return self._enter(state, Phase.PLAN, t, motion=Motion())
+
+    def _plan(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        t = inp.t
+        status = inp.plan_status
+        if state.step == "":
+            return replace(state, step="requested", plan_request=state.plan_request + 1, step_started=t)
+        if status is None:
+            return self._fail(state, t, "no trajectory generator connected")
+        if status.request >= state.plan_request:
+            if not status.ok:
+                return self._fail(state, t, f"planning failed: {status.reason}")
+            if status.plan_id >= 1:
+                return self._enter(state, Phase.TRACK, t, last_plan_time=t, best_error=math.inf,
+                                   diverge_since=math.nan)
+        return state
+
+    def _servo_checks(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str]:
+        reason = self._check_joint_limits(inp)
+        if reason:
+            return state, reason
+        return self._check_servo(state, inp)
+
+    def _track(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        t = inp.t
+        state, reason = self._servo_checks(state, inp)
+        if reason:
+            return self._fail(state, t, reason)
+        if self.method == "ibuvs":
+            if inp.error_rms_px < self.config.settle_enter_px:
+                return self._enter(state, Phase.SETTLE, t)
+            return state
+        status = inp.plan_status
+        if status is not None and not status.ok and status.request >= state.plan_request:
+            state = self._event(state, t, f"re-plan refused ({status.reason}); keeping the current plan")
+        if status is not None and status.finished and status.request >= state.plan_request:
+            return self._enter(state, Phase.SETTLE, t)
+        cfg = self.config
+        if (
+            cfg.replan_period_s > 0
+            and status is not None
+            and status.active
+            and t - state.last_plan_time >= cfg.replan_period_s
+            and status.start_time + status.duration - t > cfg.replan_min_remaining_s
+        ):
+            state = self._event(state, t, f"re-plan {state.plan_request + 1} from the current image")
+            return replace(state, plan_request=state.plan_request + 1, last_plan_time=t)
+        return state
+
+    def _settle(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        t = inp.t
+        cfg = self.config
+        state, reason = self._servo_checks(state, inp)
+        if reason:
+            return self._fail(state, t, reason)
+        if inp.error_rms_px < cfg.converged_rms_px and self._at_rest(inp):
+            since = state.settle_since if math.isfinite(state.settle_since) else t
+            if t - since >= cfg.settle_hold_s:
+                return self._enter(replace(state, settle_since=since), Phase.DONE, t, motion=Motion())
+            return replace(state, settle_since=since)
+        state = replace(state, settle_since=math.nan)
+        if t - state.phase_started > cfg.settle_timeout_s:
+            return self._fail(
+                state, t, f"did not settle in {cfg.settle_timeout_s:g} s: feature error {inp.error_rms_px:.3f} px "
+                          f"(tolerance {cfg.converged_rms_px:g} px)"
+            )
+        return state
+
+    def status(self, state: SupervisorState) -> SupervisorStatus:
+        return SupervisorStatus(
+            phase=state.phase,
+            reason=state.reason,
+            history=state.history,
+            calibration_angles_deg=state.calibration_angles_deg,
+            hand_eye_rank=state.hand_eye_rank,
+            plan_requests=state.plan_request,
+            events=state.events,
+        )

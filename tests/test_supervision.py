@@ -1,0 +1,214 @@
+"""The Supervisor's state machine, driven by an ideal kinematic world (ground-truth features)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from kinematic_world import KinematicWorld
+from uvs.systems.features import ImageFeatures
+from uvs.systems.phase import Phase
+from uvs.systems.supervision import (
+    Motion,
+    SupervisorConfig,
+    SupervisorInputs,
+    SupervisorLogic,
+    motion_command,
+)
+
+DT = 0.05
+
+
+@dataclass(frozen=True)
+class TrueJacobian:
+    """What the Supervisor reads of a JacobianEstimate, filled with the truth."""
+
+    J: np.ndarray
+    initialized: bool = True
+    condition_number: float = 10.0
+
+
+@pytest.fixture(scope="module")
+def world() -> KinematicWorld:
+    return KinematicWorld.of("case2")
+
+
+@pytest.fixture(scope="module")
+def poses(world):
+    return world.start_q, world.desired_q
+
+
+def _inputs(world, q, t, v=None, error=math.inf, jac=None, plan_status=None, features=None, desired=None):
+    return SupervisorInputs(
+        t=t,
+        features=features if features is not None else world.features(q),
+        desired=desired if desired is not None else world.features(world.desired_q),
+        q=q,
+        v=np.zeros(6) if v is None else v,
+        jacobian=jac if jac is not None else TrueJacobian(world.image_jacobian(q)),
+        error_rms_px=error,
+        plan_status=plan_status,
+    )
+
+
+def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None):
+    """Steps the logic with exact kinematics until ``stop(state)``; returns (state, q, t, trace)."""
+    trace = []
+    for _ in range(max_steps):
+        qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config)
+        state = logic.step(state, _inputs(world, q, t, v=qdot, jac=jac))
+        trace.append((t, state.phase, q.copy()))
+        if stop(state):
+            return state, q, t, trace
+        # The command after the update holds over the next period.
+        qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config)
+        q = q + qdot * DT
+        t += DT
+    raise AssertionError(f"did not stop within {max_steps} steps (phase {state.phase.name}, step {state.step})")
+
+
+def test_teach_refuses_a_taught_image_with_missing_marks(world, poses):
+    logic = SupervisorLogic("ibuvs", world.kinematics, SupervisorConfig(), DT)
+    desired = world.features(poses[1])
+    valid = desired.point_valid.copy()
+    valid[3] = False
+    broken = replace(desired, points=np.where(valid[:, None], desired.points, np.nan), point_valid=valid)
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=broken))
+    assert state.phase == Phase.FAILED
+    assert "taught image misses P3" in state.reason
+
+
+def test_probe_moves_each_joint_out_and_back(world, poses):
+    config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.5)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    q0 = poses[0].copy()
+    state, q, t, trace = _run_until(logic, logic.initial_state(), world, q0, 0.0, lambda s: s.phase != Phase.PROBE
+                                    and s.phase != Phase.TEACH)
+    assert state.phase == Phase.TRACK  # ibuvs goes straight to the servo law
+    qs = np.array([x[2] for x in trace])
+    excursion = np.max(np.abs(qs - q0), axis=0)
+    # Each joint went out by the probe step and came back; the zero-order hold of the
+    # command over 10 steps per leg overshoots the sine profile by a few percent.
+    np.testing.assert_allclose(excursion, np.radians(1.5), rtol=0.1)
+    np.testing.assert_allclose(q, q0, atol=1e-4)
+    assert 6 * 0.5 <= t <= 6 * 0.5 + 1.0  # six legs, then the return to rest
+
+
+def test_calibration_recovers_the_true_hand_eye_term(world, poses):
+    """Two pure tool rotations (about tool z and x) give x_i to numerical precision in an ideal world."""
+    config = SupervisorConfig(probe_step_deg=1.0, probe_leg_s=0.3)
+    logic = SupervisorLogic("ibuvs-r", world.kinematics, config, DT)
+    state, q, t, _ = _run_until(
+        logic, logic.initial_state(), world, poses[0].copy(), 0.0, lambda s: s.phase in (Phase.PLAN, Phase.FAILED),
+        max_steps=4000,
+    )
+    assert state.phase == Phase.PLAN, state.reason
+    assert len(state.calibration_angles_deg) == 2
+    assert min(state.calibration_angles_deg) >= config.min_calibration_angle_deg
+    assert state.hand_eye_rank == 3
+    truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
+    rel = np.linalg.norm(state.hand_eye_term - truth) / np.linalg.norm(truth)
+    assert rel < 1e-4, rel
+    # Every feature stayed in view through the rotations and the arm came back.
+    np.testing.assert_allclose(q, poses[0], atol=1e-4)
+
+
+def test_a_feature_lost_inside_the_image_fails_the_task_naming_it(world, poses):
+    logic = SupervisorLogic("ibuvs", world.kinematics, SupervisorConfig(lost_feature_steps=3), DT)
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0))
+    f = world.features(poses[0])
+    valid = f.point_valid.copy()
+    valid[5] = False
+    hidden = replace(f, points=np.where(valid[:, None], f.points, np.nan), point_valid=valid)
+    for k in range(3):
+        state = logic.step(state, _inputs(world, poses[0], DT * (k + 1), features=hidden))
+    assert state.phase == Phase.FAILED
+    assert state.reason.startswith("feature lost: P5")
+
+
+def test_a_feature_last_seen_at_the_border_has_left_the_image(world, poses):
+    logic = SupervisorLogic("ibuvs", world.kinematics, SupervisorConfig(lost_feature_steps=2), DT)
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0))
+    f = world.features(poses[0])
+    near = f.points.copy()
+    near[2] = [4.0, 200.0]
+    state = logic.step(state, _inputs(world, poses[0], DT, features=replace(f, points=near)))
+    valid = f.point_valid.copy()
+    valid[2] = False
+    gone = replace(f, points=np.where(valid[:, None], f.points, np.nan), point_valid=valid)
+    for k in range(2):
+        state = logic.step(state, _inputs(world, poses[0], DT * (k + 2), features=gone))
+    assert state.phase == Phase.FAILED
+    assert "feature left the image: P2 last at (4, 200)" in state.reason
+
+
+def _servoing_state(logic, world, q):
+    state = logic.initial_state()
+    state = logic.step(state, _inputs(world, q, 0.0))
+    return logic._enter(replace(state, motion=Motion()), Phase.TRACK, 0.0)
+
+
+def test_divergence_and_singularity_and_timeout_are_reported(world, poses):
+    q = poses[0]
+    config = SupervisorConfig(diverge_s=0.5, time_limit_s=5.0)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    state = _servoing_state(logic, world, q)
+    for k, e in enumerate([50.0, 40.0, 30.0] + [100.0] * 12):
+        state = logic.step(state, _inputs(world, q, 0.1 + DT * k, error=e))
+        if state.phase == Phase.FAILED:
+            break
+    assert state.phase == Phase.FAILED and state.reason.startswith("diverging")
+
+    state = _servoing_state(logic, world, q)
+    state = logic.step(state, _inputs(world, q, 0.1, error=10.0, jac=TrueJacobian(np.zeros((16, 6)), True, np.inf)))
+    assert state.phase == Phase.FAILED and state.reason.startswith("Jacobian singular")
+
+    state = _servoing_state(logic, world, q)
+    state = logic.step(state, _inputs(world, q, 5.5, error=10.0))
+    assert state.phase == Phase.FAILED and state.reason.startswith("timeout")
+
+
+def test_settle_ends_done_only_after_holding_below_tolerance(world, poses):
+    config = SupervisorConfig(converged_rms_px=0.05, settle_hold_s=0.5, settle_enter_px=2.0)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    state = _servoing_state(logic, world, poses[1])
+    state = logic.step(state, _inputs(world, poses[1], 0.05, error=1.0))
+    assert state.phase == Phase.SETTLE
+    t = 0.1
+    for e in (0.04, 0.04, 0.2):  # a jump above tolerance restarts the hold
+        state = logic.step(state, _inputs(world, poses[1], t, error=e))
+        t += DT
+    assert state.phase == Phase.SETTLE
+    while state.phase == Phase.SETTLE and t < 2.0:
+        state = logic.step(state, _inputs(world, poses[1], t, error=0.01))
+        t += DT
+    assert state.phase == Phase.DONE
+    assert t >= 0.1 + 3 * DT + config.settle_hold_s - 1e-9
+    durations = logic.status(state).phase_durations(t)
+    assert set(durations) >= {"teach", "track", "settle", "done"}
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="SupervisorConfig.probe_step_deg"):
+        SupervisorConfig(probe_step_deg=0.0).validate()
+    with pytest.raises(ValueError, match="settle_enter_px"):
+        SupervisorConfig(settle_enter_px=0.01, converged_rms_px=0.05).validate()
+    with pytest.raises(ValueError, match="method must be one of"):
+        SupervisorLogic("pbvs", None, SupervisorConfig(), DT)
+
+
+def test_motion_commands_are_finite_and_hold_is_zero(world, poses):
+    config = SupervisorConfig()
+    assert np.all(motion_command(Motion(), poses[0], 0.0, world.kinematics, config) == 0.0)
+    X = world.kinematics.rotate_tool(poses[0], np.array([0, 0, 1.0]), np.radians(20)).GetAsMatrix4()
+    qdot = motion_command(Motion(kind="tool", X_target=X, max_rate=np.radians(20)), poses[0], 0.0,
+                          world.kinematics, config)
+    assert np.all(np.isfinite(qdot)) and np.max(np.abs(qdot)) <= config.max_motion_speed_rad_s + 1e-12
+    twist = world.kinematics.tool_jacobian(poses[0]) @ qdot
+    # A pure rotation about the tool origin: no translation of F, rotation rate capped at 20 deg/s.
+    assert np.linalg.norm(twist[3:]) < 1e-7  # m/s; the damped inverse leaves ~1e-9
+    assert np.linalg.norm(twist[:3]) == pytest.approx(np.radians(20), rel=1e-6)
+    assert isinstance(world.features(poses[0]), ImageFeatures)
