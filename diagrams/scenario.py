@@ -237,7 +237,14 @@ class Scenario:
 
 
 def scenario_from_mapping(data: dict, name: str = "custom") -> Scenario:
-    """A validated Scenario from plain data (as loaded from YAML)."""
+    """A validated Scenario from plain data (as loaded from YAML).
+
+    Raises:
+        ConfigError: naming the bad field, or when ``data`` is not a mapping.
+    """
+    if data is not None and not isinstance(data, dict):
+        # dict() would silently accept a list of pairs and fail obscurely on the rest.
+        raise ConfigError(f"scenario: expected a mapping of scenario keys, got {type(data).__name__} {data!r}")
     data = dict(data or {})
     data.setdefault("name", name)
     return from_mapping(Scenario, data)

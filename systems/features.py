@@ -17,6 +17,12 @@ class ImageFeatures:
     not found is kept in place with ``valid`` False (its coordinates are NaN),
     never dropped.
 
+    For segments the identity is the direction only: the parallel edges of one
+    direction look alike (one colour), so which of them fills which of the
+    direction's rows, and the order of a segment's two end points, may differ
+    from image to image. Use segments per direction (vanishing points), not row
+    by row.
+
     Attributes:
         points: (N, 2) pixel centres [u, v] of the coplanar marks (for H).
         point_valid: (N,) True where the mark was found.
