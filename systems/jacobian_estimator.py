@@ -1,0 +1,846 @@
+"""JacobianEstimator: the image Jacobian of the tracked features with respect
+to the joints, initialised from the probe's joint motions and updated online.
+
+Initialisation is a batch least-squares fit over the pairs of consecutive
+samples seen while the Supervisor probes (finite differences generalised:
+every out-and-back joint motion gives many pairs). Afterwards one of three
+recursive estimators refines it on every informative step: Broyden's rank-one
+secant update, recursive least squares with exponential forgetting, or a
+Kalman filter on vec(J) with random-walk process noise.
+
+The estimate is kept either in joint space (J_q, features vs joint angles) or
+in tool space (L, features vs the body twist of the tool frame F, mapped to
+the joints through the arm's known kinematics). Everything here reads only
+pixels, joint positions and the arm's kinematic model (DESIGN.md §4).
+
+The LeafSystem is a thin wrapper over the pure functions below (numpy only,
+tested without a simulator).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from .features import ImageFeatures
+from .phase import Phase
+from .robot_kinematics import RobotKinematics, twist_between
+
+__all__ = [
+    "DEFAULT_MAX_CONDITION",
+    "EstimatorMethod",
+    "EstimatorSpace",
+    "JacobianEstimate",
+    "JacobianEstimator",
+    "JacobianEstimatorConfig",
+    "ProbeSums",
+    "batch_jacobian",
+    "broyden_update",
+    "condition_covariance",
+    "kalman_update",
+    "rls_update",
+    "solve_probe_sums",
+]
+
+EstimatorMethod = Literal["broyden", "rls", "kalman"]
+EstimatorSpace = Literal["tool", "joint"]
+
+#: Largest condition number of a row's probe regressor that is still fitted.
+DEFAULT_MAX_CONDITION = 1e6
+#: Default step below which the pure update functions change nothing.
+DEFAULT_MIN_STEP = 1e-9
+#: Default eigenvalue bounds the recursive covariance is clipped to.
+DEFAULT_MIN_COVARIANCE = 1e-9
+DEFAULT_MAX_COVARIANCE = 1e9
+
+
+# --------------------------------------------------------------------------
+# Pure functions
+
+
+def _as_pairs(
+    delta_inputs: np.ndarray, delta_features: np.ndarray, row_valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, m) inputs, (K, R) features with zeros where unusable, (K, R) usable mask."""
+    du = np.atleast_2d(np.asarray(delta_inputs, dtype=float))
+    dy = np.atleast_2d(np.asarray(delta_features, dtype=float))
+    valid = np.atleast_2d(np.asarray(row_valid, dtype=bool))
+    if dy.shape != valid.shape or du.shape[0] != dy.shape[0]:
+        raise ValueError(
+            f"delta_inputs {du.shape}, delta_features {dy.shape} and row_valid {valid.shape} "
+            "must have one row per pair (K, m), (K, R), (K, R)"
+        )
+    usable = valid & np.isfinite(dy) & np.all(np.isfinite(du), axis=1)[:, None]
+    # Zero what is unusable so that 0 * NaN never reaches the sums.
+    du = np.where(np.all(np.isfinite(du), axis=1)[:, None], du, 0.0)
+    return du, np.where(usable, dy, 0.0), usable
+
+
+@dataclass(frozen=True)
+class ProbeSums:
+    """Per-row sufficient statistics of the probe's least-squares problem.
+
+    For feature row r the fit is J[r] = argmin sum_k (dy[k, r] - J[r] du[k])^2
+    over the pairs k where row r is valid at both ends, so each row has its own
+    regressor: ``gram[r] = sum du du^T``, ``moment[r] = sum du dy[r]`` and
+    ``count[r]`` pairs. Keeping sums (not the pairs) bounds the memory of a
+    long probe. Instances are immutable; :meth:`add` returns a new one.
+
+    Attributes:
+        gram: (R, m, m) regressor Gram matrices.
+        moment: (R, m) regressor-feature moments.
+        count: (R,) number of pairs summed per row.
+    """
+
+    gram: np.ndarray
+    moment: np.ndarray
+    count: np.ndarray
+
+    @classmethod
+    def empty(cls, num_rows: int, num_inputs: int) -> ProbeSums:
+        """Sums over no pairs, for R = ``num_rows`` features and m = ``num_inputs`` inputs."""
+        return cls(
+            np.zeros((num_rows, num_inputs, num_inputs)),
+            np.zeros((num_rows, num_inputs)),
+            np.zeros(num_rows, dtype=int),
+        )
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.moment.shape[0])
+
+    @property
+    def num_inputs(self) -> int:
+        return int(self.moment.shape[1])
+
+    def add(self, delta_inputs: np.ndarray, delta_features: np.ndarray, row_valid: np.ndarray) -> ProbeSums:
+        """These sums plus K more pairs.
+
+        Args:
+            delta_inputs: (K, m) or (m,) input differences du.
+            delta_features: (K, R) or (R,) feature differences dy.
+            row_valid: (K, R) or (R,) True where row r of pair k is valid at
+                both ends; non-finite entries are dropped as invalid.
+        """
+        du, dy, usable = _as_pairs(delta_inputs, delta_features, row_valid)
+        if du.shape[1] != self.num_inputs or dy.shape[1] != self.num_rows:
+            raise ValueError(
+                f"pairs of shape {du.shape}/{dy.shape} do not fit sums of {self.num_rows} x {self.num_inputs}"
+            )
+        w = usable.astype(float)
+        return ProbeSums(
+            self.gram + np.einsum("kr,ki,kj->rij", w, du, du),
+            self.moment + np.einsum("kr,ki->ri", dy, du),
+            self.count + usable.sum(axis=0),
+        )
+
+
+def solve_probe_sums(sums: ProbeSums, max_condition: float = DEFAULT_MAX_CONDITION) -> tuple[np.ndarray, np.ndarray]:
+    """The per-row least-squares Jacobian of accumulated probe pairs.
+
+    A row is fitted only if it has at least m pairs and its regressor is well
+    conditioned (condition number of the stacked du's, i.e. sqrt of the Gram
+    matrix's, at most ``max_condition``); other rows are zero and not ok.
+
+    Args:
+        sums: the accumulated pairs.
+        max_condition: largest regressor condition number accepted.
+
+    Returns:
+        (J (R, m), rows_ok (R,) bool).
+    """
+    R, m = sums.num_rows, sums.num_inputs
+    J = np.zeros((R, m))
+    if R == 0:
+        return J, np.zeros(0, dtype=bool)
+    w, V = np.linalg.eigh(sums.gram)  # ascending eigenvalues, per row
+    top = w[:, -1]
+    ok = (sums.count >= m) & np.all(np.isfinite(w), axis=1) & (top > 0)
+    ok &= w[:, 0] > top / float(max_condition) ** 2
+    for r in np.flatnonzero(ok):
+        J[r] = V[r] @ ((V[r].T @ sums.moment[r]) / w[r])
+    ok &= np.all(np.isfinite(J), axis=1)
+    J[~ok] = 0.0
+    return J, ok
+
+
+def batch_jacobian(
+    delta_inputs: np.ndarray,
+    delta_features: np.ndarray,
+    row_valid: np.ndarray,
+    *,
+    min_step: float = 0.0,
+    max_condition: float = DEFAULT_MAX_CONDITION,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares Jacobian from K pairs of input and feature differences.
+
+    Row r of J solves dy[k, r] ~ J[r] du[k] over the pairs where that row is
+    valid at both ends (a point may be lost during part of the probe), which
+    generalises finite differences to any set of probe motions. A row with
+    fewer than m pairs or an ill-conditioned regressor (condition number above
+    ``max_condition``) is not ok and left zero.
+
+    Args:
+        delta_inputs: (K, m) input differences du (joint steps or tool twists).
+        delta_features: (K, 2N) feature differences dy in px.
+        row_valid: (K, 2N) bool, row r of pair k usable.
+        min_step: pairs with |du| below this are dropped (no excitation).
+        max_condition: see :func:`solve_probe_sums`.
+
+    Returns:
+        (J (2N, m), rows_ok (2N,) bool).
+    """
+    du = np.atleast_2d(np.asarray(delta_inputs, dtype=float))
+    valid = np.atleast_2d(np.asarray(row_valid, dtype=bool)).copy()
+    with np.errstate(invalid="ignore", over="ignore"):
+        excited = np.linalg.norm(du, axis=1) >= min_step
+    valid[~excited] = False
+    dy = np.atleast_2d(np.asarray(delta_features, dtype=float))
+    sums = ProbeSums.empty(dy.shape[1], du.shape[1]).add(du, dy, valid)
+    return solve_probe_sums(sums, max_condition)
+
+
+def _step(
+    J: np.ndarray, d_input: np.ndarray, d_features: np.ndarray, row_valid: np.ndarray, min_step: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Checked (J, du, dy, rows) of one recursive step, or None when it is uninformative."""
+    J = np.asarray(J, dtype=float)
+    du = np.asarray(d_input, dtype=float).reshape(-1)
+    dy = np.asarray(d_features, dtype=float).reshape(-1)
+    valid = np.asarray(row_valid, dtype=bool).reshape(-1)
+    if J.shape != (dy.shape[0], du.shape[0]) or valid.shape != dy.shape:
+        raise ValueError(
+            f"J {J.shape} must be (len(d_features), len(d_input)) = ({dy.shape[0]}, {du.shape[0]}), "
+            f"row_valid {valid.shape}"
+        )
+    if not np.all(np.isfinite(du)):
+        return None
+    norm = float(np.linalg.norm(du))
+    if not (norm >= min_step and norm > 0.0 and math.isfinite(norm)):
+        return None
+    rows = valid & np.isfinite(dy) & np.all(np.isfinite(J), axis=1)
+    if not rows.any():
+        return None
+    return J, du, dy, rows
+
+
+def _apply_gain(
+    J: np.ndarray, rows: np.ndarray, du: np.ndarray, dy: np.ndarray, k: np.ndarray, scale: float
+) -> np.ndarray:
+    """J with rows r replaced by J[r] + scale (dy[r] - J[r] du) k^T, where that stays finite."""
+    out = J.copy()
+    idx = np.flatnonzero(rows)
+    with np.errstate(over="ignore", invalid="ignore"):
+        innovation = dy[idx] - J[idx] @ du
+        new = J[idx] + scale * np.outer(innovation, k)
+    ok = np.all(np.isfinite(new), axis=1)
+    out[idx[ok]] = new[ok]
+    return out
+
+
+def condition_covariance(
+    P: np.ndarray, min_covariance: float = DEFAULT_MIN_COVARIANCE, max_covariance: float = DEFAULT_MAX_COVARIANCE
+) -> np.ndarray | None:
+    """P made symmetric with its eigenvalues clipped to [min, max].
+
+    Forgetting (RLS) and process noise (Kalman) make P grow without bound in
+    directions the motion does not excite (wind-up); rounding can make it lose
+    definiteness. Clipping keeps the next gain finite. Returns None when P is
+    not finite (the caller then keeps its previous P).
+    """
+    P = np.asarray(P, dtype=float)
+    if not np.all(np.isfinite(P)):
+        return None
+    w, V = np.linalg.eigh(0.5 * (P + P.T))
+    w = np.clip(w, min_covariance, max_covariance)
+    out = (V * w) @ V.T
+    return 0.5 * (out + out.T)
+
+
+def broyden_update(
+    J: np.ndarray,
+    d_input: np.ndarray,
+    d_features: np.ndarray,
+    row_valid: np.ndarray,
+    gain: float,
+    *,
+    min_step: float = DEFAULT_MIN_STEP,
+) -> np.ndarray:
+    """Broyden's rank-one secant update J + gain (dy - J du) du^T / (du^T du).
+
+    Only the component of J along du is corrected (the secant condition
+    dy = J du holds exactly after the step for gain = 1). Rows with invalid or
+    non-finite features are unchanged; so is J when |du| < ``min_step`` (no
+    excitation: the difference would be mostly noise) or a row would leave the
+    floats.
+
+    Args:
+        J: (R, m) current estimate.
+        d_input: (m,) input step du.
+        d_features: (R,) feature step dy in px.
+        row_valid: (R,) rows valid at both ends of the step.
+        gain: step gain in (0, 1].
+        min_step: smallest |du| that updates.
+
+    Returns:
+        The new (R, m) estimate (a new array).
+    """
+    step = _step(J, d_input, d_features, row_valid, min_step)
+    if step is None:
+        return np.array(J, dtype=float)
+    J, du, dy, rows = step
+    return _apply_gain(J, rows, du, dy, du, float(gain) / float(du @ du))
+
+
+def rls_update(
+    J: np.ndarray,
+    P: np.ndarray,
+    d_input: np.ndarray,
+    d_features: np.ndarray,
+    row_valid: np.ndarray,
+    forgetting: float,
+    *,
+    min_step: float = DEFAULT_MIN_STEP,
+    min_covariance: float = DEFAULT_MIN_COVARIANCE,
+    max_covariance: float = DEFAULT_MAX_COVARIANCE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Recursive least squares with exponential forgetting.
+
+    Every row shares the regressor du, so one (m, m) matrix P serves them all:
+    k = P du / (lambda + du^T P du), J[r] += (dy[r] - J[r] du) k^T,
+    P = (P - k du^T P) / lambda. Invalid rows keep their values (P still
+    shrinks along du for all rows: the shared-covariance approximation).
+    Nothing changes when |du| < ``min_step`` or no row is valid; P is clipped
+    (:func:`condition_covariance`) against forgetting wind-up.
+
+    Args:
+        J: (R, m) current estimate.
+        P: (m, m) covariance, in 1/(unit of du)^2.
+        d_input: (m,) input step du.
+        d_features: (R,) feature step dy in px.
+        row_valid: (R,) rows valid at both ends of the step.
+        forgetting: lambda in (0, 1]; past steps weigh lambda^age.
+        min_step: smallest |du| that updates.
+        min_covariance, max_covariance: eigenvalue bounds of P.
+
+    Returns:
+        (J, P), new arrays.
+    """
+    P = np.asarray(P, dtype=float)
+    step = _step(J, d_input, d_features, row_valid, min_step)
+    if step is None:
+        return np.array(J, dtype=float), P.copy()
+    J, du, dy, rows = step
+    lam = float(forgetting)
+    with np.errstate(over="ignore", invalid="ignore"):
+        Pdu = P @ du
+        denom = lam + float(du @ Pdu)
+        k = Pdu / denom
+        P_new = condition_covariance((P - np.outer(k, Pdu)) / lam, min_covariance, max_covariance)
+    if P_new is None or not (math.isfinite(denom) and denom > 0.0) or not np.all(np.isfinite(k)):
+        return J.copy(), P.copy()
+    return _apply_gain(J, rows, du, dy, k, 1.0), P_new
+
+
+def kalman_update(
+    J: np.ndarray,
+    P: np.ndarray,
+    d_input: np.ndarray,
+    d_features: np.ndarray,
+    row_valid: np.ndarray,
+    process_noise: float,
+    measurement_noise: float,
+    *,
+    min_step: float = DEFAULT_MIN_STEP,
+    min_covariance: float = DEFAULT_MIN_COVARIANCE,
+    max_covariance: float = DEFAULT_MAX_COVARIANCE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kalman filter step with vec(J) as the state.
+
+    Model: vec(J) is a random walk (covariance ``process_noise`` I added per
+    informative step: J changes with the motion, not with time), and the
+    measurement is dy = J du + e with e ~ N(0, measurement_noise^2 I). Since
+    every row has the same regressor du, the (R m, R m) covariance stays
+    block diagonal with one shared (m, m) block P, and the filter is exactly
+    recursive least squares without forgetting but with additive growth of P:
+    P- = P + Q, k = P- du / (du^T P- du + r^2), J[r] += (dy[r] - J[r] du) k^T,
+    P = P- - k du^T P-. Invalid rows keep their values; nothing changes when
+    |du| < ``min_step`` or no row is valid; P is clipped
+    (:func:`condition_covariance`).
+
+    Args:
+        J: (R, m) current estimate.
+        P: (m, m) covariance of each row, in (px / unit of du)^2.
+        d_input: (m,) input step du.
+        d_features: (R,) feature step dy in px.
+        row_valid: (R,) rows valid at both ends of the step.
+        process_noise: variance added to P's diagonal per step.
+        measurement_noise: standard deviation of dy's noise in px.
+        min_step: smallest |du| that updates.
+        min_covariance, max_covariance: eigenvalue bounds of P.
+
+    Returns:
+        (J, P), new arrays.
+    """
+    P = np.asarray(P, dtype=float)
+    step = _step(J, d_input, d_features, row_valid, min_step)
+    if step is None:
+        return np.array(J, dtype=float), P.copy()
+    J, du, dy, rows = step
+    with np.errstate(over="ignore", invalid="ignore"):
+        P_prior = P + float(process_noise) * np.eye(P.shape[0])
+        Pdu = P_prior @ du
+        innovation_var = float(du @ Pdu) + float(measurement_noise) ** 2
+        k = Pdu / innovation_var
+        P_new = condition_covariance(P_prior - np.outer(k, Pdu), min_covariance, max_covariance)
+    if P_new is None or not (math.isfinite(innovation_var) and innovation_var > 0.0) or not np.all(np.isfinite(k)):
+        return J.copy(), P.copy()
+    return _apply_gain(J, rows, du, dy, k, 1.0), P_new
+
+
+# --------------------------------------------------------------------------
+# The LeafSystem
+
+
+@dataclass(frozen=True)
+class JacobianEstimatorConfig:
+    """How the image Jacobian is estimated.
+
+    Attributes:
+        method: recursive estimator after the probe: "broyden", "rls"
+            (recursive least squares with forgetting) or "kalman".
+        space: "tool" (estimate L against the tool's body twist, mapped to
+            the joints through the known kinematics) or "joint" (estimate J_q
+            against the joint angles directly).
+        broyden_gain: Broyden step gain in (0, 1].
+        forgetting: RLS forgetting factor in (0, 1].
+        process_noise: Kalman random-walk variance per step, (px/unit)^2.
+        measurement_noise_px: Kalman standard deviation of the noise of a
+            feature step (px; sqrt(2) x the per-image detection noise).
+        min_joint_step_rad: joint-space steps |dq| below this are not used
+            yet (the motion accumulates until it reaches it); at ~1000 px/rad
+            1 mrad moves features by ~1 px, so smaller steps would be mostly
+            detection noise.
+        min_twist_step: the same for tool-space steps |[w; v]| (rad, m).
+        initial_covariance: P = initial_covariance I after the probe (RLS:
+            1/unit^2; Kalman: (px/unit)^2).
+        max_covariance: P's eigenvalues are clipped to this (wind-up guard).
+        max_condition: largest probe regressor condition number accepted.
+    """
+
+    method: EstimatorMethod = "broyden"
+    space: EstimatorSpace = "tool"
+    broyden_gain: float = 0.5
+    forgetting: float = 0.98
+    process_noise: float = 1.0
+    measurement_noise_px: float = 0.5
+    min_joint_step_rad: float = 1e-3
+    min_twist_step: float = 1e-3
+    initial_covariance: float = 1e4
+    max_covariance: float = DEFAULT_MAX_COVARIANCE
+    max_condition: float = DEFAULT_MAX_CONDITION
+
+    def __post_init__(self) -> None:
+        if self.method not in ("broyden", "rls", "kalman"):
+            raise ValueError(f"method must be 'broyden', 'rls' or 'kalman', got {self.method!r}")
+        if self.space not in ("tool", "joint"):
+            raise ValueError(f"space must be 'tool' or 'joint', got {self.space!r}")
+        if not 0.0 < self.broyden_gain <= 1.0:
+            raise ValueError(f"broyden_gain must lie in (0, 1], got {self.broyden_gain}")
+        if not 0.0 < self.forgetting <= 1.0:
+            raise ValueError(f"forgetting must lie in (0, 1], got {self.forgetting}")
+        if not (self.process_noise >= 0.0 and math.isfinite(self.process_noise)):
+            raise ValueError(f"process_noise must be finite and >= 0, got {self.process_noise}")
+        if not (self.measurement_noise_px > 0.0 and math.isfinite(self.measurement_noise_px)):
+            raise ValueError(f"measurement_noise_px must be finite and positive, got {self.measurement_noise_px}")
+        for name in ("min_joint_step_rad", "min_twist_step"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if not (self.initial_covariance > 0.0 and math.isfinite(self.initial_covariance)):
+            raise ValueError(f"initial_covariance must be finite and positive, got {self.initial_covariance}")
+        if not (self.max_covariance >= self.initial_covariance and math.isfinite(self.max_covariance)):
+            raise ValueError(f"max_covariance must be finite and >= initial_covariance, got {self.max_covariance}")
+        if not self.max_condition > 1.0:
+            raise ValueError(f"max_condition must exceed 1, got {self.max_condition}")
+
+    @property
+    def min_step(self) -> float:
+        """The update threshold of the configured space."""
+        return self.min_twist_step if self.space == "tool" else self.min_joint_step_rad
+
+
+@dataclass(frozen=True)
+class JacobianEstimate:
+    """The estimator's output: the joint-space image Jacobian at the current q.
+
+    Attributes:
+        J: (2N, n) d y / d q, rows [u0, v0, u1, v1, ...]; zeros before
+            initialisation.
+        row_valid: (2N,) rows that have been initialised (by the probe or
+            :meth:`JacobianEstimator.set_initial_estimate`).
+        initialized: some rows have been initialised.
+        singular_values: of J restricted to the rows initialised and valid in
+            the current features (descending; empty when none).
+        condition_number: largest / smallest of them; inf when J restricted
+            that way has rank below n (or before initialisation).
+        updates: recursive updates applied since the last initialisation.
+        space: "tool" or "joint" (what the state holds).
+        method: "broyden", "rls" or "kalman".
+    """
+
+    J: np.ndarray
+    row_valid: np.ndarray
+    initialized: bool
+    singular_values: np.ndarray
+    condition_number: float
+    updates: int
+    space: str
+    method: str
+
+    def __post_init__(self) -> None:
+        for name, dtype in (("J", float), ("row_valid", bool), ("singular_values", float)):
+            value = np.array(getattr(self, name), dtype=dtype)
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+
+@dataclass(frozen=True)
+class _EstimatorState:
+    """Everything the estimator remembers, kept in the Context (abstract state).
+
+    Attributes:
+        estimate: (2N, m) J_q (joint space) or L (tool space).
+        P: (m, m) covariance of the recursive estimator.
+        row_init: (2N,) initialised rows.
+        initialized: some rows initialised.
+        updates: recursive updates since the last initialisation.
+        prev_phase: phase at the previous update (-1 before the first).
+        anchor_q: joint positions of the sample the next step is measured
+            from (the last one a step was taken from; None: no sample).
+        anchor_X_WF: (4, 4) its tool pose (tool space).
+        anchor_y: (2N,) its features.
+        anchor_valid: (2N,) their validity.
+        probe: sums of the pairs of the current / last probe phase.
+    """
+
+    estimate: np.ndarray
+    P: np.ndarray
+    row_init: np.ndarray
+    initialized: bool
+    updates: int
+    prev_phase: int
+    anchor_q: np.ndarray | None
+    anchor_X_WF: np.ndarray | None
+    anchor_y: np.ndarray
+    anchor_valid: np.ndarray
+    probe: ProbeSums
+
+
+def _features_model(num_points: int) -> ImageFeatures:
+    return ImageFeatures(points=np.full((num_points, 2), np.nan), point_valid=np.zeros(num_points, dtype=bool))
+
+
+def _feature_vector(features: ImageFeatures, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """y (2N,) and its row validity (a point's two rows are valid iff the point is)."""
+    if features.num_points != num_points:
+        raise ValueError(f"features have {features.num_points} points, the estimator was built for {num_points}")
+    y = np.asarray(features.points, dtype=float).reshape(-1)
+    valid = np.repeat(np.asarray(features.point_valid, dtype=bool), 2) & np.isfinite(y)
+    return y, valid
+
+
+class JacobianEstimator(LeafSystem):
+    """Estimates the image Jacobian J = dy/dq of the point features online.
+
+    .. pydrake_system::
+
+        name: JacobianEstimator
+        input_ports:
+        - features
+        - joint_state
+        - phase
+        output_ports:
+        - jacobian
+
+    Inputs: ``features`` (ImageFeatures; y = points.reshape(-1), a point's two
+    rows valid iff point_valid), ``joint_state`` ([q, v], 2n) and ``phase``
+    (the Supervisor's Phase as a 1-vector).
+
+    Space. With ``space="joint"`` the state is J_q (2N x n) and the input
+    step is du = dq. With ``space="tool"`` (default) the state is L (2N x 6),
+    the image Jacobian with respect to the body twist [w; v] of the tool frame
+    F (expressed in F); the step is du = twist_between(X_WF(q_k), X_WF(q_k+1))
+    from the known kinematics, and the output is J_q = L @ tool_jacobian(q) at
+    the current q. Why: L depends only on the image (the features, their
+    depths, K and the hand-eye transform), not on the arm's configuration,
+    while J_q also carries the arm's configuration-dependent Jacobian; the arm's
+    kinematics are known (DESIGN.md §1, §4), so the recursive estimate has less
+    to track over large motions when that part is computed exactly.
+
+    Behaviour, at every periodic unrestricted update (period ``period_s``,
+    offset 0), from the present sample (q, y, validity) and the anchor sample
+    the step is measured from. The step is informative when |du| reaches the
+    threshold (``min_joint_step_rad`` or ``min_twist_step``); only then is it
+    used and the anchor moved to the present sample, so slow motion adds up
+    over several periods instead of feeding near-zero, noise-dominated steps
+    to the estimator (or being skipped forever):
+
+    - phase PROBE: each informative pair (anchor -> present) is added to the
+      probe sums (rows valid at both ends). The sums restart when a PROBE
+      phase begins.
+    - first update after a PROBE phase: the rows the probe fitted
+      (:func:`batch_jacobian`) replace the estimate, P = initial_covariance I,
+      the update count restarts. Rows the probe could not fit keep their
+      previous state (uninitialised at first).
+    - otherwise, once initialised, in every phase but TEACH, DONE and FAILED:
+      a recursive update (Broyden, RLS or Kalman) of the initialised rows
+      valid at both ends, when the step is informative (|du| >= threshold).
+
+    Output ``jacobian`` (JacobianEstimate), computed from the state and the
+    present ``joint_state`` (tool space) and ``features`` (the rows valid now,
+    for the singular values); it does not depend on ``phase``. Before
+    initialisation J is zero and ``initialized`` False.
+
+    The estimate lives in the Context (an immutable dataclass replaced at each
+    update), so two contexts are independent.
+
+    Args:
+        kinematics: the arm's kinematic model (never the camera's).
+        num_points: N, the number of point features.
+        config: estimator settings.
+        period_s: update period in s.
+    """
+
+    def __init__(
+        self,
+        kinematics: RobotKinematics,
+        num_points: int,
+        config: JacobianEstimatorConfig | None = None,
+        period_s: float = 0.01,
+    ) -> None:
+        super().__init__()
+        if int(num_points) < 1:
+            raise ValueError("num_points must be at least 1")
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ValueError(f"period_s must be positive and finite, got {period_s}")
+        self._kinematics = kinematics
+        self._num_points = int(num_points)
+        self._num_joints = int(kinematics.num_joints)
+        self._config = config or JacobianEstimatorConfig()
+        self._period = float(period_s)
+        self._num_inputs = 6 if self._config.space == "tool" else self._num_joints
+
+        self._features = self.DeclareAbstractInputPort(
+            "features", AbstractValue.Make(_features_model(self._num_points))
+        )
+        self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * self._num_joints)
+        self._phase = self.DeclareVectorInputPort("phase", 1)
+        self._state_index = self.DeclareAbstractState(AbstractValue.Make(self._initial_state()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._update)
+        self.DeclareAbstractOutputPort(
+            "jacobian",
+            lambda: AbstractValue.Make(self._uninitialized_output()),
+            self._calc_jacobian,
+            prerequisites_of_calc={
+                self.abstract_state_ticket(self._state_index),
+                self._joint_state.ticket(),
+                self._features.ticket(),
+            },
+        )
+
+    @property
+    def config(self) -> JacobianEstimatorConfig:
+        return self._config
+
+    @property
+    def num_points(self) -> int:
+        return self._num_points
+
+    @property
+    def period_s(self) -> float:
+        return self._period
+
+    # ---- state ----------------------------------------------------------
+
+    def _initial_state(self) -> _EstimatorState:
+        R, m = 2 * self._num_points, self._num_inputs
+        return _EstimatorState(
+            estimate=np.zeros((R, m)),
+            P=self._config.initial_covariance * np.eye(m),
+            row_init=np.zeros(R, dtype=bool),
+            initialized=False,
+            updates=0,
+            prev_phase=-1,
+            anchor_q=None,
+            anchor_X_WF=None,
+            anchor_y=np.full(R, np.nan),
+            anchor_valid=np.zeros(R, dtype=bool),
+            probe=ProbeSums.empty(R, m),
+        )
+
+    def _get_state(self, context) -> _EstimatorState:
+        return context.get_abstract_state(self._state_index).get_value()
+
+    def set_initial_estimate(self, context, estimate: np.ndarray, covariance: np.ndarray | None = None) -> None:
+        """Initialises the estimate in ``context`` from a given matrix (all rows).
+
+        Args:
+            context: this system's context.
+            estimate: (2N, m): J_q (2N x n) for space="joint", L (2N x 6) for
+                space="tool".
+            covariance: (m, m) P; initial_covariance I when omitted.
+        """
+        R, m = 2 * self._num_points, self._num_inputs
+        estimate = np.array(estimate, dtype=float)
+        if estimate.shape != (R, m):
+            raise ValueError(f"estimate must be ({R}, {m}) for space={self._config.space!r}, got {estimate.shape}")
+        if not np.all(np.isfinite(estimate)):
+            raise ValueError("estimate must be finite")
+        P = self._config.initial_covariance * np.eye(m) if covariance is None else np.array(covariance, dtype=float)
+        if P.shape != (m, m):
+            raise ValueError(f"covariance must be ({m}, {m}), got {P.shape}")
+        old = self._get_state(context)
+        new = replace(old, estimate=estimate, P=P, row_init=np.ones(R, dtype=bool), initialized=True, updates=0)
+        context.get_mutable_abstract_state(self._state_index).set_value(new)
+
+    # ---- update ---------------------------------------------------------
+
+    def _read_phase(self, context) -> Phase | None:
+        value = float(self._phase.Eval(context)[0])
+        if not math.isfinite(value):
+            return None
+        try:
+            return Phase.from_value(value)
+        except ValueError:
+            return None
+
+    def _recursive(self, st: _EstimatorState, du: np.ndarray, dy: np.ndarray, rows: np.ndarray):
+        c = self._config
+        kw = dict(min_step=c.min_step)
+        cov = dict(min_covariance=DEFAULT_MIN_COVARIANCE, max_covariance=c.max_covariance)
+        if c.method == "broyden":
+            return broyden_update(st.estimate, du, dy, rows, c.broyden_gain, **kw), st.P
+        if c.method == "rls":
+            return rls_update(st.estimate, st.P, du, dy, rows, c.forgetting, **kw, **cov)
+        return kalman_update(
+            st.estimate, st.P, du, dy, rows, c.process_noise, c.measurement_noise_px, **kw, **cov
+        )
+
+    def _update(self, context, state) -> None:
+        old = self._get_state(context)
+        c = self._config
+        phase = self._read_phase(context)
+        phase_code = -1 if phase is None else int(phase)
+        q = np.array(self._joint_state.Eval(context)[: self._num_joints], dtype=float)
+        y, valid = _feature_vector(self._features.Eval(context), self._num_points)
+        if not np.all(np.isfinite(q)):
+            # No usable sample: forget the anchor so no step spans the gap.
+            new = replace(old, prev_phase=phase_code, anchor_q=None, anchor_X_WF=None)
+            state.get_mutable_abstract_state(self._state_index).set_value(new)
+            return
+        X_WF = self._kinematics.tool_pose(q).GetAsMatrix4() if c.space == "tool" else None
+
+        # The step is measured from the anchor (the last sample a step was
+        # taken from), not from the previous period: slow motion accumulates
+        # until it is informative instead of being skipped as noise forever.
+        du = dy = pair_valid = None
+        if old.anchor_q is not None:
+            if c.space == "tool":
+                du = twist_between(RigidTransform(old.anchor_X_WF), RigidTransform(X_WF))
+            else:
+                du = q - old.anchor_q
+            pair_valid = valid & old.anchor_valid
+            dy = np.where(pair_valid, y - old.anchor_y, 0.0)
+        step = math.inf if du is None else float(np.linalg.norm(du))
+        informative = du is not None and step >= c.min_step and step > 0.0
+
+        estimate, P, row_init, initialized, updates, probe = (
+            old.estimate, old.P, old.row_init, old.initialized, old.updates, old.probe,
+        )
+        if phase is Phase.PROBE:
+            if old.prev_phase != int(Phase.PROBE):
+                probe = ProbeSums.empty(2 * self._num_points, self._num_inputs)
+            if informative:
+                probe = probe.add(du, dy, pair_valid)
+        if old.prev_phase == int(Phase.PROBE) and phase is not Phase.PROBE:
+            J_batch, ok = solve_probe_sums(probe, c.max_condition)
+            if ok.any():
+                estimate = np.where(ok[:, None], J_batch, estimate)
+                row_init = row_init | ok
+                P = c.initial_covariance * np.eye(self._num_inputs)
+                initialized = True
+                updates = 0
+        elif initialized and informative and phase not in (None, Phase.TEACH, Phase.DONE, Phase.FAILED):
+            rows = pair_valid & row_init
+            if rows.any():
+                estimate, P = self._recursive(old, du, dy, rows)
+                updates += 1
+
+        move_anchor = old.anchor_q is None or informative
+        new = _EstimatorState(
+            estimate=estimate,
+            P=P,
+            row_init=row_init,
+            initialized=initialized,
+            updates=updates,
+            prev_phase=phase_code,
+            anchor_q=q if move_anchor else old.anchor_q,
+            anchor_X_WF=X_WF if move_anchor else old.anchor_X_WF,
+            anchor_y=y if move_anchor else old.anchor_y,
+            anchor_valid=valid if move_anchor else old.anchor_valid,
+            probe=probe,
+        )
+        state.get_mutable_abstract_state(self._state_index).set_value(new)
+
+    # ---- output ---------------------------------------------------------
+
+    def _uninitialized_output(self) -> JacobianEstimate:
+        R, n = 2 * self._num_points, self._num_joints
+        return JacobianEstimate(
+            J=np.zeros((R, n)),
+            row_valid=np.zeros(R, dtype=bool),
+            initialized=False,
+            singular_values=np.zeros(0),
+            condition_number=math.inf,
+            updates=0,
+            space=self._config.space,
+            method=self._config.method,
+        )
+
+    def _calc_jacobian(self, context, output) -> None:
+        st = self._get_state(context)
+        if not st.initialized:
+            output.set_value(self._uninitialized_output())
+            return
+        n = self._num_joints
+        if self._config.space == "joint":
+            J = st.estimate.copy()
+        else:
+            q = np.asarray(self._joint_state.Eval(context)[:n], dtype=float)
+            if np.all(np.isfinite(q)):
+                J = st.estimate @ self._kinematics.tool_jacobian(q)
+            else:
+                J = np.full((2 * self._num_points, n), np.nan)  # the servo stops on it
+        _, valid_now = _feature_vector(self._features.Eval(context), self._num_points)
+        rows = st.row_init & valid_now & np.all(np.isfinite(J), axis=1)
+        sv = np.linalg.svd(J[rows], compute_uv=False) if rows.any() else np.zeros(0)
+        full_rank = sv.size == n and sv[-1] > sv[0] * max(J.shape) * np.finfo(float).eps
+        output.set_value(
+            JacobianEstimate(
+                J=J,
+                row_valid=st.row_init.copy(),
+                initialized=True,
+                singular_values=sv,
+                condition_number=float(sv[0] / sv[-1]) if full_rank else math.inf,
+                updates=st.updates,
+                space=self._config.space,
+                method=self._config.method,
+            )
+        )

@@ -1,0 +1,408 @@
+"""ServoController: joint-velocity commands from the image error and the
+estimated image Jacobian.
+
+Classical regulation q̇ = -λ J⁺ (y - y*) for IBUVS and trajectory tracking
+q̇ = J⁺ (ẏ*(t) - λ (y - y*(t))) for IBUVS-C/R, with a damped least-squares
+pseudoinverse near singularities, an optional image-speed cap and the joint
+speed limits. The Supervisor's phase decides who commands the arm; in every
+doubtful case the command is exactly zero (the arm stops).
+
+The LeafSystem is a thin wrapper over the pure functions below (numpy only,
+tested without a simulator). It reads pixels, the Jacobian estimate and the
+reference only (DESIGN.md §4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from .features import ImageFeatures
+from .jacobian_estimator import JacobianEstimate
+from .phase import Phase
+
+__all__ = [
+    "ServoController",
+    "ServoControllerConfig",
+    "damped_pseudoinverse",
+    "feature_error_rms",
+    "limit_joint_velocity",
+    "servo_law",
+]
+
+
+# --------------------------------------------------------------------------
+# Pure functions
+
+
+def damped_pseudoinverse(J: np.ndarray, sigma_threshold: float, max_damping: float) -> np.ndarray:
+    """Damped least-squares inverse V diag(s / (s^2 + lambda^2)) U^T of J = U S V^T.
+
+    Variable damping (Nakamura & Hanafusa; Chiaverini): lambda = 0 while the
+    smallest singular value s_min is at least ``sigma_threshold`` (J^+ is then
+    the exact pseudoinverse), and lambda^2 = (1 - (s_min / threshold)^2)
+    ``max_damping``^2 below it, which grows continuously from 0 to
+    ``max_damping`` as J becomes singular. Each gain s / (s^2 + lambda^2) is at
+    most 1 / (2 lambda), so the inverse stays bounded near a singularity.
+    Without damping, singular values below the usual rank tolerance are
+    treated as zero (as numpy.linalg.pinv does). A non-finite J gives zeros.
+
+    Args:
+        J: (r, n) matrix.
+        sigma_threshold: s_min below which damping starts (units of J).
+        max_damping: lambda at s_min = 0 (units of J).
+
+    Returns:
+        (n, r) inverse, always finite.
+    """
+    J = np.asarray(J, dtype=float)
+    out = np.zeros((J.shape[1], J.shape[0]))
+    if J.size == 0 or not np.all(np.isfinite(J)):
+        return out
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    s_min = float(s[-1])  # smallest of the min(r, n) singular values
+    damping2 = 0.0
+    if s_min < sigma_threshold:
+        damping2 = (1.0 - (s_min / sigma_threshold) ** 2) * float(max_damping) ** 2
+    denom = s * s + damping2
+    tol = max(J.shape) * np.finfo(float).eps * float(s[0])
+    keep = (s > tol) & (denom > 0.0)
+    gains = np.zeros_like(s)
+    gains[keep] = s[keep] / denom[keep]
+    out = (Vt.T * gains) @ U.T
+    return out if np.all(np.isfinite(out)) else np.zeros_like(out)
+
+
+def limit_joint_velocity(qdot: np.ndarray, v_limit: np.ndarray) -> np.ndarray:
+    """qdot scaled down uniformly so that |qdot_i| <= v_limit_i for every i.
+
+    The whole vector is scaled (not clipped per joint), so the direction, and
+    with it the commanded image direction, is kept. Non-finite input gives
+    zeros.
+
+    Args:
+        qdot: (n,) joint velocities.
+        v_limit: (n,) positive speed limits (inf allowed).
+
+    Returns:
+        (n,) limited joint velocities (a new array).
+    """
+    qdot = np.asarray(qdot, dtype=float).reshape(-1)
+    v_limit = np.asarray(v_limit, dtype=float).reshape(-1)
+    if v_limit.shape != qdot.shape:
+        raise ValueError(f"v_limit has shape {v_limit.shape}, qdot {qdot.shape}")
+    if not np.all(np.isfinite(qdot)):
+        return np.zeros_like(qdot)
+    ratio = float(np.max(np.abs(qdot) / v_limit, initial=0.0))
+    if ratio > 1.0:
+        out = qdot / ratio
+        # Rounding may leave a component a hair above its limit.
+        return np.clip(out, -v_limit, v_limit)
+    return qdot.copy()
+
+
+def servo_law(
+    y: np.ndarray,
+    y_ref: np.ndarray,
+    ydot_ref: np.ndarray,
+    row_valid: np.ndarray,
+    J: np.ndarray,
+    gain: float,
+    *,
+    sigma_threshold: float = 0.0,
+    max_damping: float = 0.0,
+    max_feature_speed_px_per_s: float = math.inf,
+) -> np.ndarray:
+    """Image-based servo law q̇ = J⁺ (ẏ* - gain (y - y*)) over the usable rows.
+
+    With ydot_ref = 0 it is the classical regulation q̇ = -gain J⁺ (y - y*).
+    Only rows that are valid (``row_valid``) and finite in y, y_ref, ydot_ref
+    and J take part; J⁺ is :func:`damped_pseudoinverse` of those rows. If the
+    commanded image velocity J q̇ of some point (the norm of its two rows)
+    exceeds ``max_feature_speed_px_per_s``, q̇ is scaled down uniformly.
+
+    Args:
+        y: (2N,) current features [u0, v0, u1, v1, ...] in px.
+        y_ref: (2N,) reference y*(t).
+        ydot_ref: (2N,) reference velocity ẏ*(t) in px/s.
+        row_valid: (2N,) rows to use.
+        J: (2N, n) joint-space image Jacobian.
+        gain: lambda in 1/s.
+        sigma_threshold, max_damping: see :func:`damped_pseudoinverse`.
+        max_feature_speed_px_per_s: image-speed cap (inf: none).
+
+    Returns:
+        (n,) joint velocities (zeros when no row is usable).
+    """
+    J = np.asarray(J, dtype=float)
+    y, y_ref, ydot_ref = (np.asarray(a, dtype=float).reshape(-1) for a in (y, y_ref, ydot_ref))
+    rows = np.asarray(row_valid, dtype=bool).reshape(-1).copy()
+    if not (y.shape == y_ref.shape == ydot_ref.shape == rows.shape and J.shape[0] == y.shape[0]):
+        raise ValueError(
+            f"y {y.shape}, y_ref {y_ref.shape}, ydot_ref {ydot_ref.shape}, row_valid {rows.shape} "
+            f"and J {J.shape} disagree"
+        )
+    rows &= np.isfinite(y) & np.isfinite(y_ref) & np.isfinite(ydot_ref) & np.all(np.isfinite(J), axis=1)
+    qdot = np.zeros(J.shape[1])
+    if not rows.any():
+        return qdot
+    Jr = J[rows]
+    ydot_cmd = ydot_ref[rows] - float(gain) * (y[rows] - y_ref[rows])
+    qdot = damped_pseudoinverse(Jr, sigma_threshold, max_damping) @ ydot_cmd
+    if math.isfinite(max_feature_speed_px_per_s):
+        ydot = np.zeros(y.shape[0])
+        ydot[rows] = Jr @ qdot
+        speed = float(np.max(np.linalg.norm(ydot.reshape(-1, 2), axis=1)))
+        if speed > max_feature_speed_px_per_s:
+            qdot = qdot * (max_feature_speed_px_per_s / speed)
+    return qdot if np.all(np.isfinite(qdot)) else np.zeros_like(qdot)
+
+
+def feature_error_rms(points: np.ndarray, point_valid: np.ndarray, y_ref: np.ndarray) -> float:
+    """sqrt(mean over valid points of |p_i - p*_i|^2) in px (NaN when none).
+
+    Args:
+        points: (N, 2) current points.
+        point_valid: (N,) validity.
+        y_ref: (2N,) reference [u0, v0, ...].
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    ref = np.asarray(y_ref, dtype=float).reshape(-1, 2)
+    ok = np.asarray(point_valid, dtype=bool) & np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(ref), axis=1)
+    if not ok.any():
+        return math.nan
+    return float(np.sqrt(np.mean(np.sum((p[ok] - ref[ok]) ** 2, axis=1))))
+
+
+# --------------------------------------------------------------------------
+# The LeafSystem
+
+
+@dataclass(frozen=True)
+class ServoControllerConfig:
+    """Servo law settings.
+
+    Attributes:
+        gain: lambda in TRACK (1/s).
+        settle_gain: lambda in SETTLE (1/s); None (default): the same as
+            ``gain`` (kept None, not filled in, so that
+            ``dataclasses.replace(config, gain=...)`` moves both; read
+            :attr:`effective_settle_gain`).
+        sigma_threshold: smallest singular value of J (px/rad) below which
+            damping starts.
+        max_damping: damping at a singularity (px/rad).
+        max_feature_speed_px_per_s: cap on any point's commanded image speed
+            (inf: none).
+        min_valid_points: fewer usable points than this (at least 4) give a
+            zero command.
+    """
+
+    gain: float = 1.0
+    settle_gain: float | None = None
+    sigma_threshold: float = 2.0
+    max_damping: float = 2.0
+    max_feature_speed_px_per_s: float = math.inf
+    min_valid_points: int = 4
+
+    def __post_init__(self) -> None:
+        if not (self.gain > 0.0 and math.isfinite(self.gain)):
+            raise ValueError(f"gain must be positive and finite, got {self.gain}")
+        if self.settle_gain is not None and not (self.settle_gain > 0.0 and math.isfinite(self.settle_gain)):
+            raise ValueError(f"settle_gain must be positive and finite, got {self.settle_gain}")
+        if not (self.sigma_threshold >= 0.0 and math.isfinite(self.sigma_threshold)):
+            raise ValueError(f"sigma_threshold must be finite and >= 0, got {self.sigma_threshold}")
+        if not (self.max_damping >= 0.0 and math.isfinite(self.max_damping)):
+            raise ValueError(f"max_damping must be finite and >= 0, got {self.max_damping}")
+        if not self.max_feature_speed_px_per_s > 0.0:
+            raise ValueError(f"max_feature_speed_px_per_s must be positive, got {self.max_feature_speed_px_per_s}")
+        if int(self.min_valid_points) != self.min_valid_points or self.min_valid_points < 4:
+            raise ValueError(f"min_valid_points must be an integer >= 4, got {self.min_valid_points}")
+
+    @property
+    def effective_settle_gain(self) -> float:
+        """The gain used in SETTLE: ``settle_gain``, or ``gain`` when it is None."""
+        return self.gain if self.settle_gain is None else float(self.settle_gain)
+
+
+def _jacobian_model(num_points: int, num_joints: int) -> JacobianEstimate:
+    return JacobianEstimate(
+        J=np.zeros((2 * num_points, num_joints)),
+        row_valid=np.zeros(2 * num_points, dtype=bool),
+        initialized=False,
+        singular_values=np.zeros(0),
+        condition_number=math.inf,
+        updates=0,
+        space="joint",
+        method="broyden",
+    )
+
+
+class ServoController(LeafSystem):
+    """Joint-velocity command of the servo, by phase.
+
+    .. pydrake_system::
+
+        name: ServoController
+        input_ports:
+        - features
+        - jacobian
+        - reference_features
+        - reference_velocity
+        - phase
+        - override_velocity
+        output_ports:
+        - joint_velocity_command
+        - feature_error_rms_px
+
+    Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate, J at
+    the current q), ``reference_features`` y*(t) and ``reference_velocity``
+    ẏ*(t) (2N each; an unconnected velocity reads as zero), ``phase`` (1) and
+    ``override_velocity`` (n, the Supervisor's own motion command).
+
+    ``joint_velocity_command`` (n), direct feedthrough, by phase:
+
+    - PROBE, CALIBRATE: the override velocity.
+    - TRACK: :func:`servo_law` with the reference, its velocity and ``gain``.
+    - SETTLE: :func:`servo_law` regulating onto ``reference_features`` with
+      zero reference velocity and ``settle_gain``.
+    - TEACH, PLAN, DONE, FAILED, an unknown phase: zero.
+
+    In TRACK/SETTLE the command is zero as well when the Jacobian is not
+    initialised, fewer than ``min_valid_points`` points are usable (valid,
+    finite, both rows initialised in the Jacobian), or the reference or the
+    used rows of J are not finite. Every command is scaled down uniformly to
+    the joint speed limits; a non-finite result is replaced by zero.
+
+    ``feature_error_rms_px`` (1): RMS over valid points of |p_i - p*_i| against
+    ``reference_features`` (NaN when no point is valid), in every phase.
+
+    The system is stateless.
+
+    Args:
+        num_joints: n.
+        num_points: N.
+        config: servo settings.
+        v_limit: (n,) joint speed limits in rad/s.
+    """
+
+    def __init__(
+        self,
+        num_joints: int,
+        num_points: int,
+        config: ServoControllerConfig | None = None,
+        v_limit: np.ndarray | None = None,
+    ) -> None:
+        super().__init__()
+        if int(num_joints) < 1 or int(num_points) < 1:
+            raise ValueError("num_joints and num_points must be at least 1")
+        self._n = int(num_joints)
+        self._num_points = int(num_points)
+        self._config = config or ServoControllerConfig()
+        v_limit = np.full(self._n, np.inf) if v_limit is None else np.asarray(v_limit, dtype=float).reshape(-1)
+        if v_limit.shape != (self._n,) or not np.all(v_limit > 0):
+            raise ValueError(f"v_limit must hold {self._n} positive speeds, got {v_limit}")
+        self._v_limit = v_limit
+        R = 2 * self._num_points
+        no_points = ImageFeatures(
+            points=np.full((self._num_points, 2), np.nan), point_valid=np.zeros(self._num_points, bool)
+        )
+        self._features = self.DeclareAbstractInputPort("features", AbstractValue.Make(no_points))
+        self._jacobian = self.DeclareAbstractInputPort(
+            "jacobian", AbstractValue.Make(_jacobian_model(self._num_points, self._n))
+        )
+        self._reference = self.DeclareVectorInputPort("reference_features", R)
+        self._reference_velocity = self.DeclareVectorInputPort("reference_velocity", R)
+        self._phase = self.DeclareVectorInputPort("phase", 1)
+        self._override = self.DeclareVectorInputPort("override_velocity", self._n)
+        self.DeclareVectorOutputPort("joint_velocity_command", BasicVector(self._n), self._calc_command)
+        self.DeclareVectorOutputPort(
+            "feature_error_rms_px",
+            BasicVector(1),
+            self._calc_error,
+            prerequisites_of_calc={self._features.ticket(), self._reference.ticket()},
+        )
+
+    @property
+    def config(self) -> ServoControllerConfig:
+        return self._config
+
+    @property
+    def v_limit(self) -> np.ndarray:
+        return self._v_limit.copy()
+
+    def _read_phase(self, context) -> Phase | None:
+        value = float(self._phase.Eval(context)[0])
+        if not math.isfinite(value):
+            return None
+        try:
+            return Phase.from_value(value)
+        except ValueError:
+            return None
+
+    def _features_now(self, context) -> ImageFeatures:
+        features = self._features.Eval(context)
+        if features.num_points != self._num_points:
+            raise ValueError(
+                f"features have {features.num_points} points, the controller was built for {self._num_points}"
+            )
+        return features
+
+    def _servo(self, context, phase: Phase) -> np.ndarray:
+        """The servo law's command in TRACK / SETTLE (zero when it cannot run safely)."""
+        c = self._config
+        zero = np.zeros(self._n)
+        estimate: JacobianEstimate = self._jacobian.Eval(context)
+        if not estimate.initialized:
+            return zero
+        J = np.asarray(estimate.J, dtype=float)
+        if J.shape != (2 * self._num_points, self._n):
+            raise ValueError(f"jacobian J has shape {J.shape}, expected {(2 * self._num_points, self._n)}")
+        features = self._features_now(context)
+        y = np.asarray(features.points, dtype=float).reshape(-1)
+        y_ref = np.asarray(self._reference.Eval(context), dtype=float)
+        if phase is Phase.TRACK and self._reference_velocity.HasValue(context):
+            ydot_ref = np.asarray(self._reference_velocity.Eval(context), dtype=float)
+        else:
+            ydot_ref = np.zeros_like(y_ref)
+        if not (np.all(np.isfinite(y_ref)) and np.all(np.isfinite(ydot_ref))):
+            return zero
+        rows = (
+            np.repeat(np.asarray(features.point_valid, dtype=bool), 2)
+            & np.asarray(estimate.row_valid, dtype=bool)
+            & np.isfinite(y)
+        )
+        point_ok = rows.reshape(-1, 2).all(axis=1)
+        rows = np.repeat(point_ok, 2)  # a point is used with both rows or not at all
+        if int(point_ok.sum()) < c.min_valid_points or not np.all(np.isfinite(J[rows])):
+            return zero
+        gain = c.gain if phase is Phase.TRACK else c.effective_settle_gain
+        return servo_law(
+            y,
+            y_ref,
+            ydot_ref,
+            rows,
+            J,
+            gain,
+            sigma_threshold=c.sigma_threshold,
+            max_damping=c.max_damping,
+            max_feature_speed_px_per_s=c.max_feature_speed_px_per_s,
+        )
+
+    def _calc_command(self, context, output) -> None:
+        phase = self._read_phase(context)
+        qdot = np.zeros(self._n)
+        if phase is not None and phase.moves_by_supervisor:
+            qdot = np.asarray(self._override.Eval(context), dtype=float)
+        elif phase is not None and phase.servoing:
+            qdot = self._servo(context, phase)
+        qdot = limit_joint_velocity(qdot, self._v_limit)  # zeros if non-finite
+        output.SetFromVector(qdot)
+
+    def _calc_error(self, context, output) -> None:
+        features = self._features_now(context)
+        y_ref = np.asarray(self._reference.Eval(context), dtype=float)
+        output.SetAtIndex(0, feature_error_rms(features.points, features.point_valid, y_ref))

@@ -1,0 +1,408 @@
+"""ServoController and its pure functions. The servo law is checked on a
+synthetic ground truth (random pinhole camera on a random mount of the real
+arm, random 3-D points, true J_q by central differences of y(q)); the
+LeafSystem per phase with fixed inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from pydrake.common.value import AbstractValue
+
+import synthetic as syn
+from uvs.systems.features import ImageFeatures
+from uvs.systems.jacobian_estimator import JacobianEstimate
+from uvs.systems.phase import Phase
+from uvs.systems.robot_kinematics import RobotKinematics
+from uvs.systems.servo_controller import (
+    ServoController,
+    ServoControllerConfig,
+    damped_pseudoinverse,
+    feature_error_rms,
+    limit_joint_velocity,
+    servo_law,
+)
+
+Q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+N = 8
+
+
+class ArmCamera:
+    """Ground truth: a random K on a random mount roughly along the tool's z
+    axis, N random points 0.6-1.2 m in front of the camera at Q0."""
+
+    def __init__(self, kinematics: RobotKinematics, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        self.kin = kinematics
+        self.K = syn.random_K(rng, (400.0, 700.0))
+        tilt = rng.normal(size=3)
+        tilt[2] = 0.0
+        tilt *= np.radians(15.0) * rng.uniform() / np.linalg.norm(tilt)
+        R_FC = syn.rot(tilt) @ syn.rot([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+        d = rng.normal(size=3)
+        self.X_FC = syn.Pose(R_FC, d / np.linalg.norm(d) * rng.uniform(0.05, 0.15))
+        uv = rng.uniform([120.0, 90.0], [520.0, 390.0], size=(N, 2))
+        z = rng.uniform(0.6, 1.2, size=N)
+        p_C = np.linalg.solve(self.K, np.column_stack([uv, np.ones(N)]).T).T * z[:, None]
+        X_WF = kinematics.tool_pose(Q0)
+        self.p_W = (syn.Pose(X_WF.rotation().matrix(), X_WF.translation()) @ self.X_FC).transform(p_C)
+
+    def y(self, q: np.ndarray) -> np.ndarray:
+        X_WF = self.kin.tool_pose(q)
+        px, z = syn.project(self.K, syn.Pose(X_WF.rotation().matrix(), X_WF.translation()) @ self.X_FC, self.p_W)
+        assert z.min() > 0.05
+        return px.reshape(-1)
+
+    def J(self, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        cols = []
+        for i in range(q.shape[0]):
+            e = np.zeros(q.shape[0])
+            e[i] = h
+            cols.append((self.y(q + e) - self.y(q - e)) / (2.0 * h))
+        return np.column_stack(cols)
+
+
+@pytest.fixture(scope="module")
+def cam() -> ArmCamera:
+    return ArmCamera(RobotKinematics(), seed=3)
+
+
+def with_singular_values(rng: np.random.Generator, s: np.ndarray, rows: int = 16) -> np.ndarray:
+    U, _ = np.linalg.qr(rng.normal(size=(rows, s.size)))
+    V, _ = np.linalg.qr(rng.normal(size=(s.size, s.size)))
+    return (U * s) @ V.T
+
+
+# --------------------------------------------------------------------------
+# Config
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("gain", 0.0),
+        ("gain", math.inf),
+        ("settle_gain", -1.0),
+        ("sigma_threshold", -1.0),
+        ("max_damping", math.nan),
+        ("max_feature_speed_px_per_s", 0.0),
+        ("min_valid_points", 3),
+        ("min_valid_points", 4.5),
+    ],
+)
+def test_config_rejects_bad_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        ServoControllerConfig(**{field: value})
+
+
+def test_settle_gain_defaults_to_gain():
+    assert ServoControllerConfig(gain=2.5).effective_settle_gain == 2.5
+    assert ServoControllerConfig(gain=2.5, settle_gain=0.7).effective_settle_gain == 0.7
+    assert dataclasses.replace(ServoControllerConfig(), gain=3.0).effective_settle_gain == 3.0
+
+
+# --------------------------------------------------------------------------
+# damped_pseudoinverse
+
+
+def test_damped_pseudoinverse_is_exact_when_well_conditioned():
+    rng = np.random.default_rng(0)
+    J = with_singular_values(rng, np.array([900.0, 400.0, 200.0, 80.0, 30.0, 10.0]))
+    np.testing.assert_allclose(damped_pseudoinverse(J, 5.0, 3.0), np.linalg.pinv(J), rtol=1e-10, atol=1e-14)
+
+
+def test_damped_pseudoinverse_is_bounded_near_a_singularity():
+    rng = np.random.default_rng(1)
+    lam = 3.0
+    for s_min in (1e-12, 1e-6, 1e-3):
+        J = with_singular_values(rng, np.array([900.0, 400.0, 200.0, 80.0, 30.0, s_min]))
+        norm = np.linalg.norm(damped_pseudoinverse(J, 5.0, lam), 2)
+        assert norm <= 1.0 / (2.0 * lam) * (1.0 + 1e-6), (s_min, norm)
+    # The exact pseudoinverse would be 1 / s_min there.
+    assert np.linalg.norm(np.linalg.pinv(J), 2) > 900.0
+
+
+def test_damping_grows_continuously_below_the_threshold():
+    """The damping implied along the weakest direction, lambda^2 = s / gain - s^2,
+    is zero above the threshold, continuous at it, and grows to max_damping^2
+    as s_min -> 0; the gain is never above the exact 1 / s."""
+    rng = np.random.default_rng(2)
+    base = np.array([900.0, 400.0, 200.0, 80.0, 30.0])
+    U, _, Vt = np.linalg.svd(with_singular_values(rng, np.concatenate([base, [5.0]])), full_matrices=False)
+    threshold, lam = 5.0, 3.0
+    implied = []
+    for s_min in (6.0, 5.0 * (1 + 1e-9), 5.0 * (1 - 1e-9), 4.0, 2.0, 0.5, 1e-4):
+        J = (U * np.concatenate([base, [s_min]])) @ Vt
+        gain = float(U[:, 5] @ damped_pseudoinverse(J, threshold, lam).T @ Vt[5])
+        assert gain <= 1.0 / s_min * (1 + 1e-9)
+        implied.append(s_min / gain - s_min**2)
+    assert abs(implied[0]) < 1e-6 and abs(implied[1]) < 1e-6 and implied[2] < 1e-6
+    assert all(b > a for a, b in zip(implied[2:-1], implied[3:])), implied
+    assert implied[-1] == pytest.approx(lam**2, rel=1e-6)
+    singular = (U * np.concatenate([base, [0.0]])) @ Vt
+    np.testing.assert_allclose(damped_pseudoinverse(singular, threshold, lam) @ U[:, 5], 0.0, atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    J=hnp.arrays(
+        float, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=8), elements=st.floats(-1e4, 1e4)
+    ),
+    threshold=st.floats(1e-3, 1e3),
+    damping=st.floats(1e-3, 1e3),
+)
+def test_damped_pseudoinverse_is_finite_and_bounded(J, threshold, damping):
+    inv = damped_pseudoinverse(J, threshold, damping)
+    assert inv.shape == J.T.shape and np.all(np.isfinite(inv))
+    # Each gain s / (s^2 + lambda^2) is at most max(1/threshold, 1/damping) here.
+    assert np.linalg.norm(inv, 2) <= max(1.0 / threshold, 1.0 / damping) * (1.0 + 1e-6)
+
+
+def test_damped_pseudoinverse_of_degenerate_input_is_zero():
+    assert np.all(damped_pseudoinverse(np.zeros((4, 6)), 1.0, 1.0) == 0.0)
+    assert np.all(damped_pseudoinverse(np.full((4, 6), np.nan), 1.0, 1.0) == 0.0)
+    assert damped_pseudoinverse(np.zeros((0, 6)), 1.0, 1.0).shape == (6, 0)
+
+
+# --------------------------------------------------------------------------
+# limit_joint_velocity
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    qdot=hnp.arrays(float, 6, elements=st.floats(-1e6, 1e6)),
+    v_limit=hnp.arrays(float, 6, elements=st.floats(1e-3, 10.0)),
+)
+def test_limit_joint_velocity_keeps_direction_and_bounds(qdot, v_limit):
+    out = limit_joint_velocity(qdot, v_limit)
+    assert np.all(np.abs(out) <= v_limit)
+    if np.all(np.abs(qdot) <= v_limit):
+        np.testing.assert_array_equal(out, qdot)
+    else:
+        c = np.max(np.abs(qdot) / v_limit)
+        np.testing.assert_allclose(out, qdot / c, rtol=1e-12, atol=1e-12 * np.max(v_limit))
+        assert np.max(np.abs(out) / v_limit) == pytest.approx(1.0, rel=1e-12)
+
+
+def test_limit_joint_velocity_stops_on_non_finite():
+    assert np.all(limit_joint_velocity(np.array([1.0, np.nan, 0.0]), np.ones(3)) == 0.0)
+    assert np.all(limit_joint_velocity(np.array([1.0, np.inf, 0.0]), np.ones(3)) == 0.0)
+
+
+# --------------------------------------------------------------------------
+# servo_law
+
+
+def test_one_small_step_reduces_the_error_by_gain_dt(cam):
+    q_goal = Q0 + np.radians([0.3, -0.2, 0.25, 0.3, -0.2, 0.3])
+    y_ref, y = cam.y(q_goal), cam.y(Q0)
+    gain, dt = 1.5, 1e-3
+    qdot = servo_law(y, y_ref, np.zeros(16), np.ones(16, bool), cam.J(Q0), gain)
+    e0 = np.linalg.norm(y - y_ref)
+    e1 = np.linalg.norm(cam.y(Q0 + dt * qdot) - y_ref)
+    # First order: |e1| = (1 - gain dt) |e0|.
+    assert (e0 - e1) / (gain * dt * e0) == pytest.approx(1.0, abs=0.02)
+
+
+def test_reference_velocity_alone_is_realised(cam):
+    J = cam.J(Q0)
+    v = np.radians([2.0, -1.0, 3.0, 1.0, -2.0, 4.0])
+    ydot_ref = J @ v  # realisable by construction
+    y = cam.y(Q0)
+    qdot = servo_law(y, y, ydot_ref, np.ones(16, bool), J, 1.0, sigma_threshold=2.0, max_damping=2.0)
+    np.testing.assert_allclose(J @ qdot, ydot_ref, rtol=1e-9, atol=1e-9 * np.abs(ydot_ref).max())
+    np.testing.assert_allclose(qdot, v, rtol=1e-9)
+
+
+def test_classical_regulation_converges_with_the_true_jacobian(cam):
+    """Euler steps of q̇ = -λ J(q)⁺ (y - y*) from 3 deg per joint off the goal."""
+    q_goal = Q0 + np.radians([3.0, -3.0, 3.0, 3.0, -3.0, 3.0])
+    y_ref = cam.y(q_goal)
+    q = Q0.copy()
+    e0 = np.linalg.norm(cam.y(q) - y_ref)
+    for _ in range(250):
+        q = q + 0.05 * servo_law(cam.y(q), y_ref, np.zeros(16), np.ones(16, bool), cam.J(q), 1.0)
+    assert np.linalg.norm(cam.y(q) - y_ref) < 1e-4 * e0
+    np.testing.assert_allclose(q, q_goal, atol=1e-5)
+
+
+def test_invalid_rows_are_ignored(cam):
+    J, y = cam.J(Q0), cam.y(Q0)
+    y_ref = y + np.random.default_rng(4).normal(scale=5.0, size=16)
+    valid = np.ones(16, bool)
+    valid[[2, 3, 12, 13]] = False
+    y_nan = y.copy()
+    y_nan[[2, 3]] = np.nan
+    qdot = servo_law(y_nan, y_ref, np.zeros(16), valid, J, 0.8)
+    expected = -0.8 * np.linalg.pinv(J[valid]) @ (y - y_ref)[valid]
+    np.testing.assert_allclose(qdot, expected, rtol=1e-9)
+
+
+def test_image_speed_cap_scales_uniformly(cam):
+    J, y = cam.J(Q0), cam.y(Q0)
+    y_ref = y + np.random.default_rng(5).normal(scale=40.0, size=16)
+    free = servo_law(y, y_ref, np.zeros(16), np.ones(16, bool), J, 2.0)
+    speed_free = np.linalg.norm((J @ free).reshape(-1, 2), axis=1).max()
+    cap = 0.25 * speed_free
+    capped = servo_law(y, y_ref, np.zeros(16), np.ones(16, bool), J, 2.0, max_feature_speed_px_per_s=cap)
+    assert np.linalg.norm((J @ capped).reshape(-1, 2), axis=1).max() == pytest.approx(cap, rel=1e-9)
+    np.testing.assert_allclose(capped, 0.25 * free, rtol=1e-9)
+
+
+def test_no_usable_rows_gives_zero(cam):
+    J = cam.J(Q0)
+    assert np.all(servo_law(np.full(16, np.nan), np.zeros(16), np.zeros(16), np.ones(16, bool), J, 1.0) == 0.0)
+    assert np.all(servo_law(np.zeros(16), np.ones(16), np.zeros(16), np.zeros(16, bool), J, 1.0) == 0.0)
+
+
+def test_feature_error_rms():
+    pts = np.array([[0.0, 0.0], [3.0, 4.0], [np.nan, np.nan]])
+    assert feature_error_rms(pts, [True, True, False], np.zeros(6)) == pytest.approx(math.sqrt(12.5))
+    assert math.isnan(feature_error_rms(pts, [False, False, False], np.zeros(6)))
+
+
+# --------------------------------------------------------------------------
+# The LeafSystem
+
+V_LIMIT = np.array([2.0, 2.0, 3.0, 3.0, 3.0, 3.0])
+
+
+def estimate(J: np.ndarray, initialized: bool = True, row_valid: np.ndarray | None = None) -> JacobianEstimate:
+    rows = np.ones(J.shape[0], bool) if row_valid is None else row_valid
+    return JacobianEstimate(
+        J=J,
+        row_valid=rows if initialized else np.zeros(J.shape[0], bool),
+        initialized=initialized,
+        singular_values=np.zeros(0),
+        condition_number=1.0,
+        updates=0,
+        space="joint",
+        method="broyden",
+    )
+
+
+@pytest.fixture
+def rig(cam):
+    """A controller with every input fixed to a plausible TRACK situation."""
+    config = ServoControllerConfig(gain=1.2, settle_gain=0.4, sigma_threshold=2.0, max_damping=2.0)
+    ctrl = ServoController(6, N, config, V_LIMIT)
+    context = ctrl.CreateDefaultContext()
+    y = cam.y(Q0)
+    inputs = dict(
+        features=ImageFeatures(points=y.reshape(-1, 2), point_valid=np.ones(N, bool)),
+        jacobian=estimate(cam.J(Q0)),
+        reference_features=y + np.random.default_rng(6).normal(scale=3.0, size=16),
+        reference_velocity=np.random.default_rng(7).normal(scale=5.0, size=16),
+        phase=Phase.TRACK,
+        override_velocity=np.array([0.1, -0.2, 0.05, 0.0, 0.3, -0.1]),
+    )
+
+    def fix(**changes):
+        inputs.update(changes)
+        for name, value in inputs.items():
+            port = ctrl.GetInputPort(name)
+            if name in ("features", "jacobian"):
+                port.FixValue(context, AbstractValue.Make(value))
+            elif name == "phase":
+                port.FixValue(context, [float(value)])
+            else:
+                port.FixValue(context, np.asarray(value, dtype=float))
+        return ctrl.GetOutputPort("joint_velocity_command").Eval(context)
+
+    return ctrl, context, inputs, fix
+
+
+@pytest.mark.parametrize("phase", [Phase.PROBE, Phase.CALIBRATE])
+def test_supervisor_phases_pass_the_override_through(rig, phase):
+    _, _, inputs, fix = rig
+    np.testing.assert_array_equal(fix(phase=phase), inputs["override_velocity"])
+    fast = np.array([4.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+    np.testing.assert_allclose(fix(phase=phase, override_velocity=fast), fast / 2.0)  # joint 0 at its 2 rad/s
+    assert np.all(fix(phase=phase, override_velocity=[0.1, np.nan, 0, 0, 0, 0]) == 0.0)
+
+
+@pytest.mark.parametrize("phase", [Phase.TEACH, Phase.PLAN, Phase.DONE, Phase.FAILED, math.nan, 42.0])
+def test_other_phases_stop_the_arm(rig, phase):
+    _, _, _, fix = rig
+    assert np.all(fix(phase=phase) == 0.0)
+
+
+def test_track_runs_the_tracking_law(rig, cam):
+    _, _, inputs, fix = rig
+    out = fix(phase=Phase.TRACK)
+    expected = servo_law(
+        cam.y(Q0), inputs["reference_features"], inputs["reference_velocity"], np.ones(16, bool), cam.J(Q0), 1.2,
+        sigma_threshold=2.0, max_damping=2.0,
+    )
+    np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=1e-12)
+    assert np.any(out != 0.0)
+
+
+def test_settle_regulates_with_the_settle_gain(rig, cam):
+    _, _, inputs, fix = rig
+    out = fix(phase=Phase.SETTLE)
+    expected = -0.4 * np.linalg.pinv(cam.J(Q0)) @ (cam.y(Q0) - inputs["reference_features"])
+    np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=1e-9)
+
+
+def test_servo_stops_when_it_cannot_run_safely(rig, cam):
+    _, _, inputs, fix = rig
+    J = cam.J(Q0)
+    assert np.all(fix(jacobian=estimate(J, initialized=False)) == 0.0)
+    fix(jacobian=estimate(J))
+    bad_ref = inputs["reference_features"].copy()
+    bad_ref[0] = np.nan
+    assert np.all(fix(reference_features=bad_ref) == 0.0)
+    fix(reference_features=cam.y(Q0) + 1.0)
+    bad_vel = np.zeros(16)
+    bad_vel[5] = np.inf
+    assert np.all(fix(reference_velocity=bad_vel) == 0.0)
+    fix(reference_velocity=np.zeros(16))
+    J_nan = J.copy()
+    J_nan[4, 2] = np.nan
+    assert np.all(fix(jacobian=estimate(J_nan)) == 0.0)
+    fix(jacobian=estimate(J))
+    assert np.any(fix() != 0.0)
+
+
+def test_too_few_valid_points_stop_the_arm(rig, cam):
+    _, _, _, fix = rig
+    y = cam.y(Q0).reshape(-1, 2).copy()
+    valid = np.zeros(N, bool)
+    valid[:4] = True
+    y[~valid] = np.nan
+    assert np.any(fix(features=ImageFeatures(points=y, point_valid=valid)) != 0.0)  # 4: enough
+    valid[3] = False
+    y[3] = np.nan
+    assert np.all(fix(features=ImageFeatures(points=y, point_valid=valid)) == 0.0)  # 3: stop
+    # Valid points whose Jacobian rows are not initialised do not count either.
+    rows = np.ones(16, bool)
+    rows[:10] = False
+    all_seen = ImageFeatures(points=cam.y(Q0).reshape(-1, 2), point_valid=np.ones(N, bool))
+    assert np.all(fix(features=all_seen, jacobian=estimate(cam.J(Q0), row_valid=rows)) == 0.0)
+
+
+def test_feature_error_output(rig, cam):
+    ctrl, context, inputs, fix = rig
+    fix()
+    err = ctrl.GetOutputPort("feature_error_rms_px").Eval(context)[0]
+    d = (cam.y(Q0) - inputs["reference_features"]).reshape(-1, 2)
+    assert err == pytest.approx(math.sqrt(np.mean(np.sum(d**2, axis=1))))
+    fix(features=ImageFeatures(points=np.full((N, 2), np.nan), point_valid=np.zeros(N, bool)))
+    assert math.isnan(ctrl.GetOutputPort("feature_error_rms_px").Eval(context)[0])
+
+
+def test_output_ports_and_feedthrough():
+    ctrl = ServoController(6, N, ServoControllerConfig(), V_LIMIT)
+    names = [ctrl.get_input_port(i).get_name() for i in range(ctrl.num_input_ports())]
+    assert names == ["features", "jacobian", "reference_features", "reference_velocity", "phase", "override_velocity"]
+    err = ctrl.GetOutputPort("feature_error_rms_px").get_index()
+    cmd = ctrl.GetOutputPort("joint_velocity_command").get_index()
+    assert not ctrl.HasDirectFeedthrough(ctrl.GetInputPort("phase").get_index(), err)
+    assert ctrl.HasDirectFeedthrough(ctrl.GetInputPort("phase").get_index(), cmd)
