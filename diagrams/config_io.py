@@ -51,8 +51,9 @@ def _convert(value: Any, hint: Any, path: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: expected a number, got {_type_name(value)} {value!r}")
-        if not math.isfinite(value):
-            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
+        if math.isnan(value):
+            # inf is allowed: some limits use it for "none" (ranges are each config's own check).
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):

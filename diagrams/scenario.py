@@ -25,6 +25,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.common.eigen_geometry import AngleAxis
 
 from uvs.diagrams.config_io import ConfigError, from_mapping, require, to_mapping
+from uvs.diagrams.servo_config import ServoConfig
 from uvs.models import model_path
 
 BUILT_IN_SCENARIOS = ("case1", "case2")
@@ -46,7 +47,7 @@ class CameraConfig:
 
     width: int = 640
     height: int = 480
-    focal_px: tuple[float, float] = (340.0, 340.0)
+    focal_px: tuple[float, float] = (280.0, 280.0)
     principal_px: tuple[float, float] = (320.0, 240.0)
     supersampling: int = 2
     clip_near_m: float = 0.02
@@ -126,7 +127,7 @@ class TargetConfig:
     """The target model file and its pose in the world, X_WT."""
 
     model: str = "target.sdf"
-    pose: PoseConfig = field(default_factory=lambda: PoseConfig((0.40, 0.35, -0.55), (0.0, 0.0, 180.0)))
+    pose: PoseConfig = field(default_factory=lambda: PoseConfig((0.50, 0.45, -0.55), (0.0, 0.0, 180.0)))
 
     def validate(self, path: str) -> None:
         p = f"{path}." if path else ""
@@ -179,16 +180,17 @@ class Scenario:
     name: str = "custom"
     camera: CameraConfig = field(default_factory=CameraConfig)
     hand_eye: PoseConfig = field(default_factory=lambda: PoseConfig((0.06, 0.04, -0.10), (-8.0, 6.0, 15.0)))
-    # Looking straight down on the target from 1.05 m, with the target off centre
-    # (near pixel (140, 140) at f = 340 px) so that the start views of both paper
+    # Looking straight down on the target from 1.15 m, with the target off centre
+    # (near pixel (160, 160) at f = 280 px) so that the start views of both paper
     # cases still contain every mark.
     desired_camera: PoseConfig = field(
-        default_factory=lambda: PoseConfig((0.5559, -0.3088, 1.05), (180.0, 0.0, 0.0))
+        default_factory=lambda: PoseConfig((0.6571, -0.3286, 1.15), (180.0, 0.0, 0.0))
     )
     initial_offset: InitialOffsetConfig = field(default_factory=InitialOffsetConfig)
     target: TargetConfig = field(default_factory=TargetConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
     feature_noise_px: float = 0.0
     seed: int = 0
     visibility_margin_px: float = 3.0

@@ -142,7 +142,11 @@ class ArmCameraSimulation:
         return self._ik_cache["start"]
 
     def set_arm_positions(self, root_context: Context, q: np.ndarray) -> None:
-        """Puts the arm at rest at ``q`` and holds it there."""
+        """Puts the arm at rest at ``q`` and holds it there.
+
+        Args:
+            root_context: the root context of this Diagram or of one containing it.
+        """
         plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
         self.plant.SetPositions(plant_context, self.arm, q)
         self.plant.SetVelocities(plant_context, self.arm, np.zeros(self.num_joints))

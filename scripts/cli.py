@@ -17,9 +17,10 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    from uvs import demo, render
+    from uvs import demo, render, run
 
     render.add_parser(subparsers)
+    run.add_parser(subparsers)
     demo.add_parser(subparsers)
     return parser
 

@@ -42,7 +42,7 @@ class DetectorConfig:
     """
 
     min_chroma: float = 0.08
-    hue_tolerance_deg: float = 9.0
+    hue_tolerance_deg: float = 7.0
     min_area_px: int = 4
     min_point_solidity: float = 0.80
     min_edge_elongation: float = 2.5
@@ -235,7 +235,6 @@ class FeatureExtractor:
             d = pts - mid
             _, vecs = np.linalg.eigh((d * wts[:, None]).T @ d)
             axis = vecs[:, 1]
-            # Keep the centre on the new line, at the blob's extent midpoint.
             centre = mid + axis * float(((blob.centre - mid) @ axis))
         return np.array([centre - half * axis, centre + half * axis])
 

@@ -75,11 +75,13 @@ def test_built_in_cases_load_by_name_with_the_papers_offsets(name: str) -> None:
     straight, geodesic = PAPER_OFFSETS[name]
     assert np.linalg.norm(X_F1F0.translation()) == pytest.approx(straight, abs=5e-5)
     assert np.degrees(X_F1F0.rotation().ToAngleAxis().angle()) == pytest.approx(geodesic, abs=5e-3)
-    # The camera stand-off and field of view of DESIGN.md section 3 (640x480, f ~ 300-380 px).
+    # Near the stand-off and field of view DESIGN.md section 3 suggests (640x480, f ~ 300-380 px);
+    # the built-in cases use f = 280 px, a little wider, to fit a larger target (longer rig edges
+    # for the vanishing points) in every view.
     assert (scenario.camera.width, scenario.camera.height) == (640, 480)
-    assert 300.0 <= min(scenario.camera.focal_px) <= max(scenario.camera.focal_px) <= 380.0
+    assert 260.0 <= min(scenario.camera.focal_px) <= max(scenario.camera.focal_px) <= 380.0
     stand_off = np.linalg.norm((scenario.X_WT().inverse() @ scenario.X_WC_desired()).translation())
-    assert 1.0 <= stand_off <= 1.3
+    assert 1.0 <= stand_off <= 1.4  # 1.15 m above the plate, seen off centre
     # A non-trivial hand-eye transform: several cm of offset and a tilt.
     assert np.linalg.norm(scenario.X_FC().translation()) > 0.05
     assert np.degrees(scenario.X_FC().rotation().ToAngleAxis().angle()) > 5.0
@@ -120,6 +122,13 @@ CUSTOM_YAML = """\
       rotvec_deg: [8.0, -6.0, 25.0]
     feature_noise_px: 0.7
     seed: 12345
+    desired_camera:
+      xyz_m: [0.5559, -0.3088, 1.05]
+      rpy_deg: [180.0, 0.0, 0.0]
+    target:
+      pose:
+        xyz_m: [0.40, 0.35, -0.55]
+        rpy_deg: [0.0, 0.0, 180.0]
 """
 
 

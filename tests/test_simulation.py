@@ -219,6 +219,8 @@ def test_a_custom_scenario_is_rendered_with_its_own_camera_and_mount(tmp_path: P
             camera: {width: 800, height: 600, focal_px: [420.0, 410.0], principal_px: [395.5, 310.25]}
             hand_eye: {xyz_m: [0.05, -0.03, -0.08], rpy_deg: [5.0, -4.0, 20.0]}
             initial_offset: {xyz_mm: [-120.0, 60.0, 40.0], rotvec_deg: [8.0, -6.0, 25.0]}
+            desired_camera: {xyz_m: [0.5559, -0.3088, 1.05], rpy_deg: [180.0, 0.0, 0.0]}
+            target: {pose: {xyz_m: [0.40, 0.35, -0.55], rpy_deg: [0.0, 0.0, 180.0]}}
             """
         )
     )

@@ -6,7 +6,7 @@ name: case1
 camera:
   width: 640
   height: 480
-  focal_px: [340.0, 340.0]        # ~86 x 70 deg field of view
+  focal_px: [280.0, 280.0]        # ~98 x 81 deg field of view (wide angle)
   principal_px: [320.0, 240.0]
 hand_eye:                          # camera pose C in the tool frame F (X_FC)
   xyz_m: [0.06, 0.04, -0.10]
@@ -19,10 +19,10 @@ seed: 0
 
 # Scene (simulator side) -------------------------------------------------------
 desired_camera:                    # camera pose in the target frame at the taught image
-  xyz_m: [0.5559, -0.3088, 1.05]   # 1.05 m above the plate, target seen off centre
+  xyz_m: [0.6571, -0.3286, 1.15]   # 1.15 m above the plate, target seen off centre
   rpy_deg: [180.0, 0.0, 0.0]       # looking straight down
 target:
   model: target.sdf
   pose:                            # X_WT: on the floor, 0.55 m below the arm's base
-    xyz_m: [0.40, 0.35, -0.55]
+    xyz_m: [0.50, 0.45, -0.55]
     rpy_deg: [0.0, 0.0, 180.0]

@@ -1,0 +1,265 @@
+"""Runs one servo task to its end and measures it (the engine of ``uvs run``)."""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import EventStatus
+
+from uvs.diagrams.metrics import (
+    PREPARATION_PHASES,
+    frame_path_metrics,
+    phase_mask,
+    pose_errors,
+    servo_segment,
+)
+from uvs.diagrams.scenario import Scenario
+from uvs.diagrams.servo_config import ServoConfig
+from uvs.diagrams.servo_diagram import ServoLoop, build_servo_loop
+from uvs.systems.phase import Phase
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """When a run counts as converged (the metrics' definition, DESIGN.md §6)."""
+
+    translation_m: float = 0.5e-3
+    rotation_deg: float = 0.05
+
+
+@dataclass
+class RunLog:
+    """Time series of one run, sampled at the control rate."""
+
+    t: np.ndarray
+    q: np.ndarray  # (T, n)
+    v: np.ndarray  # (T, n)
+    features: np.ndarray  # (T, N, 2), NaN where invalid
+    feature_valid: np.ndarray  # (T, N)
+    reference: np.ndarray  # (T, N, 2)
+    phase: np.ndarray  # (T,)
+    error_rms_px: np.ndarray  # (T,)
+    command: np.ndarray  # (T, n)
+    X_WF: list[RigidTransform] = field(default_factory=list)
+    X_WC: list[RigidTransform] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    """What a run measured, the JSON report and the logs behind it."""
+
+    report: dict
+    log: RunLog
+    loop: ServoLoop
+
+
+def _read_log(loop: ServoLoop, context) -> RunLog:
+    logs = {name: logger.FindLog(context) for name, logger in loop.loggers.items()}
+    n = loop.simulation.num_joints
+    N = loop.taught_features.num_points
+    t = logs["joint_state"].sample_times()
+    T = len(t)
+
+    def data(name: str, rows: int) -> np.ndarray:
+        d = logs[name].data().T
+        return d[:T] if len(d) >= T else np.vstack([d, np.full((T - len(d), rows), np.nan)])
+
+    js = data("joint_state", 2 * n)
+    feats = data("features", 3 * N)
+    sim = loop.simulation
+    plant_context = sim.plant.CreateDefaultContext()
+    X_WF, X_WC = [], []
+    for q in js[:, :n]:
+        sim.plant.SetPositions(plant_context, sim.arm, q)
+        X_WF.append(sim.tool_frame.CalcPoseInWorld(plant_context))
+        X_WC.append(sim.camera_frame.CalcPoseInWorld(plant_context))
+    return RunLog(
+        t=t,
+        q=js[:, :n],
+        v=js[:, n:],
+        features=feats[:, : 2 * N].reshape(T, N, 2),
+        feature_valid=feats[:, 2 * N :] > 0.5,
+        reference=data("reference", 2 * N).reshape(T, N, 2),
+        phase=data("phase", 1)[:, 0],
+        error_rms_px=data("error_rms_px", 1)[:, 0],
+        command=data("command", n),
+        X_WF=X_WF,
+        X_WC=X_WC,
+    )
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolerances) -> dict:
+    """The metrics of DESIGN.md §6 from a run's log (ground truth side)."""
+    X_WF1 = scenario.X_WF_desired()
+    X_WC1 = scenario.X_WC_desired()
+    out: dict = {}
+    if len(log.t) == 0:
+        return out
+    servo = servo_segment(log.phase)
+    prep = np.flatnonzero(phase_mask(log.phase, PREPARATION_PHASES))
+    tool = frame_path_metrics([log.X_WF[i] for i in servo], X_WF1)
+    camera = frame_path_metrics([log.X_WC[i] for i in servo], X_WC1)
+    prep_tool = frame_path_metrics([log.X_WF[i] for i in prep], X_WF1)
+    prep_camera = frame_path_metrics([log.X_WC[i] for i in prep], X_WC1)
+    t_err, r_err = pose_errors(log.X_WF[-1], X_WF1)
+    ct_err, cr_err = pose_errors(log.X_WC[-1], X_WC1)
+    start_t, start_r = pose_errors(scenario.X_WF_start(), X_WF1)
+    out.update(
+        ee_path_length_m=_finite(tool.path_length_m),
+        ee_rotation_traveled_deg=_finite(tool.rotation_traveled_deg),
+        camera_path_length_m=_finite(camera.path_length_m),
+        camera_rotation_traveled_deg=_finite(camera.rotation_traveled_deg),
+        straight_line_m=_finite(tool.straight_line_m),
+        geodesic_deg=_finite(tool.geodesic_deg),
+        camera_straight_line_m=_finite(camera.straight_line_m),
+        camera_geodesic_deg=_finite(camera.geodesic_deg),
+        ee_path_ratio=_finite(tool.path_ratio),
+        ee_rotation_ratio=_finite(tool.rotation_ratio),
+        camera_path_ratio=_finite(camera.path_ratio),
+        camera_rotation_ratio=_finite(camera.rotation_ratio),
+        scenario_straight_line_m=start_t,
+        scenario_geodesic_deg=start_r,
+        final_translation_error_m=t_err,
+        final_rotation_error_deg=r_err,
+        final_camera_translation_error_m=ct_err,
+        final_camera_rotation_error_deg=cr_err,
+        final_feature_error_rms_px=_finite(float(log.error_rms_px[-1])),
+        preparation_motion={
+            "ee_path_length_m": _finite(prep_tool.path_length_m),
+            "ee_rotation_traveled_deg": _finite(prep_tool.rotation_traveled_deg),
+            "camera_path_length_m": _finite(prep_camera.path_length_m),
+            "camera_rotation_traveled_deg": _finite(prep_camera.rotation_traveled_deg),
+        },
+    )
+    return out
+
+
+def run_servo_task(
+    scenario: Scenario,
+    method: str,
+    config: ServoConfig | None = None,
+    meshcat=None,
+    tolerances: Tolerances = Tolerances(),
+    progress: Callable[[str], None] | None = None,
+    progress_every_s: float = 1.0,
+) -> RunResult:
+    """Builds the closed loop, runs it until the Supervisor stops it, and measures it.
+
+    A run that raises inside the simulation still returns (and its report says
+    why it stopped): nothing measured is lost.
+
+    Args:
+        scenario: the task.
+        method: "ibuvs", "ibuvs-c" or "ibuvs-r".
+        config: servo settings (default: the scenario's ``servo`` section).
+        meshcat: a Meshcat to visualise and record into, or None.
+        tolerances: the pose errors below which a done run counts as converged.
+        progress: called with a one-line status now and then (e.g. print).
+        progress_every_s: simulated seconds between progress lines.
+    """
+    wall0 = time.perf_counter()
+    loop = build_servo_loop(scenario, method, config, meshcat=meshcat)
+    context = loop.diagram.CreateDefaultContext()
+    loop.simulation.set_arm_positions(context, loop.simulation.start_positions())
+    supervisor_context = loop.supervisor.GetMyContextFromRoot(context)
+
+    simulator = Simulator(loop.diagram, context)
+    simulator.set_publish_every_time_step(False)
+
+    def monitor(root_context) -> EventStatus:
+        status = loop.supervisor.get_status(loop.supervisor.GetMyContextFromRoot(root_context))
+        if status.phase.stopped:
+            return EventStatus.ReachedTermination(loop.supervisor, f"supervisor: {status.phase.name.lower()}")
+        return EventStatus.Succeeded()
+
+    simulator.set_monitor(monitor)
+    visualizer = None
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer
+
+        visualizer = next(
+            (s for s in loop.simulation.diagram.GetSystems() if isinstance(s, MeshcatVisualizer)), None
+        )
+        if visualizer is not None:
+            visualizer.StartRecording(False)
+    error: str | None = None
+    time_limit = loop.config.supervisor.time_limit_s + 1.0
+    last_phase = None
+    build_s = time.perf_counter() - wall0
+    run_wall0 = time.perf_counter()
+    try:
+        simulator.Initialize()
+        while context.get_time() < time_limit:
+            result = simulator.AdvanceTo(min(context.get_time() + progress_every_s, time_limit))
+            status = loop.supervisor.get_status(supervisor_context)
+            if progress is not None:
+                rms = float(loop.controller.GetOutputPort("feature_error_rms_px").Eval(
+                    loop.controller.GetMyContextFromRoot(context))[0])
+                phase = status.phase.name.lower()
+                mark = "" if phase == last_phase else " <-"
+                progress(f"{method:>7} t={context.get_time():6.2f} s  {phase:<9} feature error {rms:8.3f} px{mark}")
+                last_phase = phase
+            if result.reason() == result.ReturnReason.kReachedTerminationCondition or status.phase.stopped:
+                break
+    except Exception as exc:  # noqa: BLE001 - any failure must still produce a report
+        error = f"{type(exc).__name__}: {exc}"
+        traceback.print_exc()
+    run_wall_s = time.perf_counter() - run_wall0
+    if visualizer is not None:
+        visualizer.StopRecording()
+        visualizer.PublishRecording()
+
+    status = loop.supervisor.get_status(supervisor_context)
+    log = _read_log(loop, context)
+    sim_time = float(context.get_time())
+    report = {
+        "method": method,
+        "scenario": scenario.name,
+        "converged": False,
+        "failure": None,
+        "phase": status.phase.name.lower(),
+    }
+    report.update(measure(loop, log, scenario, tolerances))
+    if error is not None:
+        report["failure"] = f"simulation error: {error}"
+    elif status.phase == Phase.FAILED:
+        report["failure"] = status.reason
+    elif status.phase != Phase.DONE:
+        report["failure"] = f"stopped in {status.phase.name.lower()} at the time limit ({time_limit:g} s)"
+    if report["failure"] is None:
+        report["converged"] = bool(
+            report.get("final_translation_error_m", math.inf) <= tolerances.translation_m
+            and report.get("final_rotation_error_deg", math.inf) <= tolerances.rotation_deg
+        )
+        if not report["converged"]:
+            report["failure"] = None
+            report["note"] = (
+                "the image converged but the pose error is above tolerance "
+                f"({tolerances.translation_m * 1000:g} mm, {tolerances.rotation_deg:g} deg)"
+            )
+    report.update(
+        tolerances={"translation_m": tolerances.translation_m, "rotation_deg": tolerances.rotation_deg,
+                    "feature_rms_px": loop.config.supervisor.converged_rms_px},
+        sim_time_s=sim_time,
+        wall_time_s=time.perf_counter() - wall0,
+        build_time_s=build_s,
+        real_time_factor=sim_time / run_wall_s if run_wall_s > 0 else None,
+        phase_durations_s=status.phase_durations(sim_time),
+        calibration_angles_deg=list(status.calibration_angles_deg),
+        hand_eye_rank=status.hand_eye_rank or None,
+        plan_requests=status.plan_requests,
+        events=list(status.events),
+        control_rate_hz=loop.config.rate_hz,
+    )
+    return RunResult(report=report, log=log, loop=loop)

@@ -1,0 +1,38 @@
+"""The servo systems' settings: the ``servo:`` section of a scenario."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from uvs.diagrams.config_io import require
+from uvs.systems.feature_detector import DetectorConfig
+from uvs.systems.jacobian_estimator import JacobianEstimatorConfig
+from uvs.systems.servo_controller import ServoControllerConfig
+from uvs.systems.supervision import SupervisorConfig
+from uvs.systems.trajectory_generator import TrajectoryGeneratorConfig
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Settings of the servo systems (the ``servo:`` section of a scenario).
+
+    Attributes:
+        rate_hz: control and camera sampling rate.
+        detector, jacobian, controller, planner, supervisor: the systems' configs.
+    """
+
+    rate_hz: float = 20.0
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    jacobian: JacobianEstimatorConfig = field(default_factory=JacobianEstimatorConfig)
+    controller: ServoControllerConfig = field(default_factory=ServoControllerConfig)
+    planner: TrajectoryGeneratorConfig = field(
+        default_factory=lambda: TrajectoryGeneratorConfig(max_image_speed_px_per_s=40.0, min_duration_s=3.0)
+    )
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    def validate(self, path: str = "servo") -> None:
+        require(1.0 <= self.rate_hz <= 200.0, f"{path}.rate_hz", f"must be in [1, 200] Hz, got {self.rate_hz}")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz

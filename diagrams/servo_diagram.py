@@ -1,0 +1,190 @@
+"""The closed loop: the simulated arm and camera, and the servo systems around them.
+
+::
+
+  arm_camera_simulation ── color_image ──> FeatureDetector ── features ──┬──> HomographyEstimator ──┐
+        ^        └─ joint_state ──────────────┬───────────────────────┐  │    (ibuvs-c/r)            v
+        │                                     v                       v  v                   TrajectoryGenerator
+  joint_velocity_command <── ServoController <── JacobianEstimator   Supervisor ── plan_request ──┘   │
+        (track: J+ (ydot* - gain (y - y*)))  <── reference y*, ydot* ───────────────────────────────┘
+                                              <── phase, override_velocity (probe, calibration) ── Supervisor
+
+Only the simulation reads ground truth (K, the camera mount, the target, poses);
+the servo systems read images, joint states, the arm's own model and the taught
+image. Loggers record what the metrics and figures need.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource, LogVectorOutput, VectorLogSink
+
+from uvs.diagrams.scenario import Scenario
+from uvs.diagrams.servo_config import ServoConfig
+from uvs.diagrams.simulation import ArmCameraSimulation, build_simulation
+from uvs.systems.feature_detector import FeatureDetector
+from uvs.systems.feature_vectorizer import FeatureVectorizer
+from uvs.systems.features import ImageFeatures
+from uvs.systems.homography_estimator import HomographyEstimator
+from uvs.systems.jacobian_estimator import JacobianEstimator
+from uvs.systems.robot_kinematics import RobotKinematics
+from uvs.systems.servo_controller import ServoController
+from uvs.systems.supervision import METHODS
+from uvs.systems.supervisor import Supervisor
+from uvs.systems.trajectory_generator import TrajectoryGenerator
+
+FRAME_OF_METHOD = {"ibuvs-c": "camera", "ibuvs-r": "tool"}
+
+
+@dataclass
+class ServoLoop:
+    """The closed-loop Diagram and handles into it."""
+
+    diagram: Diagram
+    simulation: ArmCameraSimulation
+    method: str
+    config: ServoConfig
+    detector: FeatureDetector
+    supervisor: Supervisor
+    jacobian_estimator: JacobianEstimator
+    controller: ServoController
+    generator: TrajectoryGenerator | None
+    homography_estimator: HomographyEstimator | None
+    loggers: dict[str, VectorLogSink]
+    taught_features: ImageFeatures
+
+
+def teach(simulation: ArmCameraSimulation, detector: FeatureDetector) -> ImageFeatures:
+    """"Teach by showing": the features the camera sees with the arm at the desired pose.
+
+    Renders in a scratch context (the run's own context is untouched); noise, if
+    configured, is drawn as for a frame at time -1 s.
+    """
+    context = simulation.diagram.CreateDefaultContext()
+    simulation.set_arm_positions(context, simulation.desired_positions())
+    context.SetTime(-1.0)
+    image = simulation.diagram.GetOutputPort("color_image").Eval(context)
+    detector_context = detector.CreateDefaultContext()
+    detector_context.SetTime(-1.0)
+    detector.get_input_port().FixValue(detector_context, image)
+    return detector.get_output_port().Eval(detector_context)
+
+
+def build_servo_loop(
+    scenario: Scenario, method: str, config: ServoConfig | None = None, meshcat=None
+) -> ServoLoop:
+    """The full closed loop for one scenario and method ("ibuvs", "ibuvs-c", "ibuvs-r")."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    config = config or scenario.servo
+    period = config.period_s
+    simulation = build_simulation(scenario, meshcat=meshcat, control_period_s=period)
+    builder = DiagramBuilder()
+    sim = builder.AddSystem(simulation.diagram)
+    size = (scenario.camera.width, scenario.camera.height)
+    # The detector knows the marks' colours; the servo side never sees geometry.
+    appearance = simulation.target.appearance()
+    detector = builder.AddSystem(
+        FeatureDetector(appearance, size, config.detector, scenario.feature_noise_px, scenario.seed)
+    )
+    detector.set_name("feature_detector")
+    builder.Connect(sim.GetOutputPort("color_image"), detector.get_input_port())
+    taught = teach(simulation, detector)
+    num_points = taught.num_points
+
+    taught_source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(taught)))
+    taught_source.set_name("taught_image_features")
+    kinematics = RobotKinematics(scenario.robot.model)
+
+    estimator = builder.AddSystem(JacobianEstimator(kinematics, num_points, config.jacobian, period))
+    estimator.set_name("jacobian_estimator")
+    controller = builder.AddSystem(
+        ServoController(kinematics.num_joints, num_points, config.controller, kinematics.v_limit)
+    )
+    controller.set_name("servo_controller")
+    supervisor = builder.AddSystem(Supervisor(method, kinematics, num_points, config.supervisor, period))
+    supervisor.set_name("supervisor")
+
+    features = detector.GetOutputPort("features")
+    joint_state = sim.GetOutputPort("joint_state")
+    phase = supervisor.GetOutputPort("phase")
+    builder.Connect(features, estimator.GetInputPort("features"))
+    builder.Connect(joint_state, estimator.GetInputPort("joint_state"))
+    builder.Connect(phase, estimator.GetInputPort("phase"))
+
+    builder.Connect(features, controller.GetInputPort("features"))
+    builder.Connect(estimator.GetOutputPort("jacobian"), controller.GetInputPort("jacobian"))
+    builder.Connect(phase, controller.GetInputPort("phase"))
+    builder.Connect(supervisor.GetOutputPort("override_velocity"), controller.GetInputPort("override_velocity"))
+    builder.Connect(controller.GetOutputPort("joint_velocity_command"), sim.GetInputPort("joint_velocity_command"))
+
+    builder.Connect(features, supervisor.GetInputPort("features"))
+    builder.Connect(taught_source.get_output_port(), supervisor.GetInputPort("desired_features"))
+    builder.Connect(joint_state, supervisor.GetInputPort("joint_state"))
+    builder.Connect(estimator.GetOutputPort("jacobian"), supervisor.GetInputPort("jacobian"))
+    builder.Connect(controller.GetOutputPort("feature_error_rms_px"), supervisor.GetInputPort("feature_error_rms_px"))
+
+    generator = homographies = None
+    if method in FRAME_OF_METHOD:
+        homographies = builder.AddSystem(HomographyEstimator())
+        homographies.set_name("homography_estimator")
+        builder.Connect(features, homographies.GetInputPort("current_features"))
+        builder.Connect(taught_source.get_output_port(), homographies.GetInputPort("desired_features"))
+        planner = config.planner
+        if planner.update_period_s != period:
+            planner = replace(planner, update_period_s=period)
+        generator = builder.AddSystem(TrajectoryGenerator(num_points, FRAME_OF_METHOD[method], planner))
+        generator.set_name("trajectory_generator")
+        builder.Connect(homographies.GetOutputPort("homography"), generator.GetInputPort("homography"))
+        builder.Connect(
+            homographies.GetOutputPort("infinite_homography"), generator.GetInputPort("infinite_homography")
+        )
+        builder.Connect(taught_source.get_output_port(), generator.GetInputPort("desired_features"))
+        builder.Connect(supervisor.GetOutputPort("hand_eye_term"), generator.GetInputPort("hand_eye_term"))
+        builder.Connect(supervisor.GetOutputPort("plan_request"), generator.GetInputPort("plan_request"))
+        builder.Connect(generator.GetOutputPort("plan_status"), supervisor.GetInputPort("plan_status"))
+        reference = generator.GetOutputPort("reference_features")
+        reference_velocity = generator.GetOutputPort("reference_velocity")
+    else:
+        # Classical IBUVS regulates onto the taught image.
+        ref = builder.AddSystem(ConstantVectorSource(np.asarray(taught.points, dtype=float).reshape(-1)))
+        ref.set_name("taught_reference")
+        zero = builder.AddSystem(ConstantVectorSource(np.zeros(2 * num_points)))
+        zero.set_name("zero_reference_velocity")
+        reference, reference_velocity = ref.get_output_port(), zero.get_output_port()
+    builder.Connect(reference, controller.GetInputPort("reference_features"))
+    builder.Connect(reference_velocity, controller.GetInputPort("reference_velocity"))
+
+    vectorizer = builder.AddSystem(FeatureVectorizer(num_points))
+    vectorizer.set_name("feature_vectorizer")
+    builder.Connect(features, vectorizer.get_input_port())
+    loggers = {
+        "joint_state": LogVectorOutput(joint_state, builder, period),
+        "features": LogVectorOutput(vectorizer.get_output_port(), builder, period),
+        "reference": LogVectorOutput(reference, builder, period),
+        "phase": LogVectorOutput(phase, builder, period),
+        "error_rms_px": LogVectorOutput(controller.GetOutputPort("feature_error_rms_px"), builder, period),
+        "command": LogVectorOutput(controller.GetOutputPort("joint_velocity_command"), builder, period),
+    }
+    for name, logger in loggers.items():
+        logger.set_name(f"log_{name}")
+    diagram = builder.Build()
+    diagram.set_name(f"uvs_{method}")
+    return ServoLoop(
+        diagram=diagram,
+        simulation=simulation,
+        method=method,
+        config=config,
+        detector=detector,
+        supervisor=supervisor,
+        jacobian_estimator=estimator,
+        controller=controller,
+        generator=generator,
+        homography_estimator=homographies,
+        loggers=loggers,
+        taught_features=taught,
+    )
