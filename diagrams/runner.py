@@ -63,7 +63,7 @@ class RunResult:
 def _read_log(loop: ServoLoop, context) -> RunLog:
     logs = {name: logger.FindLog(context) for name, logger in loop.loggers.items()}
     n = loop.simulation.num_joints
-    N = loop.taught_features.num_points
+    N = loop.taught_servo_features.num_points
     t = logs["joint_state"].sample_times()
     T = len(t)
 
@@ -153,6 +153,7 @@ def run_servo_task(
     tolerances: Tolerances = Tolerances(),
     progress: Callable[[str], None] | None = None,
     progress_every_s: float = 1.0,
+    camera: str = "rendered",
 ) -> RunResult:
     """Builds the closed loop, runs it until the Supervisor stops it, and measures it.
 
@@ -167,15 +168,15 @@ def run_servo_task(
         tolerances: the pose errors below which a done run counts as converged.
         progress: called with a one-line status now and then (e.g. print).
         progress_every_s: simulated seconds between progress lines.
+        camera: "rendered" or "ideal" (the exact-projection stand-in, see build_servo_loop).
     """
     wall0 = time.perf_counter()
-    loop = build_servo_loop(scenario, method, config, meshcat=meshcat)
+    loop = build_servo_loop(scenario, method, config, meshcat=meshcat, camera=camera)
     context = loop.diagram.CreateDefaultContext()
     loop.simulation.set_arm_positions(context, loop.simulation.start_positions())
     supervisor_context = loop.supervisor.GetMyContextFromRoot(context)
 
     simulator = Simulator(loop.diagram, context)
-    simulator.set_publish_every_time_step(False)
 
     def monitor(root_context) -> EventStatus:
         status = loop.supervisor.get_status(loop.supervisor.GetMyContextFromRoot(root_context))
@@ -229,6 +230,7 @@ def run_servo_task(
         "converged": False,
         "failure": None,
         "phase": status.phase.name.lower(),
+        "camera": camera,
     }
     report.update(measure(loop, log, scenario, tolerances))
     if error is not None:

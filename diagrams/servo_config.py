@@ -18,10 +18,14 @@ class ServoConfig:
 
     Attributes:
         rate_hz: control and camera sampling rate.
+        plan_off_plane: also plan (plane + parallax) and track the rig-edge
+            midpoints; False tracks the plane marks only and adds the midpoints
+            when settling.
         detector, jacobian, controller, planner, supervisor: the systems' configs.
     """
 
     rate_hz: float = 20.0
+    plan_off_plane: bool = False
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     jacobian: JacobianEstimatorConfig = field(default_factory=JacobianEstimatorConfig)
     controller: ServoControllerConfig = field(default_factory=ServoControllerConfig)

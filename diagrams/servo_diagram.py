@@ -28,8 +28,9 @@ from uvs.diagrams.servo_config import ServoConfig
 from uvs.diagrams.simulation import ArmCameraSimulation, build_simulation
 from uvs.systems.feature_detector import FeatureDetector
 from uvs.systems.feature_vectorizer import FeatureVectorizer
-from uvs.systems.features import ImageFeatures
+from uvs.systems.features import ImageFeatures, servo_features
 from uvs.systems.homography_estimator import HomographyEstimator
+from uvs.systems.ideal_feature_camera import IdealFeatureCamera
 from uvs.systems.jacobian_estimator import JacobianEstimator
 from uvs.systems.robot_kinematics import RobotKinematics
 from uvs.systems.servo_controller import ServoController
@@ -56,6 +57,7 @@ class ServoLoop:
     homography_estimator: HomographyEstimator | None
     loggers: dict[str, VectorLogSink]
     taught_features: ImageFeatures
+    taught_servo_features: ImageFeatures
 
 
 def teach(simulation: ArmCameraSimulation, detector: FeatureDetector) -> ImageFeatures:
@@ -71,13 +73,31 @@ def teach(simulation: ArmCameraSimulation, detector: FeatureDetector) -> ImageFe
     detector_context = detector.CreateDefaultContext()
     detector_context.SetTime(-1.0)
     detector.get_input_port().FixValue(detector_context, image)
-    return detector.get_output_port().Eval(detector_context)
+    return detector.GetOutputPort("features").Eval(detector_context)
+
+
+def teach_ideal(simulation: ArmCameraSimulation, camera: IdealFeatureCamera) -> ImageFeatures:
+    """The taught features with the ideal stand-in camera (at the desired pose, time -1 s)."""
+    context = simulation.diagram.CreateDefaultContext()
+    simulation.set_arm_positions(context, simulation.desired_positions())
+    camera_context = camera.CreateDefaultContext()
+    camera_context.SetTime(-1.0)
+    camera.GetInputPort("X_WC").FixValue(camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(context))
+    return camera.GetOutputPort("features").Eval(camera_context)
 
 
 def build_servo_loop(
-    scenario: Scenario, method: str, config: ServoConfig | None = None, meshcat=None
+    scenario: Scenario, method: str, config: ServoConfig | None = None, meshcat=None, camera: str = "rendered"
 ) -> ServoLoop:
-    """The full closed loop for one scenario and method ("ibuvs", "ibuvs-c", "ibuvs-r")."""
+    """The full closed loop for one scenario and method ("ibuvs", "ibuvs-c", "ibuvs-r").
+
+    Args:
+        camera: "rendered" (RenderEngineVtk image + FeatureDetector, the product) or
+            "ideal" (IdealFeatureCamera: exact projections with the scenario's noise, a
+            labelled stand-in for fast studies; the servo systems are the same).
+    """
+    if camera not in ("rendered", "ideal"):
+        raise ValueError(f"camera must be 'rendered' or 'ideal', got {camera!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     config = config or scenario.servo
@@ -86,37 +106,55 @@ def build_servo_loop(
     builder = DiagramBuilder()
     sim = builder.AddSystem(simulation.diagram)
     size = (scenario.camera.width, scenario.camera.height)
-    # The detector knows the marks' colours; the servo side never sees geometry.
-    appearance = simulation.target.appearance()
-    detector = builder.AddSystem(
-        FeatureDetector(appearance, size, config.detector, scenario.feature_noise_px, scenario.seed)
-    )
-    detector.set_name("feature_detector")
-    builder.Connect(sim.GetOutputPort("color_image"), detector.get_input_port())
-    taught = teach(simulation, detector)
+    if camera == "rendered":
+        # The detector knows the marks' colours; the servo side never sees geometry.
+        appearance = simulation.target.appearance()
+        detector = builder.AddSystem(
+            FeatureDetector(appearance, size, config.detector, scenario.feature_noise_px, scenario.seed)
+        )
+        detector.set_name("feature_detector")
+        builder.Connect(sim.GetOutputPort("color_image"), detector.get_input_port())
+        taught = teach(simulation, detector)
+    else:
+        X_WT = scenario.X_WT()
+        target = simulation.target
+        segments_W = X_WT.multiply(target.edge_endpoints_T().reshape(-1, 3).T).T
+        detector = builder.AddSystem(
+            IdealFeatureCamera(
+                scenario.camera.intrinsics(), X_WT.multiply(target.plane_points_T().T).T, segments_W,
+                target.segment_directions(), size, scenario.feature_noise_px, scenario.seed,
+            )
+        )
+        detector.set_name("ideal_feature_camera (stand-in)")
+        builder.Connect(sim.GetOutputPort("X_WC"), detector.GetInputPort("X_WC"))
+        taught = teach_ideal(simulation, detector)
     num_points = taught.num_points
+    taught_servo = servo_features(taught)
+    # The servo regulates the plane marks and the rig edges' midpoints (depth structure).
+    num_servo = taught_servo.num_points
 
     taught_source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(taught)))
     taught_source.set_name("taught_image_features")
     kinematics = RobotKinematics(scenario.robot.model)
 
-    estimator = builder.AddSystem(JacobianEstimator(kinematics, num_points, config.jacobian, period))
+    estimator = builder.AddSystem(JacobianEstimator(kinematics, num_servo, config.jacobian, period))
     estimator.set_name("jacobian_estimator")
     controller = builder.AddSystem(
-        ServoController(kinematics.num_joints, num_points, config.controller, kinematics.v_limit)
+        ServoController(kinematics.num_joints, num_servo, config.controller, kinematics.v_limit)
     )
     controller.set_name("servo_controller")
     supervisor = builder.AddSystem(Supervisor(method, kinematics, num_points, config.supervisor, period))
     supervisor.set_name("supervisor")
 
     features = detector.GetOutputPort("features")
+    servo = detector.GetOutputPort("servo_features")
     joint_state = sim.GetOutputPort("joint_state")
     phase = supervisor.GetOutputPort("phase")
-    builder.Connect(features, estimator.GetInputPort("features"))
+    builder.Connect(servo, estimator.GetInputPort("features"))
     builder.Connect(joint_state, estimator.GetInputPort("joint_state"))
     builder.Connect(phase, estimator.GetInputPort("phase"))
 
-    builder.Connect(features, controller.GetInputPort("features"))
+    builder.Connect(servo, controller.GetInputPort("features"))
     builder.Connect(estimator.GetOutputPort("jacobian"), controller.GetInputPort("jacobian"))
     builder.Connect(phase, controller.GetInputPort("phase"))
     builder.Connect(supervisor.GetOutputPort("override_velocity"), controller.GetInputPort("override_velocity"))
@@ -137,7 +175,12 @@ def build_servo_loop(
         planner = config.planner
         if planner.update_period_s != period:
             planner = replace(planner, update_period_s=period)
-        generator = builder.AddSystem(TrajectoryGenerator(num_points, FRAME_OF_METHOD[method], planner))
+        generator = builder.AddSystem(
+            TrajectoryGenerator(
+                num_points, FRAME_OF_METHOD[method], planner, num_off_plane=taught.num_segments,
+                plan_off_plane=config.plan_off_plane,
+            )
+        )
         generator.set_name("trajectory_generator")
         builder.Connect(homographies.GetOutputPort("homography"), generator.GetInputPort("homography"))
         builder.Connect(
@@ -146,22 +189,23 @@ def build_servo_loop(
         builder.Connect(taught_source.get_output_port(), generator.GetInputPort("desired_features"))
         builder.Connect(supervisor.GetOutputPort("hand_eye_term"), generator.GetInputPort("hand_eye_term"))
         builder.Connect(supervisor.GetOutputPort("plan_request"), generator.GetInputPort("plan_request"))
+        builder.Connect(features, generator.GetInputPort("current_features"))
         builder.Connect(generator.GetOutputPort("plan_status"), supervisor.GetInputPort("plan_status"))
         reference = generator.GetOutputPort("reference_features")
         reference_velocity = generator.GetOutputPort("reference_velocity")
     else:
         # Classical IBUVS regulates onto the taught image.
-        ref = builder.AddSystem(ConstantVectorSource(np.asarray(taught.points, dtype=float).reshape(-1)))
+        ref = builder.AddSystem(ConstantVectorSource(np.asarray(taught_servo.points, dtype=float).reshape(-1)))
         ref.set_name("taught_reference")
-        zero = builder.AddSystem(ConstantVectorSource(np.zeros(2 * num_points)))
+        zero = builder.AddSystem(ConstantVectorSource(np.zeros(2 * num_servo)))
         zero.set_name("zero_reference_velocity")
         reference, reference_velocity = ref.get_output_port(), zero.get_output_port()
     builder.Connect(reference, controller.GetInputPort("reference_features"))
     builder.Connect(reference_velocity, controller.GetInputPort("reference_velocity"))
 
-    vectorizer = builder.AddSystem(FeatureVectorizer(num_points))
+    vectorizer = builder.AddSystem(FeatureVectorizer(num_servo))
     vectorizer.set_name("feature_vectorizer")
-    builder.Connect(features, vectorizer.get_input_port())
+    builder.Connect(servo, vectorizer.get_input_port())
     loggers = {
         "joint_state": LogVectorOutput(joint_state, builder, period),
         "features": LogVectorOutput(vectorizer.get_output_port(), builder, period),
@@ -187,4 +231,5 @@ def build_servo_loop(
         homography_estimator=homographies,
         loggers=loggers,
         taught_features=taught,
+        taught_servo_features=taught_servo,
     )

@@ -39,12 +39,17 @@ def _shade_phases(ax, t: np.ndarray, phase: np.ndarray) -> None:
             start = i
 
 
-def image_trajectories(log: RunLog, desired: np.ndarray, image_size: tuple[int, int], path: Path, title: str) -> None:
-    """Executed feature paths (solid) and the planned reference (dashed), in the image plane."""
+def image_trajectories(
+    log: RunLog, desired: np.ndarray, image_size: tuple[int, int], path: Path, title: str, num_marks: int
+) -> None:
+    """Executed feature paths (solid) and the planned reference (dashed), in the image plane.
+
+    Points are the servo features: ``num_marks`` plane marks (P<i>) then rig-edge midpoints (E<j>).
+    """
     fig, ax = plt.subplots(figsize=(8, 6.2))
     track = np.rint(log.phase).astype(int) == int(Phase.TRACK)
     servo = servo_segment(log.phase)
-    colours = plt.cm.tab10(np.linspace(0, 1, max(desired.shape[0], 1)))
+    colours = plt.cm.tab20(np.linspace(0, 1, max(desired.shape[0], 1)))
     for i, c in enumerate(colours):
         ax.plot(log.features[:, i, 0], log.features[:, i, 1], color=c, lw=0.6, alpha=0.35)
         if servo.size:
@@ -57,7 +62,8 @@ def image_trajectories(log: RunLog, desired: np.ndarray, image_size: tuple[int, 
         if first.size:
             ax.plot(*log.features[first[0], i], "o", color=c, ms=5)
         ax.plot(*desired[i], "*", color=c, ms=11, mec="k", mew=0.5)
-        ax.annotate(f"P{i}", desired[i], textcoords="offset points", xytext=(5, 5), fontsize=7)
+        ax.annotate(f"P{i}" if i < num_marks else f"E{i - num_marks}", desired[i], textcoords="offset points",
+                    xytext=(5, 5), fontsize=7)
     w, h = image_size
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
@@ -129,12 +135,12 @@ def write_run_figures(result, scenario, out: Path) -> list[Path]:
     title = f"{scenario.name} / {result.report['method']}: " + (
         "converged" if result.report["converged"] else f"not converged ({result.report.get('failure') or result.report.get('note', '')})"
     )
-    desired = np.asarray(result.loop.taught_features.points)
+    desired = np.asarray(result.loop.taught_servo_features.points)
     size = (scenario.camera.width, scenario.camera.height)
     paths = [out / "image_trajectories.png", out / "paths_3d.png", out / "errors.png"]
     if len(log.t) == 0:
         return []
-    image_trajectories(log, desired, size, paths[0], title)
+    image_trajectories(log, desired, size, paths[0], title, result.loop.taught_features.num_points)
     paths_3d(log, scenario.X_WF_desired(), scenario.X_WC_desired(), paths[1], title)
     errors_over_time(log, scenario.X_WF_desired(), paths[2], title)
     return paths

@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from pydrake.common.value import Value
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, ValueProducer
 from pydrake.systems.sensors import ImageRgba8U
 
 from uvs.models.target_model import MarkAppearance
-from uvs.systems.features import ImageFeatures
+from uvs.systems.features import ImageFeatures, servo_features
 
 # Opponent colour axes: adding grey to a colour moves it along neither.
 _OPP = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2.0)], [np.sqrt(6.0)]])
@@ -310,9 +310,11 @@ def add_feature_noise(features: ImageFeatures, sigma_px: float, rng: np.random.G
 class FeatureDetector(LeafSystem):
     """Colour image in, identified pixel features (with a validity mask) out.
 
-    Input ``image`` (ImageRgba8U); output ``features`` (ImageFeatures), computed
-    when evaluated and cached until the image changes, so all systems sampling
-    at one instant share one detection.
+    Input ``image`` (ImageRgba8U); outputs ``features`` (ImageFeatures: plane
+    marks and rig edges) and ``servo_features`` (the point features the servo
+    regulates, see ``servo_features``). The detection is computed when first
+    evaluated and cached until the image changes, so all systems sampling at
+    one instant share one detection.
 
     Args:
         appearance: the marks' identities and colours (TargetModel.appearance()).
@@ -338,20 +340,31 @@ class FeatureDetector(LeafSystem):
         self._noise = float(noise_px)
         self._seed = int(seed)
         width, height = image_size
-        self.DeclareAbstractInputPort("image", Value(ImageRgba8U(width, height)))
+        self._image = self.DeclareAbstractInputPort("image", Value(ImageRgba8U(width, height)))
         empty = self._extractor.detect(np.zeros((height, width, 3), dtype=np.uint8))
+        # One detection per image, shared by both outputs.
+        self._detection = self.DeclareCacheEntry(
+            "detection",
+            ValueProducer(allocate=lambda: Value(empty), calc=self._calc_detection),
+            prerequisites_of_calc={self._image.ticket(), self.time_ticket()},
+        )
+        deps = {self._detection.ticket()}
         self.DeclareAbstractOutputPort(
-            "features", lambda: Value(empty), self._calc, {self.all_input_ports_ticket(), self.time_ticket()}
+            "features", lambda: Value(empty), lambda c, o: o.set_value(self._detection.Eval(c)), deps
+        )
+        self.DeclareAbstractOutputPort(
+            "servo_features", lambda: Value(servo_features(empty)),
+            lambda c, o: o.set_value(servo_features(self._detection.Eval(c))), deps,
         )
 
     @property
     def extractor(self) -> FeatureExtractor:
         return self._extractor
 
-    def _calc(self, context, output) -> None:
-        image = self.get_input_port(0).Eval(context)
+    def _calc_detection(self, context, value) -> None:
+        image = self._image.Eval(context)
         features = self._extractor.detect(np.asarray(image.data))
         if self._noise > 0.0:
-            rng = np.random.default_rng([self._seed, int(round(context.get_time() * 1e6))])
+            rng = np.random.default_rng([self._seed, int(round(context.get_time() * 1e6)) % (1 << 63)])
             features = add_feature_noise(features, self._noise, rng)
-        output.set_value(features)
+        value.set_value(features)

@@ -77,3 +77,19 @@ class ImageFeatures:
     def homogeneous_points(self) -> np.ndarray:
         """(N, 3) homogeneous pixels [u, v, 1] (NaN rows where invalid)."""
         return np.hstack([self.points, np.ones((self.num_points, 1))])
+
+
+def servo_features(features: ImageFeatures) -> ImageFeatures:
+    """The point features the servo regulates: the plane marks, then the rig edges' midpoints.
+
+    Each edge has an identity of its own (its colour), so its midpoint is a
+    point feature like a mark, but off the plane: it gives the image the depth
+    structure a plane alone lacks (a tilt and a sideways shift of the camera
+    look alike on a distant plane). Invalid edges give invalid points.
+    """
+    mid = features.segments.mean(axis=1)
+    return ImageFeatures(
+        points=np.vstack([features.points, mid]),
+        point_valid=np.concatenate([features.point_valid, features.segment_valid]),
+        image_size=features.image_size,
+    )

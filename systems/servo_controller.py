@@ -368,12 +368,16 @@ class ServoController(LeafSystem):
             ydot_ref = np.asarray(self._reference_velocity.Eval(context), dtype=float)
         else:
             ydot_ref = np.zeros_like(y_ref)
-        if not (np.all(np.isfinite(y_ref)) and np.all(np.isfinite(ydot_ref))):
+        if y_ref.shape != y.shape or ydot_ref.shape != y.shape:
             return zero
+        # A NaN reference means "no reference for this point" (e.g. a rig point not
+        # planned): the point is left out, as an invalid feature is.
         rows = (
             np.repeat(np.asarray(features.point_valid, dtype=bool), 2)
             & np.asarray(estimate.row_valid, dtype=bool)
             & np.isfinite(y)
+            & np.isfinite(y_ref)
+            & np.isfinite(ydot_ref)
         )
         point_ok = rows.reshape(-1, 2).all(axis=1)
         rows = np.repeat(point_ok, 2)  # a point is used with both rows or not at all

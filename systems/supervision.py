@@ -426,10 +426,11 @@ class SupervisorLogic:
         """(signed angle, predicted margin): the calibration rotation about ``axis`` that keeps
         the features in view, predicted linearly from the estimated Jacobian."""
         cfg = self.config
-        J = np.asarray(inp.jacobian.J)
+        y0 = state.y_start.points
+        # The Jacobian's first rows are the plane marks (servo features list them first).
+        J = np.asarray(inp.jacobian.J)[: 2 * len(y0)]
         qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, np.concatenate([axis, np.zeros(3)]))
         dy = (J @ qdot).reshape(-1, 2)  # px per rad
-        y0 = state.y_start.points
         best = (0.0, -math.inf)
         for sign in (1.0, -1.0):
             reach = 0.0

@@ -139,6 +139,7 @@ class _GeneratorState:
 
     last_request: float = 0.0
     plan: ImageTrajectoryPlan | None = None
+    rows: np.ndarray | None = None  # output point index of each planned point
     plan_id: int = 0
     start_time: float = math.nan
     duration: float = math.nan
@@ -202,13 +203,34 @@ class TrajectoryGenerator(LeafSystem):
         num_points: int,
         frame: Literal["camera", "tool"] = "camera",
         config: TrajectoryGeneratorConfig | None = None,
+        num_off_plane: int = 0,
+        plan_off_plane: bool = True,
     ) -> None:
+        """
+        Args:
+            num_points: N, plane marks (planned by eq. 12 / eq. 20).
+            frame: "camera" (IBUVS-C) or "tool" (IBUVS-R).
+            config: playback settings.
+            num_off_plane: M > 0 also plans the M rig-edge midpoints (plane +
+                parallax; they need the ``current_features`` input), and the
+                references then cover the servo features (``servo_features``):
+                the N marks followed by the M midpoints. An edge invalid in the
+                desired or current image at plan time gets a NaN reference.
+            plan_off_plane: False leaves the off-plane references NaN while a plan
+                plays (the servo then tracks the plane marks only) and holds them at
+                the desired midpoints once it has ended (for settling).
+        """
         super().__init__()
         if frame not in ("camera", "tool"):
             raise ValueError(f"frame must be 'camera' (IBUVS-C, eq. 12) or 'tool' (IBUVS-R, eq. 20), got {frame!r}")
         if int(num_points) < 1:
             raise ValueError("num_points must be at least 1")
-        self._n = int(num_points)
+        self._n_plane = int(num_points)
+        self._m = int(num_off_plane)
+        if self._m < 0:
+            raise ValueError("num_off_plane must be >= 0")
+        self._n = self._n_plane + self._m
+        self._plan_off_plane = bool(plan_off_plane)
         self._frame = frame
         self._config = config or TrajectoryGeneratorConfig()
         nan33 = np.full((3, 3), np.nan)
@@ -216,8 +238,9 @@ class TrajectoryGenerator(LeafSystem):
         self._H_inf = self.DeclareAbstractInputPort("infinite_homography", AbstractValue.Make(nan33.copy()))
         self._desired = self.DeclareAbstractInputPort("desired_features", AbstractValue.Make(_features_model()))
         self._hand_eye = self.DeclareAbstractInputPort(
-            "hand_eye_term", AbstractValue.Make(np.zeros((self._n, 3)))
+            "hand_eye_term", AbstractValue.Make(np.zeros((self._n_plane, 3)))
         )
+        self._current = self.DeclareAbstractInputPort("current_features", AbstractValue.Make(_features_model()))
         self._request = self.DeclareVectorInputPort("plan_request", 1)
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(_GeneratorState()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
@@ -258,31 +281,51 @@ class TrajectoryGenerator(LeafSystem):
 
     def _desired_features(self, context) -> ImageFeatures:
         desired = self._desired.Eval(context)
-        if desired.num_points != self._n:
-            raise ValueError(f"desired_features has {desired.num_points} points, the generator was built for {self._n}")
+        if desired.num_points != self._n_plane or (self._m and desired.num_segments != self._m):
+            raise ValueError(
+                f"desired_features has {desired.num_points} points and {desired.num_segments} edges, the "
+                f"generator was built for {self._n_plane} points and {self._m} off-plane points"
+            )
         return desired
 
-    def _freeze(self, context) -> ImageTrajectoryPlan:
-        """A new plan from the present inputs (raises ValueError if impossible)."""
+    def _freeze(self, context) -> tuple[ImageTrajectoryPlan, np.ndarray]:
+        """A new plan from the present inputs, and the output point of each planned point
+        (raises ValueError if impossible)."""
         for port in (self._H, self._H_inf, self._desired):
             if not port.HasValue(context):
                 raise ValueError(f"input port {port.get_name()} is not connected")
         desired = self._desired_features(context)
         if not np.all(desired.point_valid):
             bad = np.flatnonzero(~np.asarray(desired.point_valid))
-            raise ValueError(f"desired features {bad.tolist()} are invalid; the plan needs all {self._n}")
+            raise ValueError(f"desired features {bad.tolist()} are invalid; the plan needs all {self._n_plane}")
         x = None
         if self._frame == "tool":
             if not self._hand_eye.HasValue(context):
                 raise ValueError("input port hand_eye_term is not connected (needed for frame='tool')")
             x = np.asarray(self._hand_eye.Eval(context), dtype=float)
-        return make_trajectory_plan(
+        rows = np.arange(self._n_plane)
+        off = {}
+        if self._m and self._plan_off_plane:
+            if not self._current.HasValue(context):
+                raise ValueError("input port current_features is not connected (needed for off-plane points)")
+            current = self._current.Eval(context)
+            use = np.flatnonzero(np.asarray(desired.segment_valid) & np.asarray(current.segment_valid))
+            if use.size:
+                off = dict(
+                    p_desired_off_plane=desired.segments[use].mean(axis=1),
+                    p_current_off_plane=current.segments[use].mean(axis=1),
+                )
+                rows = np.concatenate([rows, self._n_plane + use])
+        plan = make_trajectory_plan(
             np.asarray(self._H.Eval(context), dtype=float),
             np.asarray(self._H_inf.Eval(context), dtype=float),
             desired.points,
             x,
             max_rotation_deg=self._config.max_rotation_deg,
+            **off,
         )
+        rows.setflags(write=False)
+        return plan, rows
 
     def _update(self, context, state) -> None:
         old: _GeneratorState = context.get_abstract_state(self._state_index).get_value()
@@ -293,7 +336,7 @@ class TrajectoryGenerator(LeafSystem):
             new = replace(old, last_request=request)
         else:
             try:
-                plan = self._freeze(context)
+                plan, rows = self._freeze(context)
                 duration = plan_duration(plan, self._config)
             except ValueError as e:
                 new = replace(
@@ -303,6 +346,7 @@ class TrajectoryGenerator(LeafSystem):
                 new = _GeneratorState(
                     last_request=request,
                     plan=plan,
+                    rows=rows,
                     plan_id=old.plan_id + 1,
                     start_time=float(context.get_time()),
                     duration=float(duration),
@@ -326,22 +370,33 @@ class TrajectoryGenerator(LeafSystem):
     def _state(self, context) -> _GeneratorState:
         return context.get_abstract_state(self._state_index).get_value()
 
+    def _desired_servo_points(self, context) -> np.ndarray:
+        desired = self._desired_features(context)
+        points = desired.points
+        if self._m:
+            points = np.vstack([points, np.where(desired.segment_valid[:, None], desired.segments.mean(axis=1), np.nan)])
+        return points
+
     def _calc_reference(self, context, output) -> None:
         st = self._state(context)
         if st.plan is None:
-            y = self._desired_features(context).points
+            y = self._desired_servo_points(context)
         else:
-            y = st.plan.evaluate_at(self._s(st, context.get_time())[0])
+            s, _ = self._s(st, context.get_time())
+            y = np.full((self._n, 2), np.nan)
+            if s >= 1.0 and not self._plan_off_plane:
+                y = self._desired_servo_points(context)
+            y[st.rows] = st.plan.evaluate_at(s)
         output.SetFromVector(np.asarray(y, dtype=float).reshape(-1))
 
     def _calc_velocity(self, context, output) -> None:
         st = self._state(context)
-        ydot = np.zeros(2 * self._n)
+        ydot = np.zeros((self._n, 2))
         if st.plan is not None:
             s, ds_dt = self._s(st, context.get_time())
-            if ds_dt != 0.0:
-                ydot = (st.plan.derivative_at(s) * ds_dt).reshape(-1)
-        output.SetFromVector(ydot)
+            ydot = np.full((self._n, 2), np.nan)
+            ydot[st.rows] = st.plan.derivative_at(s) * ds_dt
+        output.SetFromVector(ydot.reshape(-1))
 
     def _status(self, st: _GeneratorState, t: float) -> PlanStatus:
         s, _ = self._s(st, t)

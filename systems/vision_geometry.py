@@ -61,6 +61,7 @@ __all__ = [
     "make_trajectory_plan",
     "max_image_speed",
     "normalize_infinite_homography",
+    "off_plane_parallax",
     "plan_camera_trajectory",
     "plan_tool_trajectory",
     "rotation_angle_deg",
@@ -887,6 +888,38 @@ class ImageTrajectoryPlan:
         return out_p, out_dp
 
 
+def _epipole_and_inverse_depths(Hs: np.ndarray, A: np.ndarray, P1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``H - H_inf = e w^T`` (rank 1): e ~ K t (the translation's image) and, per plane
+    point, ``w^T P1_i`` (its inverse depth at the desired pose, in e's units)."""
+    U, S, Vt = np.linalg.svd(Hs - A)
+    e = U[:, 0] * S[0]
+    return e, Vt[0] @ P1
+
+
+def off_plane_parallax(H_inf: ArrayLike, e: ArrayLike, p_desired: ArrayLike, p_current: ArrayLike) -> np.ndarray:
+    """Parallax coefficients kappa_j with ``P0_j ~ H_inf P1_j + kappa_j e`` (least squares).
+
+    For a point off the plane of H, ``(z0/z1) P0 = H_inf P1 + K t / z1``, and
+    ``K t / z1`` is the epipole ``e`` (from ``H - H_inf = e w^T``) times the
+    point's inverse depth in e's units: kappa_j plays the role ``w^T P1_i``
+    plays for plane points, so the plan of eq. 12 / 20 extends to it.
+
+    Raises:
+        ValueError: when a point lies on the epipolar line through the epipole
+            direction (kappa undetermined) or inputs are not finite.
+    """
+    A = _as_matrix(H_inf, "H_inf")
+    e = _as_float_array(e, "e").reshape(3)
+    P1 = _homogeneous(_as_pixels(p_desired, "p_desired")).T
+    P0 = _homogeneous(_as_pixels(p_current, "p_current")).T
+    a = np.cross(P0.T, (A @ P1).T)  # (M, 3)
+    d = np.cross(P0.T, e[None, :])  # (M, 3)
+    den = np.sum(d * d, axis=1)
+    if np.any(den < 1e-18 * max(float(e @ e), 1e-300) * np.sum(P0.T**2, axis=1)):
+        raise ValueError("an off-plane point lies on the epipole direction: its parallax is undetermined")
+    return -np.sum(a * d, axis=1) / den
+
+
 @_value_errors
 def make_trajectory_plan(
     H: ArrayLike,
@@ -895,6 +928,8 @@ def make_trajectory_plan(
     x: ArrayLike | None = None,
     *,
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG,
+    p_desired_off_plane: ArrayLike | None = None,
+    p_current_off_plane: ArrayLike | None = None,
 ) -> ImageTrajectoryPlan:
     """Freeze an image-space plan: eq. 12 (``x`` None) or eq. 20 (``x`` given).
 
@@ -915,6 +950,10 @@ def make_trajectory_plan(
         x: (N, 3) hand-eye term from ``estimate_hand_eye_term`` for the tool
             frame, or None for the camera frame.
         max_rotation_deg: refuse rotations beyond this angle.
+        p_desired_off_plane, p_current_off_plane: (M, 2) desired and current
+            pixels of points off H's plane (e.g. on the edge rig), planned too
+            (plane + parallax, see ``off_plane_parallax``); the plan's points are
+            then the N plane points followed by these M.
 
     Raises:
         ValueError: non-finite or degenerate H / H_inf, bad shapes, no points,
@@ -938,8 +977,30 @@ def make_trajectory_plan(
     pp = _PrincipalPower.of(A, max_rotation_deg)
     P1 = _homogeneous(p1).T  # (3, N)
     xT = xx.T.copy()
-    b = Hs @ P1 + xT
-    c = (A - Hs) @ P1 + (A - np.eye(3)) @ xT
+    h = Hs @ P1  # the current image of each point, scaled z0 / z1
+    if (p_desired_off_plane is None) != (p_current_off_plane is None):
+        raise ValueError("give both p_desired_off_plane and p_current_off_plane, or neither")
+    if p_desired_off_plane is not None:
+        q1 = _as_pixels(p_desired_off_plane, "p_desired_off_plane")
+        q0 = _as_pixels(p_current_off_plane, "p_current_off_plane")
+        if q0.shape != q1.shape:
+            raise ValueError(f"off-plane points: {q1.shape[0]} desired but {q0.shape[0]} current")
+        e, w_plane = _epipole_and_inverse_depths(Hs, A, P1)
+        kappa = off_plane_parallax(A, e, q1, q0)
+        Q1 = _homogeneous(q1).T
+        h = np.hstack([h, A @ Q1 + np.outer(e, kappa)])
+        if frame == "tool":
+            # x_i = K R_CF p_FCo / z1_i: one vector g scaled by each point's inverse depth,
+            # which is what the parallax coefficient measures (w_i for plane points).
+            g = (xT @ w_plane) / float(w_plane @ w_plane)
+            xT = np.hstack([xT, np.outer(g, kappa)])
+        else:
+            xT = np.hstack([xT, np.zeros((3, q1.shape[0]))])
+        xx = xT.T.copy()
+        P1 = np.hstack([P1, Q1])
+        p1 = np.vstack([p1, q1])
+    b = h + xT
+    c = A @ P1 - h + (A - np.eye(3)) @ xT
     Wb = Wc = None
     if pp.V is not None:
         Wb = pp.V_inv @ b

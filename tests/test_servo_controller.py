@@ -356,13 +356,25 @@ def test_servo_stops_when_it_cannot_run_safely(rig, cam):
     J = cam.J(Q0)
     assert np.all(fix(jacobian=estimate(J, initialized=False)) == 0.0)
     fix(jacobian=estimate(J))
-    bad_ref = inputs["reference_features"].copy()
-    bad_ref[0] = np.nan
-    assert np.all(fix(reference_features=bad_ref) == 0.0)
+    # A NaN reference leaves its point out (a point without a plan); with no reference
+    # left at all the arm stops.
+    ref = inputs["reference_features"].copy()
+    one_out = ref.copy()
+    one_out[0] = np.nan
+    without_p0 = fix(reference_features=one_out)
+    assert np.any(without_p0 != 0.0)
+    # ... exactly as if point 0 were not seen.
+    fix(reference_features=ref)
+    valid = np.ones(N, bool)
+    valid[0] = False
+    unseen = fix(features=ImageFeatures(points=cam.y(Q0).reshape(-1, 2), point_valid=valid))
+    np.testing.assert_allclose(without_p0, unseen, rtol=1e-12, atol=1e-15)
+    fix(features=ImageFeatures(points=cam.y(Q0).reshape(-1, 2), point_valid=np.ones(N, bool)))
+    assert np.all(fix(reference_features=np.full(16, np.nan)) == 0.0)
     fix(reference_features=cam.y(Q0) + 1.0)
     bad_vel = np.zeros(16)
     bad_vel[5] = np.inf
-    assert np.all(fix(reference_velocity=bad_vel) == 0.0)
+    assert np.any(fix(reference_velocity=bad_vel) != 0.0)  # point 2 left out, the rest still servo
     fix(reference_velocity=np.zeros(16))
     J_nan = J.copy()
     J_nan[4, 2] = np.nan

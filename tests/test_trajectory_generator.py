@@ -102,6 +102,7 @@ def test_ports_are_named() -> None:
         "infinite_homography",
         "desired_features",
         "hand_eye_term",
+        "current_features",
         "plan_request",
     ]
     assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] == [
