@@ -58,6 +58,12 @@ class RunResult:
     report: dict
     log: RunLog
     loop: ServoLoop
+    context: object = None  # the root context at the end of the run
+
+    def final_command(self) -> np.ndarray:
+        """The joint-velocity command the controller gives in the final state."""
+        controller_context = self.loop.controller.GetMyContextFromRoot(self.context)
+        return np.asarray(self.loop.controller.GetOutputPort("joint_velocity_command").Eval(controller_context))
 
 
 def _read_log(loop: ServoLoop, context) -> RunLog:
@@ -264,4 +270,4 @@ def run_servo_task(
         events=list(status.events),
         control_rate_hz=loop.config.rate_hz,
     )
-    return RunResult(report=report, log=log, loop=loop)
+    return RunResult(report=report, log=log, loop=loop, context=context)

@@ -71,7 +71,8 @@ def image_trajectories(
     ax.set_xlabel("u [px]")
     ax.set_ylabel("v [px]")
     ax.set_title(f"{title}\nimage plane: o start, * desired; thin: probe/calibration")
-    ax.legend(loc="lower right", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -101,7 +102,8 @@ def paths_3d(log: RunLog, X_WF1, X_WC1, path: Path, title: str) -> None:
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - half, centre[2] + half)
     ax.set_title(f"{title}\n3-D paths (servo phases bold; probe/calibration thin)")
-    ax.legend(fontsize=8, loc="upper left")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -164,8 +164,8 @@ class FeatureExtractor:
             labels[rows[ok], cols[ok]] = best[ok]
         return labels, opp
 
-    def _blobs(self, labels: np.ndarray, opp: np.ndarray, k: int) -> list[_Blob]:
-        rows, cols = np.nonzero(labels == k)
+    def _blobs(self, labels: np.ndarray, opp: np.ndarray, k: int, rows: np.ndarray, cols: np.ndarray) -> list[_Blob]:
+        """Blobs of class k, given the rows and columns of its pixels."""
         r = self.config.weight_radius_px
         h, w = labels.shape
         # Work in the bounding box of this colour only.
@@ -257,11 +257,16 @@ class FeatureExtractor:
         point_valid = np.zeros(self.num_points, dtype=bool)
         segments = np.full((self.num_segments, 2, 2), np.nan)
         segment_valid = np.zeros(self.num_segments, dtype=bool)
-        present = set(np.unique(labels[labels >= 0]).tolist())
+        # One pass over the labelled pixels, grouped by class (a scan per class is slow).
+        rows, cols = np.nonzero(labels >= 0)
+        classes = labels[rows, cols]
+        order = np.argsort(classes, kind="stable")
+        rows, cols, classes = rows[order], cols[order], classes[order]
+        starts = np.searchsorted(classes, np.arange(len(self._classes) + 1))
         for k, cls in enumerate(self._classes):
-            if k not in present:
+            if starts[k] == starts[k + 1]:
                 continue
-            blobs = self._blobs(labels, opp, k)
+            blobs = self._blobs(labels, opp, k, rows[starts[k]:starts[k + 1]], cols[starts[k]:starts[k + 1]])
             if cls.points:
                 (index,) = cls.points
                 # A second sizeable blob of the same colour makes the identity ambiguous.

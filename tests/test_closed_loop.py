@@ -1,0 +1,136 @@
+"""The closed loop: IBUVS, IBUVS-C and IBUVS-R in the full Diagram, measured against ground truth.
+
+Fast tests use the IdealFeatureCamera stand-in (exact projections, no rendering) so the
+servo systems themselves are checked in seconds; the tests marked ``slow`` run the
+product: the rendered eye-in-hand camera and the FeatureDetector.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uvs.diagrams.runner import run_servo_task
+from uvs.diagrams.scenario import load_scenario
+from uvs.diagrams.servo_diagram import build_servo_loop
+from uvs.run import save_run
+
+HERE = Path(__file__).resolve().parent
+OTHER = HERE / "scenarios" / "other_camera_and_mount.yaml"
+
+# What the servo side may be wired to: its own systems, the taught image, the camera's
+# image and the joint state. Ground truth (X_WF, X_WC, the plant's poses) never.
+SERVO_SYSTEMS = {
+    "feature_detector",
+    "jacobian_estimator",
+    "servo_controller",
+    "supervisor",
+    "homography_estimator",
+    "trajectory_generator",
+    "taught_image_features",
+    "taught_reference",
+    "zero_reference_velocity",
+}
+ALLOWED_SIMULATION_OUTPUTS = {"color_image", "joint_state"}
+
+
+def with_servo(scenario, **changes):
+    """A scenario with some servo settings changed, e.g. supervisor__time_limit_s=3."""
+    servo = scenario.servo
+    for key, value in changes.items():
+        part, field = key.split("__")
+        servo = dataclasses.replace(servo, **{part: dataclasses.replace(getattr(servo, part), **{field: value})})
+    return dataclasses.replace(scenario, servo=servo)
+
+
+def ideal_run(name: str, method: str, **servo_changes):
+    scenario = load_scenario(name)
+    # Exact features have no detection floor: settle to 0.01 px (the default 0.05 px suits rendering).
+    scenario = with_servo(scenario, supervisor__converged_rms_px=0.01, **servo_changes)
+    return scenario, run_servo_task(scenario, method, camera="ideal")
+
+
+@pytest.mark.parametrize("method", ["ibuvs", "ibuvs-c", "ibuvs-r"])
+@pytest.mark.parametrize("scenario", ["case2", str(OTHER)])
+def test_servo_side_is_wired_to_images_and_joint_states_only(method: str, scenario: str) -> None:
+    loop = build_servo_loop(load_scenario(scenario), method)
+    sim_name = loop.simulation.diagram.get_name()
+    seen = set()
+    for (sink, in_index), (source, out_index) in loop.diagram.connection_map().items():
+        if sink.get_name() not in SERVO_SYSTEMS:
+            continue
+        seen.add(sink.get_name())
+        src_port = source.get_output_port(out_index).get_name()
+        where = f"{sink.get_name()}.{sink.get_input_port(in_index).get_name()} <- {source.get_name()}.{src_port}"
+        if source.get_name() == sim_name:
+            assert src_port in ALLOWED_SIMULATION_OUTPUTS, where
+        else:
+            assert source.get_name() in SERVO_SYSTEMS, where
+    assert {"feature_detector", "jacobian_estimator", "servo_controller", "supervisor"} <= seen
+    # The taught image is what the camera saw at the desired pose, nothing else.
+    assert loop.taught_features.point_valid.all() and loop.taught_features.segment_valid.all()
+
+
+@pytest.mark.parametrize("name", ["case1", "case2"])
+@pytest.mark.parametrize("method, frame", [("ibuvs-c", "camera"), ("ibuvs-r", "ee")])
+def test_planned_methods_take_the_shortest_path_with_ideal_features(name: str, method: str, frame: str) -> None:
+    _, result = ideal_run(name, method)
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    # The planned frame travels its straight line and geodesic (1.0 is the physical limit).
+    assert r[f"{frame}_path_ratio"] <= 1.02
+    assert r[f"{frame}_rotation_ratio"] <= 1.02
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    # The straight line is the paper's displacement (0.2872 m, 61.64 deg / 0.4153 m, 103.92 deg).
+    if frame == "ee":
+        assert r["straight_line_m"] == pytest.approx(r["scenario_straight_line_m"], abs=1e-3)
+        assert r["geodesic_deg"] == pytest.approx(r["scenario_geodesic_deg"], abs=0.05)
+
+
+def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
+    # Case I: it converges, along a much longer path than the planned methods.
+    _, result = ideal_run("case1", "ibuvs")
+    r = result.report
+    assert r["converged"], r["failure"]
+    assert r["camera_path_ratio"] > 1.3 and r["ee_path_ratio"] > 1.3
+    # Case II (104 deg): the paper reports it failing; the run must stop safely and say why.
+    _, result = ideal_run("case2", "ibuvs")
+    r = result.report
+    assert not r["converged"]
+    assert r["failure"]
+    assert np.all(result.final_command() == 0.0)  # stopped: zero command from then on
+
+
+@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+def test_another_camera_and_mount_work_with_no_code_change(method: str) -> None:
+    scenario, result = ideal_run(str(OTHER), method)
+    r = result.report
+    assert scenario.camera.focal_px == (300.0, 292.0) and r["scenario"] == "other_camera_and_mount"
+    assert r["converged"], r["failure"] or r.get("note")
+    frame = "camera" if method == "ibuvs-c" else "ee"
+    assert r[f"{frame}_path_ratio"] <= 1.02 and r[f"{frame}_rotation_ratio"] <= 1.02
+
+
+def test_a_failed_run_still_writes_its_report_figures_and_log(tmp_path: Path) -> None:
+    scenario, result = ideal_run("case1", "ibuvs-r", supervisor__time_limit_s=6.0)
+    r = result.report
+    assert not r["converged"] and r["failure"].startswith("timeout")
+    save_run(result, scenario, tmp_path, None)
+    report = json.loads((tmp_path / "report.json").read_text())
+    required = {
+        "method", "scenario", "converged", "failure", "final_translation_error_m", "final_rotation_error_deg",
+        "ee_path_length_m", "ee_rotation_traveled_deg", "camera_path_length_m", "camera_rotation_traveled_deg",
+        "straight_line_m", "geodesic_deg", "camera_straight_line_m", "sim_time_s", "wall_time_s",
+        "phase_durations_s",
+    }
+    assert required <= set(report)
+    assert report["failure"] == r["failure"]
+    assert set(report["phase_durations_s"]) >= {"teach", "probe", "calibrate"}
+    for png in ("image_trajectories.png", "paths_3d.png", "errors.png"):
+        assert (tmp_path / png).stat().st_size > 10_000
+    log = np.load(tmp_path / "log.npz")
+    assert log["t"][-1] == pytest.approx(r["sim_time_s"], abs=0.06)
