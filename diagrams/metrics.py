@@ -13,6 +13,8 @@ from pydrake.math import RigidTransform
 from uvs.systems.phase import Phase
 
 SERVO_PHASES = (Phase.PLAN, Phase.TRACK, Phase.SETTLE, Phase.DONE, Phase.FAILED)
+# The dithered refinement is a measurement motion, like the probe: reported apart.
+REFINE_PHASES = (Phase.REFINE,)
 PREPARATION_PHASES = (Phase.TEACH, Phase.PROBE, Phase.CALIBRATE)
 
 
@@ -79,10 +81,13 @@ def phase_mask(phases: np.ndarray, wanted: tuple[Phase, ...]) -> np.ndarray:
 
 
 def servo_segment(phases: np.ndarray) -> np.ndarray:
-    """Sample indices of the servo phases (plan, track, settle, done/failed), from the
-    last preparation sample on, so the path starts where servoing starts."""
+    """Sample indices of the servo phases (plan, track, settle, and done/failed when they
+    follow them), from the last preparation sample on, so the path starts where
+    servoing starts; the dithered refinement and what follows it are left out."""
     servo = np.flatnonzero(phase_mask(phases, SERVO_PHASES))
     if servo.size == 0:
         return servo
     first = servo[0]
-    return np.arange(max(first - 1, 0), len(phases))
+    refine = np.flatnonzero(phase_mask(phases, REFINE_PHASES))
+    last = refine[0] if refine.size and refine[0] > first else len(phases)
+    return np.arange(max(first - 1, 0), last)

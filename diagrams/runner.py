@@ -15,6 +15,7 @@ from pydrake.systems.framework import EventStatus
 
 from uvs.diagrams.metrics import (
     PREPARATION_PHASES,
+    REFINE_PHASES,
     frame_path_metrics,
     phase_mask,
     pose_errors,
@@ -118,6 +119,8 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
     camera = frame_path_metrics([log.X_WC[i] for i in servo], X_WC1)
     prep_tool = frame_path_metrics([log.X_WF[i] for i in prep], X_WF1)
     prep_camera = frame_path_metrics([log.X_WC[i] for i in prep], X_WC1)
+    refine = np.flatnonzero(phase_mask(log.phase, REFINE_PHASES))
+    refine_tool = frame_path_metrics([log.X_WF[i] for i in refine], X_WF1)
     t_err, r_err = pose_errors(log.X_WF[-1], X_WF1)
     ct_err, cr_err = pose_errors(log.X_WC[-1], X_WC1)
     start_t, start_r = pose_errors(scenario.X_WF_start(), X_WF1)
@@ -146,6 +149,10 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
             "ee_rotation_traveled_deg": _finite(prep_tool.rotation_traveled_deg),
             "camera_path_length_m": _finite(prep_camera.path_length_m),
             "camera_rotation_traveled_deg": _finite(prep_camera.rotation_traveled_deg),
+        },
+        refine_motion={
+            "ee_path_length_m": _finite(refine_tool.path_length_m),
+            "ee_rotation_traveled_deg": _finite(refine_tool.rotation_traveled_deg),
         },
     )
     return out
@@ -266,6 +273,8 @@ def run_servo_task(
         phase_durations_s=status.phase_durations(sim_time),
         calibration_angles_deg=list(status.calibration_angles_deg),
         hand_eye_rank=status.hand_eye_rank or None,
+        refine_cycles=status.refine_cycles,
+        refine_error_px=_finite(status.refine_error_px),
         plan_requests=status.plan_requests,
         events=list(status.events),
         control_rate_hz=loop.config.rate_hz,

@@ -28,6 +28,7 @@ from uvs.diagrams.servo_config import ServoConfig
 from uvs.diagrams.simulation import ArmCameraSimulation, build_simulation
 from uvs.systems.feature_detector import FeatureDetector
 from uvs.systems.feature_vectorizer import FeatureVectorizer
+from uvs.systems.dither import dither_offsets, dither_phases
 from uvs.systems.features import ImageFeatures, servo_features
 from uvs.systems.homography_estimator import HomographyEstimator
 from uvs.systems.ideal_feature_camera import IdealFeatureCamera
@@ -76,6 +77,27 @@ def teach(simulation: ArmCameraSimulation, detector: FeatureDetector) -> ImageFe
     return detector.GetOutputPort("features").Eval(detector_context)
 
 
+def taught_dither_average(simulation: ArmCameraSimulation, features_at, config) -> np.ndarray | None:
+    """The taught servo features averaged over the REFINE dither around the desired pose.
+
+    ``features_at(q)`` gives the ImageFeatures seen with the arm at q. None when the
+    refinement is off or a feature leaves the view during the dither.
+    """
+    cfg = config.supervisor
+    if cfg.refine_cycles <= 0:
+        return None
+    q_d = simulation.desired_positions()
+    amplitude = np.radians(cfg.refine_amplitude_deg)
+    samples = []
+    for tau in dither_phases(cfg.refine_samples):
+        offset, _ = dither_offsets(tau, amplitude, len(q_d))
+        f = servo_features(features_at(q_d + offset))
+        if not f.point_valid.all():
+            return None
+        samples.append(np.asarray(f.points, dtype=float).reshape(-1))
+    return np.mean(samples, axis=0)
+
+
 def teach_ideal(simulation: ArmCameraSimulation, camera: IdealFeatureCamera) -> ImageFeatures:
     """The taught features with the ideal stand-in camera (at the desired pose, time -1 s)."""
     context = simulation.diagram.CreateDefaultContext()
@@ -84,6 +106,27 @@ def teach_ideal(simulation: ArmCameraSimulation, camera: IdealFeatureCamera) -> 
     camera_context.SetTime(-1.0)
     camera.GetInputPort("X_WC").FixValue(camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(context))
     return camera.GetOutputPort("features").Eval(camera_context)
+
+
+def _features_at(simulation: ArmCameraSimulation, camera_system, camera: str):
+    """A function q -> ImageFeatures seen by the loop's camera with the arm held at q (scratch contexts)."""
+    sim_context = simulation.diagram.CreateDefaultContext()
+    camera_context = camera_system.CreateDefaultContext()
+    camera_context.SetTime(-1.0)
+
+    def features_at(q: np.ndarray) -> ImageFeatures:
+        simulation.set_arm_positions(sim_context, q)
+        if camera == "rendered":
+            camera_system.get_input_port().FixValue(
+                camera_context, simulation.diagram.GetOutputPort("color_image").Eval(sim_context)
+            )
+        else:
+            camera_system.GetInputPort("X_WC").FixValue(
+                camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(sim_context)
+            )
+        return camera_system.GetOutputPort("features").Eval(camera_context)
+
+    return features_at
 
 
 def build_servo_loop(
@@ -129,6 +172,7 @@ def build_servo_loop(
         builder.Connect(sim.GetOutputPort("X_WC"), detector.GetInputPort("X_WC"))
         taught = teach_ideal(simulation, detector)
     num_points = taught.num_points
+    refined = taught_dither_average(simulation, _features_at(simulation, detector, camera), config)
     taught_servo = servo_features(taught)
     # The servo regulates the plane marks and the rig edges' midpoints (depth structure).
     num_servo = taught_servo.num_points
@@ -143,7 +187,9 @@ def build_servo_loop(
         ServoController(kinematics.num_joints, num_servo, config.controller, kinematics.v_limit)
     )
     controller.set_name("servo_controller")
-    supervisor = builder.AddSystem(Supervisor(method, kinematics, num_points, config.supervisor, period))
+    supervisor = builder.AddSystem(
+        Supervisor(method, kinematics, num_points, config.supervisor, period, num_servo_points=num_servo)
+    )
     supervisor.set_name("supervisor")
 
     features = detector.GetOutputPort("features")
@@ -165,6 +211,10 @@ def build_servo_loop(
     builder.Connect(joint_state, supervisor.GetInputPort("joint_state"))
     builder.Connect(estimator.GetOutputPort("jacobian"), supervisor.GetInputPort("jacobian"))
     builder.Connect(controller.GetOutputPort("feature_error_rms_px"), supervisor.GetInputPort("feature_error_rms_px"))
+    if refined is not None:
+        refined_source = builder.AddSystem(ConstantVectorSource(refined))
+        refined_source.set_name("taught_dither_average")
+        builder.Connect(refined_source.get_output_port(), supervisor.GetInputPort("refined_reference"))
 
     generator = homographies = None
     if method in FRAME_OF_METHOD:

@@ -130,6 +130,29 @@ def bench_camera_loop(scenario: Scenario, command: np.ndarray, seconds: float, r
     }
 
 
+def bench_full_loop(scenario: Scenario, method: str, seconds: float) -> dict:
+    """(c): the whole servo Diagram (camera, detector, estimators, supervisor) on a task."""
+    from uvs.diagrams.servo_diagram import build_servo_loop
+
+    loop = build_servo_loop(scenario, method)
+    simulator = Simulator(loop.diagram)
+    context = simulator.get_mutable_context()
+    loop.simulation.set_arm_positions(context, loop.simulation.start_positions())
+    simulator.Initialize()
+    t0 = time.perf_counter()
+    simulator.AdvanceTo(seconds)
+    wall = time.perf_counter() - t0
+    phase = loop.supervisor.get_status(loop.supervisor.GetMyContextFromRoot(context)).phase.name.lower()
+    return {
+        "loop": f"full servo loop ({method})",
+        "supersampling": scenario.camera.supersampling,
+        "wall_s": wall,
+        "rtf": seconds / wall,
+        "frames": int(round(seconds * scenario.servo.rate_hz)),
+        "phase_at_end": phase,
+    }
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m uvs.bench_simulation",
@@ -147,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rate-hz", type=float, default=20.0, help="camera + detector rate (default: 20)")
     parser.add_argument("--command", type=float, default=0.02,
                         help="constant joint speed commanded on every joint, rad/s (default: 0.02)")
+    parser.add_argument("--full-loop", metavar="METHOD", default="ibuvs-c",
+                        help="also time the whole servo loop of this method on the scenario from its start pose "
+                             "(ibuvs, ibuvs-c, ibuvs-r; 'none' to skip; default ibuvs-c)")
     parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     return parser
 
@@ -165,6 +191,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     camera_factors = sorted({1, cam.supersampling} & set(args.supersampling)) or [cam.supersampling]
     for s in camera_factors:
         loops.append(bench_camera_loop(_with_supersampling(scenario, s), command, args.seconds, args.rate_hz))
+    if args.full_loop != "none":
+        loops.append(bench_full_loop(scenario, args.full_loop, args.seconds))
 
     base = renders[0]["total_ms"]
     print(f"uvs simulation benchmark: scenario {scenario.name!r}, {cam.width}x{cam.height}, "

@@ -21,6 +21,7 @@ _PHASE_COLOURS = {
     Phase.PLAN: "#e0e0ff",
     Phase.TRACK: "#d8f0d8",
     Phase.SETTLE: "#c8e8f8",
+    Phase.REFINE: "#b8d8b0",
     Phase.DONE: "#ffffff",
     Phase.FAILED: "#ffb0b0",
 }

@@ -11,7 +11,9 @@ class Phase(enum.IntEnum):
     TEACH: check the taught (desired) image. PROBE: small joint motions initialise
     the image Jacobian. CALIBRATE: pure tool rotations for the hand-eye term
     (IBUVS-R only). PLAN: freeze an image trajectory. TRACK: follow the reference.
-    SETTLE: regulate onto the desired image. DONE / FAILED: stopped, zero command.
+    SETTLE: regulate onto the desired image. REFINE: dithered refinement (small
+    known motions around the pose average the detector's quantization away).
+    DONE / FAILED: stopped, zero command.
     """
 
     TEACH = 0
@@ -22,6 +24,7 @@ class Phase(enum.IntEnum):
     SETTLE = 5
     DONE = 6
     FAILED = 7
+    REFINE = 8
 
     @classmethod
     def from_value(cls, value: float) -> "Phase":
@@ -31,7 +34,7 @@ class Phase(enum.IntEnum):
     @property
     def moves_by_supervisor(self) -> bool:
         """Phases whose motion the Supervisor commands directly (not the servo law)."""
-        return self in (Phase.PROBE, Phase.CALIBRATE)
+        return self in (Phase.PROBE, Phase.CALIBRATE, Phase.REFINE)
 
     @property
     def servoing(self) -> bool:

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 from pydrake.math import RigidTransform
 
-from uvs.systems.features import ImageFeatures
+from uvs.systems.dither import dither_offsets
+from uvs.systems.features import ImageFeatures, servo_features
 from uvs.systems.homography_estimator import estimate_homographies
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import RobotKinematics, twist_between
@@ -65,6 +66,13 @@ class SupervisorConfig:
         replan_period_s: re-plan from the current image this often during
             track (receding horizon); 0 disables it.
         replan_min_remaining_s: do not re-plan when less than this is left.
+        refine_cycles: after settling, at most this many dither cycles (REFINE)
+            average the detector's pixel quantization away; 0 ends at settle.
+        refine_samples: samples per dither cycle (one per control period).
+        refine_amplitude_deg: amplitude of the joint dither (a pixel or two).
+        refine_gain: fraction of each cycle's correction applied.
+        refine_tolerance_px: REFINE ends (done) when the cycle-averaged RMS error
+            is below this.
     """
 
     time_limit_s: float = 120.0
@@ -83,7 +91,7 @@ class SupervisorConfig:
     rest_angle_tol_rad: float = 5e-5
     move_timeout_s: float = 10.0
     settle_enter_px: float = 2.0
-    converged_rms_px: float = 0.05
+    converged_rms_px: float = 0.15
     settle_hold_s: float = 0.5
     settle_timeout_s: float = 10.0
     lost_feature_steps: int = 3
@@ -94,6 +102,11 @@ class SupervisorConfig:
     max_condition: float = 1e4
     replan_period_s: float = 0.0
     replan_min_remaining_s: float = 1.0
+    refine_cycles: int = 5
+    refine_samples: int = 16
+    refine_amplitude_deg: float = 0.25
+    refine_gain: float = 0.8
+    refine_tolerance_px: float = 0.02
 
     def validate(self, path: str = "SupervisorConfig") -> None:
         def need(ok: bool, name: str, what: str) -> None:
@@ -115,6 +128,11 @@ class SupervisorConfig:
         need(self.lost_feature_steps >= 1, "lost_feature_steps", "must be >= 1")
         need(self.max_condition > 1, "max_condition", "must be > 1")
         need(self.replan_period_s >= 0, "replan_period_s", "must be >= 0")
+        need(self.refine_cycles >= 0, "refine_cycles", "must be >= 0")
+        need(self.refine_samples >= 7, "refine_samples", "must be >= 7")
+        need(0 < self.refine_amplitude_deg <= 2.0, "refine_amplitude_deg", "must be in (0, 2]")
+        need(0 < self.refine_gain <= 1.0, "refine_gain", "must be in (0, 1]")
+        need(self.refine_tolerance_px > 0, "refine_tolerance_px", "must be positive")
 
 
 @dataclass(frozen=True)
@@ -123,8 +141,9 @@ class Motion:
 
     kind: "hold" (zero velocity), "probe" (joint ``joint`` goes out by
     ``amplitude`` and back over ``duration`` from ``t0``, around ``q_ref``),
-    "joint" (move to ``q_ref``), or "tool" (move the tool frame to ``X_target``,
-    rotation speed capped at ``max_rate``).
+    "joint" (move to ``q_ref``), "tool" (move the tool frame to ``X_target``,
+    rotation speed capped at ``max_rate``), or "dither" (cycle of ``duration``
+    around ``q_ref`` from ``t0``, see ``uvs.systems.dither``).
     """
 
     kind: str = "hold"
@@ -162,6 +181,9 @@ class SupervisorState:
     best_error: float = math.inf
     diverge_since: float = math.nan
     settle_since: float = math.nan
+    refine_cycle: int = 0
+    refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
+    refine_error_px: float = math.nan
     events: tuple[str, ...] = ()
 
 
@@ -177,6 +199,7 @@ class SupervisorInputs:
     jacobian: Any  # JacobianEstimate (J, initialized, condition_number, ...)
     error_rms_px: float  # feature error against the servo reference
     plan_status: Any = None  # PlanStatus, for the planned methods
+    refined_reference: np.ndarray | None = None  # taught servo features averaged over the dither
 
 
 @dataclass(frozen=True)
@@ -190,6 +213,8 @@ class SupervisorStatus:
     hand_eye_rank: int
     plan_requests: int
     events: tuple[str, ...]
+    refine_cycles: int = 0
+    refine_error_px: float = math.nan
 
     @property
     def failed(self) -> bool:
@@ -229,6 +254,10 @@ def motion_command(
         qdot = k * (target - q)
         qdot[motion.joint] += rate
         return qdot
+    if motion.kind == "dither":
+        tau = 2.0 * np.pi * (t - motion.t0) / motion.duration
+        offset, rate = dither_offsets(tau, motion.amplitude, n)
+        return k * (motion.q_ref + offset - q) + rate * 2.0 * np.pi / motion.duration
     if motion.kind == "joint":
         qdot = k * (motion.q_ref - q)
         peak = np.max(np.abs(qdot))
@@ -381,6 +410,7 @@ class SupervisorLogic:
             Phase.PLAN: self._plan,
             Phase.TRACK: self._track,
             Phase.SETTLE: self._settle,
+            Phase.REFINE: self._refine,
         }[state.phase]
         return handler(state, inp)
 
@@ -573,6 +603,9 @@ class SupervisorLogic:
         if inp.error_rms_px < cfg.converged_rms_px and self._at_rest(inp):
             since = state.settle_since if math.isfinite(state.settle_since) else t
             if t - since >= cfg.settle_hold_s:
+                if cfg.refine_cycles > 0 and inp.refined_reference is not None:
+                    return self._enter(replace(state, settle_since=since), Phase.REFINE, t, motion=Motion(),
+                                       refine_cycle=0, refine_samples=())
                 return self._enter(replace(state, settle_since=since), Phase.DONE, t, motion=Motion())
             return replace(state, settle_since=since)
         state = replace(state, settle_since=math.nan)
@@ -583,6 +616,55 @@ class SupervisorLogic:
             )
         return state
 
+    def _refine(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        """Dithered refinement: average the features over a known zero-mean joint motion
+        (the taught reference was averaged over the same motion), correct the pose by
+        J+ of the averaged error, repeat; end at rest on the last centre."""
+        cfg = self.config
+        t = inp.t
+        period = cfg.refine_samples * self.period_s
+        amplitude = np.radians(cfg.refine_amplitude_deg)
+        if state.step == "":
+            # One cycle to enter the orbit, then sample the next ones.
+            motion = Motion(kind="dither", q_ref=np.array(inp.q, dtype=float), t0=t, duration=period,
+                            amplitude=amplitude)
+            return replace(state, step="enter", step_started=t, motion=motion, refine_samples=())
+        m = state.motion
+        if state.step == "enter":
+            if t - m.t0 >= period - 1e-9:
+                return replace(state, step="sample", refine_samples=())
+            return state
+        if state.step == "return":
+            if self._arrived(state, inp):
+                return self._enter(state, Phase.DONE, t, motion=Motion())
+            return state
+        f = servo_features(inp.features)
+        sample = (np.array(inp.q, dtype=float), np.asarray(f.points, dtype=float).reshape(-1),
+                  np.repeat(np.asarray(f.point_valid, dtype=bool), 2))
+        samples = state.refine_samples + (sample,)
+        if len(samples) < cfg.refine_samples:
+            return replace(state, refine_samples=samples)
+        Q = np.array([s_[0] for s_ in samples])
+        Y = np.array([s_[1] for s_ in samples])
+        rows = np.all([s_[2] for s_ in samples], axis=0)
+        J = np.asarray(inp.jacobian.J, dtype=float)
+        ref = np.asarray(inp.refined_reference, dtype=float)
+        rows &= np.isfinite(ref) & np.all(np.isfinite(J), axis=1)
+        # Intercept of y = y_c + J (q - centre) over the cycle: first-order exact even when
+        # the arm's lag makes the executed dither differ from the commanded one.
+        y_centre = Y.mean(axis=0) - J @ (Q.mean(axis=0) - m.q_ref)
+        e = np.where(rows, y_centre - ref, 0.0)
+        rms = float(np.sqrt(np.sum(e**2) / max(rows.sum() / 2, 1)))
+        cycle = state.refine_cycle + 1
+        state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px")
+        dq = -cfg.refine_gain * np.linalg.lstsq(J[rows], e[rows], rcond=None)[0] if rows.sum() >= 8 else 0.0 * Q[0]
+        centre = m.q_ref + dq
+        if rms < cfg.refine_tolerance_px or cycle >= cfg.refine_cycles:
+            return replace(state, step="return", step_started=t, refine_cycle=cycle, refine_error_px=rms,
+                           motion=Motion(kind="joint", q_ref=centre))
+        return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(),
+                       motion=replace(m, q_ref=centre))
+
     def status(self, state: SupervisorState) -> SupervisorStatus:
         return SupervisorStatus(
             phase=state.phase,
@@ -592,4 +674,6 @@ class SupervisorLogic:
             hand_eye_rank=state.hand_eye_rank,
             plan_requests=state.plan_request,
             events=state.events,
+            refine_cycles=state.refine_cycle,
+            refine_error_px=state.refine_error_px,
         )

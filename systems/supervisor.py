@@ -38,6 +38,7 @@ class Supervisor(LeafSystem):
         - jacobian
         - feature_error_rms_px
         - plan_status (ibuvs-c, ibuvs-r)
+        - refined_reference (optional)
         output_ports:
         - phase
         - override_velocity
@@ -59,6 +60,9 @@ class Supervisor(LeafSystem):
         num_points: plane marks in the feature set.
         config: thresholds and timing.
         period_s: the control period.
+        num_servo_points: points of the servo features (marks + rig midpoints), the
+            size of the optional ``refined_reference`` input (the taught servo
+            features averaged over the dither; needed for the REFINE phase).
     """
 
     def __init__(
@@ -68,6 +72,7 @@ class Supervisor(LeafSystem):
         num_points: int,
         config: SupervisorConfig = SupervisorConfig(),
         period_s: float = 0.05,
+        num_servo_points: int | None = None,
     ) -> None:
         super().__init__()
         self._logic = SupervisorLogic(method, kinematics, config, period_s)
@@ -85,6 +90,9 @@ class Supervisor(LeafSystem):
         self._error = self.DeclareVectorInputPort("feature_error_rms_px", 1)
         self._plan_status = (
             self.DeclareAbstractInputPort("plan_status", AbstractValue.Make(object())) if method != "ibuvs" else None
+        )
+        self._refined = (
+            self.DeclareVectorInputPort("refined_reference", 2 * num_servo_points) if num_servo_points else None
         )
         self._state = self.DeclareAbstractState(AbstractValue.Make(self._logic.initial_state()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
@@ -131,6 +139,11 @@ class Supervisor(LeafSystem):
             jacobian=self._jacobian.Eval(context),
             error_rms_px=error if math.isfinite(error) else math.inf,
             plan_status=self._plan_status.Eval(context) if self._plan_status is not None else None,
+            refined_reference=(
+                np.asarray(self._refined.Eval(context), dtype=float)
+                if self._refined is not None and self._refined.HasValue(context)
+                else None
+            ),
         )
 
     def _update(self, context, state) -> None:

@@ -34,6 +34,7 @@ SERVO_SYSTEMS = {
     "taught_image_features",
     "taught_reference",
     "zero_reference_velocity",
+    "taught_dither_average",
 }
 ALLOWED_SIMULATION_OUTPUTS = {"color_image", "joint_state"}
 

@@ -254,7 +254,8 @@ def test_the_benchmark_script_runs(tmp_path: Path, capsys) -> None:
     from uvs.bench_simulation import main as bench_main
 
     out = tmp_path / "bench.json"
-    assert bench_main(["--frames", "2", "--seconds", "0.1", "--supersampling", "1", "--json", str(out)]) == 0
+    assert bench_main(["--frames", "2", "--seconds", "0.1", "--supersampling", "1", "--full-loop", "none",
+                       "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "real-time factor" in printed and "bare plant + IDC" in printed
     figures = json.loads(out.read_text())

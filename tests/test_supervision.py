@@ -212,3 +212,64 @@ def test_motion_commands_are_finite_and_hold_is_zero(world, poses):
     assert np.linalg.norm(twist[3:]) < 1e-7  # m/s; the damped inverse leaves ~1e-9
     assert np.linalg.norm(twist[:3]) == pytest.approx(np.radians(20), rel=1e-6)
     assert isinstance(world.features(poses[0]), ImageFeatures)
+
+
+def test_dither_offsets_average_to_zero_and_move_every_joint() -> None:
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(0.25)
+    offsets = np.array([dither_offsets(tau, a, 6)[0] for tau in dither_phases(16)])
+    np.testing.assert_allclose(offsets.mean(axis=0), 0.0, atol=1e-15)
+    assert np.all(np.ptp(offsets, axis=0) > 0.4 * a)
+    assert np.max(np.abs(offsets)) <= a + 1e-15
+    with pytest.raises(ValueError, match="at least 7"):
+        dither_phases(4)
+
+
+def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses):
+    """From a pose 1.5 mm / 0.1 deg off the goal, dithered refinement with quantized features
+    (rounded to 1/8 px, so a single image cannot resolve the offset) ends at rest, close."""
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+
+    def quantized(q):
+        f = world.features(q)
+        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
+
+    def servo_vector(q):
+        from uvs.systems.features import servo_features
+
+        return servo_features(quantized(q)).points.reshape(-1)
+
+    a = np.radians(config.refine_amplitude_deg)
+    ref = np.mean([servo_vector(poses[1] + dither_offsets(tau, a, 6)[0]) for tau in dither_phases(16)], axis=0)
+    kin = world.kinematics
+    offset = np.linalg.solve(kin.tool_jacobian(poses[1]), [0.0015, -0.001, 0.0, 0.001, 0.0008, -0.001])
+    q = poses[1] + offset
+    state = logic._enter(replace(logic.initial_state(), motion=Motion()), Phase.REFINE, 0.0)
+    t = 0.0
+    from uvs.systems.features import servo_features
+
+    jac = TrueJacobian(np.column_stack([
+        (servo_features(world.features(poses[1] + e)).points - servo_features(world.features(poses[1] - e)).points)
+        .reshape(-1) / 2e-6 for e in np.eye(6) * 1e-6
+    ]))
+    for _ in range(2000):
+        qdot = motion_command(state.motion, q, t, kin, config)
+        inp = SupervisorInputs(t=t, features=quantized(q), desired=quantized(poses[1]), q=q, v=qdot,
+                               jacobian=jac, error_rms_px=0.1, refined_reference=ref)
+        state = logic.step(state, inp)
+        if state.phase != Phase.REFINE:
+            break
+        q = q + motion_command(state.motion, q, t, kin, config) * DT
+        t += DT
+    assert state.phase == Phase.DONE, state.reason
+    assert 1 <= state.refine_cycle <= 6
+    from uvs.diagrams.metrics import pose_errors
+
+    err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
+    assert err_m < 0.3e-3 and err_deg < 0.02, (err_m, err_deg, state.events)
+    # It ends at rest on its last centre, not somewhere on the dither orbit.
+    assert np.max(np.abs(motion_command(state.motion, q, t, kin, config))) == 0.0
