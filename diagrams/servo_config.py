@@ -30,7 +30,7 @@ class ServoConfig:
     jacobian: JacobianEstimatorConfig = field(default_factory=JacobianEstimatorConfig)
     controller: ServoControllerConfig = field(default_factory=ServoControllerConfig)
     planner: TrajectoryGeneratorConfig = field(
-        default_factory=lambda: TrajectoryGeneratorConfig(max_image_speed_px_per_s=40.0, min_duration_s=3.0)
+        default_factory=lambda: TrajectoryGeneratorConfig(max_image_speed_px_per_s=60.0, min_duration_s=3.0)
     )
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 

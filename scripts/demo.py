@@ -32,6 +32,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS, help="methods to run (default: all)")
     parser.add_argument("--no-replay", action="store_true", help="skip the Meshcat replays")
     parser.add_argument("--quiet", action="store_true", help="no per-second progress lines")
+    parser.add_argument("--camera", choices=("rendered", "ideal"), default="rendered",
+                        help="rendered (the product, default) or ideal (exact projections, a quick stand-in)")
     parser.set_defaults(func=run)
 
 
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                 meshcat = Meshcat()
             print(f"== {scenario.name} / {method} ({time.perf_counter() - t0:.0f} s so far)", flush=True)
             progress = None if args.quiet else (lambda line: print("   " + line, flush=True))
-            result = run_servo_task(scenario, method, meshcat=meshcat, progress=progress)
+            result = run_servo_task(scenario, method, meshcat=meshcat, progress=progress, camera=args.camera)
             save_run(result, scenario, out, None, meshcat)
             print(summary_line(result.report), flush=True)
             reports.append(result.report)

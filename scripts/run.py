@@ -34,6 +34,11 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--json", type=Path, help="write the report here (default: <out>/report.json with --out)")
     parser.add_argument("--out", type=Path, help="folder for figures, time series and the Meshcat replay")
     parser.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (faster, no web server)")
+    parser.add_argument(
+        "--camera", choices=("rendered", "ideal"), default="rendered",
+        help="rendered: RenderEngineVtk image + feature detector (the product, default); ideal: exact "
+             "projections plus the scenario's noise, a labelled stand-in for quick studies (~10x faster)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.set_defaults(func=run)
 
@@ -93,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
 
         meshcat = Meshcat()
     progress = None if args.quiet else (lambda line: print(line, flush=True))
-    result = run_servo_task(scenario, args.method, meshcat=meshcat, progress=progress)
+    result = run_servo_task(scenario, args.method, meshcat=meshcat, progress=progress, camera=args.camera)
     save_run(result, scenario, args.out, args.json, meshcat)
     print(summary_line(result.report))
     return 0 if result.report["converged"] else 1

@@ -77,11 +77,11 @@ class SupervisorConfig:
 
     time_limit_s: float = 120.0
     probe_step_deg: float = 1.5
-    probe_leg_s: float = 0.6
+    probe_leg_s: float = 0.4
     calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     calibration_angle_deg: float = 25.0
     min_calibration_angle_deg: float = 8.0
-    calibration_rate_deg_per_s: float = 20.0
+    calibration_rate_deg_per_s: float = 30.0
     keep_in_view_px: float = 15.0
     motion_gain: float = 5.0
     max_motion_speed_rad_s: float = 0.6
