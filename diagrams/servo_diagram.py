@@ -61,22 +61,6 @@ class ServoLoop:
     taught_servo_features: ImageFeatures
 
 
-def teach(simulation: ArmCameraSimulation, detector: FeatureDetector) -> ImageFeatures:
-    """"Teach by showing": the features the camera sees with the arm at the desired pose.
-
-    Renders in a scratch context (the run's own context is untouched); noise, if
-    configured, is drawn as for a frame at time -1 s.
-    """
-    context = simulation.diagram.CreateDefaultContext()
-    simulation.set_arm_positions(context, simulation.desired_positions())
-    context.SetTime(-1.0)
-    image = simulation.diagram.GetOutputPort("color_image").Eval(context)
-    detector_context = detector.CreateDefaultContext()
-    detector_context.SetTime(-1.0)
-    detector.get_input_port().FixValue(detector_context, image)
-    return detector.GetOutputPort("features").Eval(detector_context)
-
-
 def taught_dither_average(simulation: ArmCameraSimulation, features_at, config) -> np.ndarray | None:
     """The taught servo features averaged over the REFINE dither around the desired pose.
 
@@ -98,18 +82,13 @@ def taught_dither_average(simulation: ArmCameraSimulation, features_at, config) 
     return np.mean(samples, axis=0)
 
 
-def teach_ideal(simulation: ArmCameraSimulation, camera: IdealFeatureCamera) -> ImageFeatures:
-    """The taught features with the ideal stand-in camera (at the desired pose, time -1 s)."""
-    context = simulation.diagram.CreateDefaultContext()
-    simulation.set_arm_positions(context, simulation.desired_positions())
-    camera_context = camera.CreateDefaultContext()
-    camera_context.SetTime(-1.0)
-    camera.GetInputPort("X_WC").FixValue(camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(context))
-    return camera.GetOutputPort("features").Eval(camera_context)
-
-
 def _features_at(simulation: ArmCameraSimulation, camera_system, camera: str):
-    """A function q -> ImageFeatures seen by the loop's camera with the arm held at q (scratch contexts)."""
+    """A function q -> ImageFeatures that the loop's camera sees with the arm held at q.
+
+    "Teach by showing" uses it at the desired pose. It works in scratch contexts (the
+    run's own context is untouched); noise, if configured, is drawn as for a frame at
+    time -1 s.
+    """
     sim_context = simulation.diagram.CreateDefaultContext()
     camera_context = camera_system.CreateDefaultContext()
     camera_context.SetTime(-1.0)
@@ -157,7 +136,6 @@ def build_servo_loop(
         )
         detector.set_name("feature_detector")
         builder.Connect(sim.GetOutputPort("color_image"), detector.get_input_port())
-        taught = teach(simulation, detector)
     else:
         X_WT = scenario.X_WT()
         target = simulation.target
@@ -170,9 +148,10 @@ def build_servo_loop(
         )
         detector.set_name("ideal_feature_camera (stand-in)")
         builder.Connect(sim.GetOutputPort("X_WC"), detector.GetInputPort("X_WC"))
-        taught = teach_ideal(simulation, detector)
+    features_at = _features_at(simulation, detector, camera)
+    taught = features_at(simulation.desired_positions())
     num_points = taught.num_points
-    refined = taught_dither_average(simulation, _features_at(simulation, detector, camera), config)
+    refined = taught_dither_average(simulation, features_at, config)
     taught_servo = servo_features(taught)
     # The servo regulates the plane marks and the rig edges' midpoints (depth structure).
     num_servo = taught_servo.num_points
