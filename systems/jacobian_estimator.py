@@ -8,6 +8,12 @@ recursive estimators refines it on every informative step: Broyden's rank-one
 secant update, recursive least squares with exponential forgetting, or a
 Kalman filter on vec(J) with random-walk process noise.
 
+Method "model" instead derives J from a pinhole camera model (intrinsics,
+hand-eye transform, point positions) fitted to all the samples seen so far
+(systems/camera_model.py): the probe's batch Jacobian initialises it, it is
+refitted as the arm moves, and Broyden keeps running underneath as the
+fallback when the fit fails or is poor.
+
 The estimate is kept either in joint space (J_q, features vs joint angles) or
 in tool space (L, features vs the body twist of the tool frame F, mapped to
 the joints through the arm's known kinematics). Everything here reads only
@@ -20,7 +26,7 @@ tested without a simulator).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -28,6 +34,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
+from .camera_model import CameraModel, ModelSamples, fit_camera_model, initial_camera_model
 from .features import ImageFeatures
 from .phase import Phase
 from .robot_kinematics import RobotKinematics, twist_between
@@ -42,13 +49,14 @@ __all__ = [
     "ProbeSums",
     "batch_jacobian",
     "broyden_update",
+    "add_model_sample",
     "condition_covariance",
     "kalman_update",
     "rls_update",
     "solve_probe_sums",
 ]
 
-EstimatorMethod = Literal["broyden", "rls", "kalman"]
+EstimatorMethod = Literal["broyden", "rls", "kalman", "model"]
 EstimatorSpace = Literal["tool", "joint"]
 
 #: Largest condition number of a row's probe regressor that is still fitted.
@@ -413,8 +421,9 @@ class JacobianEstimatorConfig:
     """How the image Jacobian is estimated.
 
     Attributes:
-        method: recursive estimator after the probe: "broyden", "rls"
-            (recursive least squares with forgetting) or "kalman".
+        method: estimator after the probe: "broyden", "rls" (recursive
+            least squares with forgetting), "kalman", or "model" (J from a
+            fitted pinhole camera model, Broyden as the fallback).
         space: "tool" (estimate L against the tool's body twist, mapped to
             the joints through the known kinematics) or "joint" (estimate J_q
             against the joint angles directly).
@@ -432,6 +441,19 @@ class JacobianEstimatorConfig:
             1/unit^2; Kalman: (px/unit)^2).
         max_covariance: P's eigenvalues are clipped to this (wind-up guard).
         max_condition: largest probe regressor condition number accepted.
+        model_refit_period_s: method "model": refit (warm-started) at most
+            this often while the arm moves after the probe; 0 fits only at
+            the end of the probe.
+        model_max_rms_px: a fit with a larger reprojection RMS is poor: J
+            falls back to the batch + Broyden estimate.
+        model_loss_scale_px: scale of the fit's robust (soft-L1) loss.
+        model_sample_step: a sample joins the fit when the tool has moved at
+            least this much (|twist| in rad + m) since the last one kept.
+        model_max_samples: samples kept at most; beyond it every second
+            sample after the probe is dropped (the set stays spread over the
+            whole motion, the probe is always kept).
+        model_iterations: Levenberg-Marquardt iterations of the first fit.
+        model_refit_iterations: of a warm-started refit.
     """
 
     method: EstimatorMethod = "broyden"
@@ -445,10 +467,17 @@ class JacobianEstimatorConfig:
     initial_covariance: float = 1e4
     max_covariance: float = DEFAULT_MAX_COVARIANCE
     max_condition: float = DEFAULT_MAX_CONDITION
+    model_refit_period_s: float = 0.5
+    model_max_rms_px: float = 1.5
+    model_loss_scale_px: float = 0.5
+    model_sample_step: float = 1e-3
+    model_max_samples: int = 300
+    model_iterations: int = 60
+    model_refit_iterations: int = 8
 
     def __post_init__(self) -> None:
-        if self.method not in ("broyden", "rls", "kalman"):
-            raise ValueError(f"method must be 'broyden', 'rls' or 'kalman', got {self.method!r}")
+        if self.method not in ("broyden", "rls", "kalman", "model"):
+            raise ValueError(f"method must be 'broyden', 'rls', 'kalman' or 'model', got {self.method!r}")
         if self.space not in ("tool", "joint"):
             raise ValueError(f"space must be 'tool' or 'joint', got {self.space!r}")
         if not 0.0 < self.broyden_gain <= 1.0:
@@ -469,6 +498,20 @@ class JacobianEstimatorConfig:
             raise ValueError(f"max_covariance must be finite and >= initial_covariance, got {self.max_covariance}")
         if not self.max_condition > 1.0:
             raise ValueError(f"max_condition must exceed 1, got {self.max_condition}")
+        for name in ("model_refit_period_s", "model_sample_step"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        for name in ("model_max_rms_px", "model_loss_scale_px"):
+            value = getattr(self, name)
+            if not (value > 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be finite and positive, got {value}")
+        if not (isinstance(self.model_max_samples, int) and self.model_max_samples >= 20):
+            raise ValueError(f"model_max_samples must be an integer >= 20, got {self.model_max_samples!r}")
+        for name in ("model_iterations", "model_refit_iterations"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
     @property
     def min_step(self) -> float:
@@ -491,8 +534,24 @@ class JacobianEstimate:
         condition_number: largest / smallest of them; inf when J restricted
             that way has rank below n (or before initialisation).
         updates: recursive updates applied since the last initialisation.
-        space: "tool" or "joint" (what the state holds).
-        method: "broyden", "rls" or "kalman".
+        space: "tool" or "joint" (what the recursive state holds).
+        method: "broyden", "rls", "kalman" or "model" (the configured one).
+        source: what J comes from now: "model" (the fitted camera model;
+            rows it does not cover from the recursive estimate), or the
+            recursive estimator's name ("broyden" also when "model" falls back).
+        model_status: method "model": "" while the model is used, else why
+            not (not fitted yet, the fit failed or is poor).
+        model_rms_px: reprojection RMS of the latest fit (NaN: none).
+        model_samples: samples in the latest fit.
+        model_observations: (sample, point) observations in it.
+        model_condition: condition number of the latest fit's Jacobian with
+            unit-norm columns (how well the samples determine the parameters).
+        model_fits: fits so far.
+        model_intrinsics: the model's (fx, fy, cx, cy, skew), an estimate
+            (empty: no model).
+        model: the fitted camera model while it is used (None otherwise),
+            e.g. for :func:`~uvs.systems.camera_model.solve_tool_pose` and
+            :func:`~uvs.systems.camera_model.hand_eye_term`.
     """
 
     J: np.ndarray
@@ -503,9 +562,20 @@ class JacobianEstimate:
     updates: int
     space: str
     method: str
+    source: str = ""
+    model_status: str = ""
+    model_rms_px: float = math.nan
+    model_samples: int = 0
+    model_observations: int = 0
+    model_condition: float = math.nan
+    model_fits: int = 0
+    model_intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    model: CameraModel | None = None
 
     def __post_init__(self) -> None:
-        for name, dtype in (("J", float), ("row_valid", bool), ("singular_values", float)):
+        for name, dtype in (
+            ("J", float), ("row_valid", bool), ("singular_values", float), ("model_intrinsics", float),
+        ):
             value = np.array(getattr(self, name), dtype=dtype)
             value.setflags(write=False)
             object.__setattr__(self, name, value)
@@ -528,6 +598,7 @@ class _EstimatorState:
         anchor_y: (2N,) its features.
         anchor_valid: (2N,) their validity.
         probe: sums of the pairs of the current / last probe phase.
+        model: method "model": the camera model's samples and fit.
     """
 
     estimate: np.ndarray
@@ -541,6 +612,93 @@ class _EstimatorState:
     anchor_y: np.ndarray
     anchor_valid: np.ndarray
     probe: ProbeSums
+    model: _ModelState | None = None
+
+
+@dataclass(frozen=True)
+class _ModelState:
+    """The camera model's part of the estimator state (method "model").
+
+    Attributes:
+        samples: tool poses and pixels kept for the fit.
+        permanent: (S,) samples never dropped (the probe's).
+        model: the latest fitted model (None: none yet); used for J only when ``ok``.
+        ok: the latest fit is good.
+        status: why the model is not used ("" when it is).
+        rms_px, observations, condition, fit_samples: the latest fit's quality.
+        fits: fits so far.
+        last_fit_time: s, when the latest fit ran (-inf: never).
+        new_samples: samples added since it.
+        q0: joint positions of the first sample (the probe's start).
+    """
+
+    samples: ModelSamples
+    permanent: np.ndarray
+    model: CameraModel | None = None
+    ok: bool = False
+    status: str = "model not fitted yet (probe)"
+    rms_px: float = math.nan
+    observations: int = 0
+    condition: float = math.nan
+    fit_samples: int = 0
+    fits: int = 0
+    last_fit_time: float = -math.inf
+    new_samples: int = 0
+    q0: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, num_points: int) -> _ModelState:
+        return cls(
+            ModelSamples(np.zeros((0, 4, 4)), np.zeros((0, num_points, 2)), np.zeros((0, num_points), dtype=bool)),
+            np.zeros(0, dtype=bool),
+        )
+
+
+def add_model_sample(
+    samples: ModelSamples,
+    permanent: np.ndarray,
+    X_WF: np.ndarray,
+    uv: np.ndarray,
+    valid: np.ndarray,
+    keep: bool,
+    *,
+    min_step: float,
+    max_samples: int,
+) -> tuple[ModelSamples, np.ndarray, bool]:
+    """The sample set with one more sample, if the tool moved enough since the last.
+
+    Samples closer than ``min_step`` (|twist| in rad + m) to the last kept one
+    add little but cost time, so they are skipped. Beyond ``max_samples``,
+    every second sample not marked permanent is dropped, oldest first in
+    pairs: the set stays spread over the whole motion instead of forgetting
+    its start (the model is static, so old samples stay valid).
+
+    Args:
+        samples, permanent: the current set and its permanent marks.
+        X_WF: (4, 4) tool pose; uv (N, 2) pixels; valid (N,).
+        keep: mark the sample permanent (the probe's).
+        min_step, max_samples: see above.
+
+    Returns:
+        (samples, permanent, added).
+    """
+    if samples.num_samples:
+        step = float(np.linalg.norm(twist_between(RigidTransform(samples.X_WF[-1]), RigidTransform(X_WF))))
+        if not step >= min_step:
+            return samples, permanent, False
+    X = np.concatenate([samples.X_WF, np.asarray(X_WF, dtype=float)[None]])
+    P = np.concatenate([samples.uv, np.asarray(uv, dtype=float).reshape(1, -1, 2)])
+    V = np.concatenate([samples.valid, np.asarray(valid, dtype=bool).reshape(1, -1)])
+    perm = np.concatenate([permanent, [bool(keep)]])
+    if X.shape[0] > max_samples:
+        loose = np.flatnonzero(~perm[:-1])  # never drop the newest sample
+        drop = loose[1::2] if loose.size >= 2 else loose
+        if drop.size == 0:
+            drop = np.flatnonzero(perm[:-1])[1::2]  # only permanent ones left: thin them too
+        keep_mask = np.ones(X.shape[0], dtype=bool)
+        keep_mask[drop] = False
+        X, P, V, perm = X[keep_mask], P[keep_mask], V[keep_mask], perm[keep_mask]
+    return ModelSamples(X, P, V), perm, True
 
 
 def _features_model(num_points: int) -> ImageFeatures:
@@ -603,9 +761,26 @@ class JacobianEstimator(LeafSystem):
       a recursive update (Broyden, RLS or Kalman) of the initialised rows
       valid at both ends, when the step is informative (|du| >= threshold).
 
+    Method "model" does all of the above with Broyden (the fallback), and
+    also keeps samples (tool pose X_WF(q), pixels) from PROBE on, in every
+    phase but TEACH, DONE and FAILED, whenever the tool has moved
+    ``model_sample_step`` since the last one kept:
+
+    - first update after a PROBE phase: a camera model is initialised from
+      the probe's batch Jacobian (:func:`initial_camera_model`) and fitted to
+      the probe's samples (:func:`fit_camera_model`);
+    - afterwards, at most every ``model_refit_period_s`` and only when new
+      samples came in: a warm-started refit over all samples kept (the
+      calibration rotations and the servo motion sharpen it).
+
+    J comes from the model whenever the latest fit is good, from the
+    recursive estimate otherwise (``source`` and ``model_status`` say which
+    and why). Fits run in the update, never in the output.
+
     Output ``jacobian`` (JacobianEstimate), computed from the state and the
     present ``joint_state`` (tool space) and ``features`` (the rows valid now,
-    for the singular values); it does not depend on ``phase``. Before
+    for the singular values; method "model": the pixels the model's
+    Jacobian is evaluated at); it does not depend on ``phase``. Before
     initialisation J is zero and ``initialized`` False.
 
     The estimate lives in the Context (an immutable dataclass replaced at each
@@ -683,6 +858,7 @@ class JacobianEstimator(LeafSystem):
             anchor_y=np.full(R, np.nan),
             anchor_valid=np.zeros(R, dtype=bool),
             probe=ProbeSums.empty(R, m),
+            model=_ModelState.empty(self._num_points) if self._config.method == "model" else None,
         )
 
     def _get_state(self, context) -> _EstimatorState:
@@ -725,7 +901,7 @@ class JacobianEstimator(LeafSystem):
         c = self._config
         kw = dict(min_step=c.min_step)
         cov = dict(min_covariance=DEFAULT_MIN_COVARIANCE, max_covariance=c.max_covariance)
-        if c.method == "broyden":
+        if c.method in ("broyden", "model"):  # "model" falls back on Broyden
             return broyden_update(st.estimate, du, dy, rows, c.broyden_gain, **kw), st.P
         if c.method == "rls":
             return rls_update(st.estimate, st.P, du, dy, rows, c.forgetting, **kw, **cov)
@@ -769,7 +945,8 @@ class JacobianEstimator(LeafSystem):
                 probe = ProbeSums.empty(2 * self._num_points, self._num_inputs)
             if informative:
                 probe = probe.add(du, dy, pair_valid)
-        if old.prev_phase == int(Phase.PROBE) and phase is not Phase.PROBE:
+        probe_ended = old.prev_phase == int(Phase.PROBE) and phase is not Phase.PROBE
+        if probe_ended:
             J_batch, ok = solve_probe_sums(probe, c.max_condition)
             if ok.any():
                 estimate = np.where(ok[:, None], J_batch, estimate)
@@ -782,6 +959,13 @@ class JacobianEstimator(LeafSystem):
             if rows.any():
                 estimate, P = self._recursive(old, du, dy, rows)
                 updates += 1
+
+        model = old.model
+        if model is not None:
+            model = self._update_model(
+                model, context.get_time(), phase, old.prev_phase, q, X_WF, y, valid, probe_ended,
+                estimate, row_init, self._features.Eval(context).image_size,
+            )
 
         move_anchor = old.anchor_q is None or informative
         new = _EstimatorState(
@@ -796,12 +980,109 @@ class JacobianEstimator(LeafSystem):
             anchor_y=y if move_anchor else old.anchor_y,
             anchor_valid=valid if move_anchor else old.anchor_valid,
             probe=probe,
+            model=model,
         )
         state.get_mutable_abstract_state(self._state_index).set_value(new)
 
+    def _update_model(
+        self,
+        ms: _ModelState,
+        t: float,
+        phase: Phase | None,
+        prev_phase: int,
+        q: np.ndarray,
+        X_WF: np.ndarray | None,
+        y: np.ndarray,
+        valid: np.ndarray,
+        probe_ended: bool,
+        estimate: np.ndarray,
+        row_init: np.ndarray,
+        image_size: tuple[int, int],
+    ) -> _ModelState:
+        """The camera model's state after one sample: collect it, and fit when due."""
+        c = self._config
+        N = self._num_points
+        if phase is Phase.PROBE and prev_phase != int(Phase.PROBE):
+            ms = _ModelState.empty(N)  # a new probe starts a new sample set (and anchor)
+        if X_WF is None:
+            X_WF = self._kinematics.tool_pose(q).GetAsMatrix4()
+        point_valid = valid.reshape(N, 2).all(axis=1)
+        # Every phase where the arm may move and the image is meaningful adds samples.
+        active = phase not in (None, Phase.TEACH, Phase.DONE, Phase.FAILED)
+        if active:
+            samples, permanent, added = add_model_sample(
+                ms.samples, ms.permanent, X_WF, y.reshape(N, 2), point_valid, phase is Phase.PROBE,
+                min_step=c.model_sample_step, max_samples=c.model_max_samples,
+            )
+            if added:
+                ms = replace(ms, samples=samples, permanent=permanent, new_samples=ms.new_samples + 1,
+                             q0=q.copy() if ms.q0 is None else ms.q0)
+        if probe_ended and ms.samples.num_samples:
+            # First fit: initialise from the probe's linear Jacobian (tool space).
+            L = estimate
+            X0 = ms.samples.X_WF[0]
+            if c.space == "joint":
+                L = estimate @ np.linalg.pinv(self._kinematics.tool_jacobian(ms.q0))
+            initial, reason = initial_camera_model(L, ms.samples.uv[0], row_init & ms.samples.valid[0].repeat(2),
+                                                   X0, image_size)
+            if initial is None:
+                return replace(ms, ok=False, status=f"model fallback: {reason}", last_fit_time=t, new_samples=0)
+            return self._fit(ms, initial, t, c.model_iterations)
+        due = (
+            c.model_refit_period_s > 0
+            and ms.model is not None
+            and ms.new_samples > 0
+            and active
+            and phase is not Phase.PROBE
+            and t - ms.last_fit_time >= c.model_refit_period_s - 1e-9
+        )
+        if due:
+            return self._fit(ms, ms.model, t, c.model_refit_iterations)
+        return ms
+
+    def _fit(self, ms: _ModelState, initial: CameraModel, t: float, iterations: int) -> _ModelState:
+        c = self._config
+        fit = fit_camera_model(
+            ms.samples, initial, loss_scale_px=c.model_loss_scale_px, max_rms_px=c.model_max_rms_px,
+            max_iterations=iterations,
+        )
+        # Warm-start the next refit from the last good model when this one is poor.
+        model = fit.model if (fit.ok or not ms.ok) and fit.model is not None else ms.model
+        return replace(
+            ms,
+            model=model,
+            ok=fit.ok,
+            status="" if fit.ok else f"model fallback: {fit.reason}",
+            rms_px=fit.rms_px,
+            observations=fit.num_observations,
+            condition=fit.condition_number,
+            fit_samples=fit.num_samples,
+            fits=ms.fits + 1,
+            last_fit_time=t,
+            new_samples=0,
+        )
+
     # ---- output ---------------------------------------------------------
 
-    def _uninitialized_output(self) -> JacobianEstimate:
+    def _model_report(self, st: _EstimatorState) -> dict:
+        ms = st.model
+        if ms is None:
+            return {}
+        return dict(
+            model_status=ms.status,
+            model_rms_px=ms.rms_px,
+            model_samples=ms.fit_samples,
+            model_observations=ms.observations,
+            model_condition=ms.condition,
+            model_fits=ms.fits,
+            model_intrinsics=ms.model.intrinsics if ms.model is not None else np.zeros(0),
+            model=ms.model if ms.ok else None,
+        )
+
+    def _recursive_name(self) -> str:
+        return "broyden" if self._config.method == "model" else self._config.method
+
+    def _uninitialized_output(self, st: _EstimatorState | None = None) -> JacobianEstimate:
         R, n = 2 * self._num_points, self._num_joints
         return JacobianEstimate(
             J=np.zeros((R, n)),
@@ -812,35 +1093,55 @@ class JacobianEstimator(LeafSystem):
             updates=0,
             space=self._config.space,
             method=self._config.method,
+            source="",
+            **(self._model_report(st) if st is not None else {}),
         )
 
     def _calc_jacobian(self, context, output) -> None:
         st = self._get_state(context)
-        if not st.initialized:
-            output.set_value(self._uninitialized_output())
+        ms = st.model
+        use_model = ms is not None and ms.ok and ms.model is not None
+        if not (st.initialized or use_model):
+            output.set_value(self._uninitialized_output(st))
             return
         n = self._num_joints
+        q = np.asarray(self._joint_state.Eval(context)[:n], dtype=float)
+        features = self._features.Eval(context)
+        _, valid_now = _feature_vector(features, self._num_points)
+        q_ok = bool(np.all(np.isfinite(q)))
+        J_F = self._kinematics.tool_jacobian(q) if q_ok and (use_model or self._config.space == "tool") else None
         if self._config.space == "joint":
             J = st.estimate.copy()
+        elif q_ok:
+            J = st.estimate @ J_F
         else:
-            q = np.asarray(self._joint_state.Eval(context)[:n], dtype=float)
-            if np.all(np.isfinite(q)):
-                J = st.estimate @ self._kinematics.tool_jacobian(q)
-            else:
-                J = np.full((2 * self._num_points, n), np.nan)  # the servo stops on it
-        _, valid_now = _feature_vector(self._features.Eval(context), self._num_points)
-        rows = st.row_init & valid_now & np.all(np.isfinite(J), axis=1)
+            J = np.full((2 * self._num_points, n), np.nan)  # the servo stops on it
+        row_valid = st.row_init.copy()
+        source = self._recursive_name()
+        if use_model and q_ok:
+            # Cheap: the fit ran in the update; here only the analytic Jacobian of the
+            # model at the present pose, at the measured pixels, with the model's depths.
+            L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4(), features.points)
+            J = np.where(rows[:, None], L @ J_F, J)
+            row_valid = row_valid | rows
+            source = "model"
+        elif use_model:
+            J = np.full((2 * self._num_points, n), np.nan)
+            source = "model"
+        rows = row_valid & valid_now & np.all(np.isfinite(J), axis=1)
         sv = np.linalg.svd(J[rows], compute_uv=False) if rows.any() else np.zeros(0)
         full_rank = sv.size == n and sv[-1] > sv[0] * max(J.shape) * np.finfo(float).eps
         output.set_value(
             JacobianEstimate(
                 J=J,
-                row_valid=st.row_init.copy(),
+                row_valid=row_valid,
                 initialized=True,
                 singular_values=sv,
                 condition_number=float(sv[0] / sv[-1]) if full_rank else math.inf,
                 updates=st.updates,
                 space=self._config.space,
                 method=self._config.method,
+                source=source,
+                **self._model_report(st),
             )
         )
