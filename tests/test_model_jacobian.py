@@ -461,10 +461,13 @@ def estimate(simulator: Simulator, est: JacobianEstimator):
     return est.GetOutputPort("jacobian").Eval(est.GetMyContextFromRoot(simulator.get_context()))
 
 
-def test_estimator_model_method_in_a_loop(world):
+@pytest.mark.parametrize("space", ["tool", "joint"])
+def test_estimator_model_method_in_a_loop(world, space):
     """The LeafSystem: Broyden until the probe ends, then the fitted model,
-    refitted while the arm sweeps; J_q follows the truth along the way."""
-    diagram, est = build(world, JacobianEstimatorConfig(method="model"), noise_px=0.05)
+    refitted while the arm sweeps; J_q follows the truth along the way (the
+    fallback's space does not matter: the model starts from its probe
+    Jacobian either way)."""
+    diagram, est = build(world, JacobianEstimatorConfig(method="model", space=space), noise_px=0.05)
     simulator = Simulator(diagram)
     simulator.AdvanceTo(PROBE_END - 0.5)
     during = estimate(simulator, est)
@@ -475,7 +478,7 @@ def test_estimator_model_method_in_a_loop(world):
     q = scripted_q(simulator.get_context().get_time())
     assert after.initialized and after.source == "model" and after.model_status == ""
     assert after.model_fits == 1 and after.model_samples > 40 and after.model_rms_px < 0.09
-    assert after.method == "model" and after.row_valid.all()
+    assert after.method == "model" and after.space == space and after.row_valid.all()
     assert rel(after.J, world.J(q)) < 0.02
 
     simulator.AdvanceTo(PROBE_END + 2.4)  # the sweep done
