@@ -21,13 +21,16 @@ class ServoConfig:
         plan_off_plane: also plan (plane + parallax) and track the rig-edge
             midpoints; False tracks the plane marks only and adds the midpoints
             when settling.
-        detector, jacobian, controller, planner, supervisor: the systems' configs.
+        detector, jacobian, controller, planner, supervisor: the systems' configs
+            (the Jacobian estimator defaults to method "model" here).
     """
 
     rate_hz: float = 20.0
     plan_off_plane: bool = False
     detector: DetectorConfig = field(default_factory=DetectorConfig)
-    jacobian: JacobianEstimatorConfig = field(default_factory=JacobianEstimatorConfig)
+    # The fitted camera model keeps the planar target's weak directions that
+    # Broyden's rank-1 updates corrupt under detector noise (see the notes).
+    jacobian: JacobianEstimatorConfig = field(default_factory=lambda: JacobianEstimatorConfig(method="model"))
     controller: ServoControllerConfig = field(default_factory=ServoControllerConfig)
     planner: TrajectoryGeneratorConfig = field(
         default_factory=lambda: TrajectoryGeneratorConfig(max_image_speed_px_per_s=60.0, min_duration_s=3.0)

@@ -61,6 +61,9 @@ EstimatorSpace = Literal["tool", "joint"]
 
 #: Largest condition number of a row's probe regressor that is still fitted.
 DEFAULT_MAX_CONDITION = 1e6
+# No recursive updates here: no motion (teach, done, failed) or, in REFINE, a
+# dither of a pixel or two whose steps are mostly the detector's quantization.
+_FROZEN_PHASES = (None, Phase.TEACH, Phase.REFINE, Phase.DONE, Phase.FAILED)
 #: Default step below which the pure update functions change nothing.
 DEFAULT_MIN_STEP = 1e-9
 #: Default eigenvalue bounds the recursive covariance is clipped to.
@@ -954,7 +957,7 @@ class JacobianEstimator(LeafSystem):
                 P = c.initial_covariance * np.eye(self._num_inputs)
                 initialized = True
                 updates = 0
-        elif initialized and informative and phase not in (None, Phase.TEACH, Phase.DONE, Phase.FAILED):
+        elif initialized and informative and phase not in _FROZEN_PHASES:
             rows = pair_valid & row_init
             if rows.any():
                 estimate, P = self._recursive(old, du, dy, rows)
@@ -1034,6 +1037,7 @@ class JacobianEstimator(LeafSystem):
             and ms.new_samples > 0
             and active
             and phase is not Phase.PROBE
+            and phase is not Phase.REFINE
             and t - ms.last_fit_time >= c.model_refit_period_s - 1e-9
         )
         if due:

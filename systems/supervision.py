@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from pydrake.math import RigidTransform
 
+from uvs.systems.camera_model import hand_eye_term, solve_tool_pose
 from uvs.systems.dither import dither_offsets
 from uvs.systems.features import ImageFeatures, servo_features
 from uvs.systems.homography_estimator import estimate_homographies
@@ -73,6 +74,13 @@ class SupervisorConfig:
         refine_gain: fraction of each cycle's correction applied.
         refine_tolerance_px: REFINE ends (done) when the cycle-averaged RMS error
             is below this.
+        hand_eye_source: IBUVS-R's hand-eye term x (eq. 20): "homography"
+            (eq. 17-18 from the calibration rotations, the paper's way),
+            "model" (from the JacobianEstimator's fitted camera model at the
+            taught pose it implies; fails without one), or "auto" (the model
+            when it is in use and reprojects the taught image within
+            ``hand_eye_model_max_rms_px``, else the homographies).
+        hand_eye_model_max_rms_px: see ``hand_eye_source``.
     """
 
     time_limit_s: float = 120.0
@@ -107,6 +115,8 @@ class SupervisorConfig:
     refine_amplitude_deg: float = 0.25
     refine_gain: float = 0.8
     refine_tolerance_px: float = 0.02
+    hand_eye_source: str = "auto"
+    hand_eye_model_max_rms_px: float = 3.0
 
     def validate(self, path: str = "SupervisorConfig") -> None:
         def need(ok: bool, name: str, what: str) -> None:
@@ -133,6 +143,9 @@ class SupervisorConfig:
         need(0 < self.refine_amplitude_deg <= 2.0, "refine_amplitude_deg", "must be in (0, 2]")
         need(0 < self.refine_gain <= 1.0, "refine_gain", "must be in (0, 1]")
         need(self.refine_tolerance_px > 0, "refine_tolerance_px", "must be positive")
+        need(self.hand_eye_source in ("auto", "model", "homography"), "hand_eye_source",
+             "must be 'auto', 'model' or 'homography'")
+        need(self.hand_eye_model_max_rms_px > 0, "hand_eye_model_max_rms_px", "must be positive")
 
 
 @dataclass(frozen=True)
@@ -539,6 +552,16 @@ class SupervisorLogic:
         est0 = estimate_homographies(inp.features, inp.desired)
         if not est0.quality.ok:
             return self._fail(state, t, f"after calibration: {est0.quality.reason}")
+        source = self.config.hand_eye_source
+        if source != "homography":
+            x, why = self._model_hand_eye_term(inp)
+            if x is not None:
+                state = replace(state, hand_eye_term=x, hand_eye_rank=3)
+                state = self._event(state, t, f"hand-eye term from the camera model ({why})")
+                return self._enter(state, Phase.PLAN, t, motion=Motion())
+            if source == "model":
+                return self._fail(state, t, f"hand-eye term: {why}")
+            state = self._event(state, t, f"camera model not used for the hand-eye term: {why}")
         try:
             solution = solve_hand_eye_term(est0.H, state.rotations, inp.desired.points, H_inf=est0.H_inf)
         except ValueError as err:
@@ -546,6 +569,29 @@ class SupervisorLogic:
         state = replace(state, hand_eye_term=np.array(solution.x), hand_eye_rank=int(solution.rank))
         state = self._event(state, t, f"hand-eye term from {len(state.rotations)} rotations (rank {solution.rank})")
         return self._enter(state, Phase.PLAN, t, motion=Motion())
+
+    def _model_hand_eye_term(self, inp: SupervisorInputs) -> tuple[np.ndarray | None, str]:
+        """x of eq. 20 from the estimator's camera model, or (None, why not).
+
+        The calibration homographies carry the detector's noise through a
+        small rotation; the model is fitted to every sample of the probe and
+        the calibration at once, and its taught pose follows from the taught
+        image (DESIGN.md §3.6: x_i = K R_CF p_FCo / z_i).
+        """
+        model = getattr(inp.jacobian, "model", None)
+        if model is None:
+            status = getattr(inp.jacobian, "model_status", "")
+            return None, status or "the Jacobian estimator has no camera model"
+        desired = servo_features(inp.desired)
+        X_WF, rms, why = solve_tool_pose(model, desired.points, desired.point_valid)
+        if X_WF is None:
+            return None, f"taught pose: {why}"
+        if not rms <= self.config.hand_eye_model_max_rms_px:
+            return None, f"taught pose reprojects at {rms:.2f} px RMS (> {self.config.hand_eye_model_max_rms_px:g})"
+        x = hand_eye_term(model, X_WF)[: inp.desired.num_points]
+        if not np.all(np.isfinite(x)):
+            return None, "a taught point is not modelled"
+        return x, f"taught pose reprojects at {rms:.2f} px RMS"
 
     def _plan(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t
