@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kinematic_world import KinematicWorld
+from uvs.systems.camera_model import CameraModel
 from uvs.systems.features import ImageFeatures
 from uvs.systems.phase import Phase
 from uvs.systems.supervision import (
@@ -273,3 +274,63 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses):
     assert err_m < 0.3e-3 and err_deg < 0.02, (err_m, err_deg, state.events)
     # It ends at rest on its last centre, not somewhere on the dither orbit.
     assert np.max(np.abs(motion_command(state.motion, q, t, kin, config))) == 0.0
+
+
+@dataclass(frozen=True)
+class TrueJacobianWithModel(TrueJacobian):
+    """A JacobianEstimate that also carries a fitted camera model (method "model")."""
+
+    model: CameraModel | None = None
+    model_status: str = ""
+
+
+def _true_camera_model(world: KinematicWorld, plane_shift_m: float = 0.0) -> CameraModel:
+    """The camera model the estimator would fit in an ideal world; rig points not modelled.
+
+    ``plane_shift_m`` moves every other plane mark along the plane normal, a
+    model that cannot reproject the taught image.
+    """
+    plane_W = world.X_WT.multiply(world.target.plane_points_T().T).T
+    normal_W = world.X_WT.rotation().matrix()[:, 2]
+    plane_W = plane_W + plane_shift_m * (np.arange(len(plane_W)) % 2)[:, None] * normal_W
+    num_edges = len(world.target.edge_endpoints_T())
+    K = world.K
+    return CameraModel(
+        intrinsics=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]),
+        X_FC=world.X_FC.GetAsMatrix4(),
+        p_W=np.vstack([plane_W, np.full((num_edges, 3), np.nan)]),
+        point_ok=np.r_[np.ones(len(plane_W), bool), np.zeros(num_edges, bool)],
+    )
+
+
+def _calibrate(world, poses, source: str, model: CameraModel | None):
+    config = SupervisorConfig(probe_step_deg=1.0, probe_leg_s=0.3, hand_eye_source=source)
+    logic = SupervisorLogic("ibuvs-r", world.kinematics, config, DT)
+    jac = TrueJacobianWithModel(world.image_jacobian(poses[0]), model=model)
+    state, *_ = _run_until(
+        logic, logic.initial_state(), world, poses[0].copy(), 0.0, lambda s: s.phase in (Phase.PLAN, Phase.FAILED),
+        max_steps=4000, jac=jac,
+    )
+    return state
+
+
+def test_hand_eye_term_from_the_camera_model_at_its_taught_pose(world, poses):
+    """With the estimator's model, x comes from the taught pose the model implies (no pose is given)."""
+    state = _calibrate(world, poses, "model", _true_camera_model(world))
+    assert state.phase == Phase.PLAN, state.reason
+    truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
+    assert np.linalg.norm(state.hand_eye_term - truth) / np.linalg.norm(truth) < 1e-6
+    assert any("hand-eye term from the camera model" in e for e in state.events)
+
+
+def test_a_model_that_cannot_reproject_the_taught_image_is_not_used(world, poses):
+    bad = _true_camera_model(world, plane_shift_m=0.05)
+    auto = _calibrate(world, poses, "auto", bad)
+    assert auto.phase == Phase.PLAN, auto.reason
+    assert any("camera model not used for the hand-eye term" in e and "px RMS" in e for e in auto.events)
+    truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
+    assert np.linalg.norm(auto.hand_eye_term - truth) / np.linalg.norm(truth) < 1e-4  # the homographies' x
+    strict = _calibrate(world, poses, "model", bad)
+    assert strict.phase == Phase.FAILED and "hand-eye term: taught pose reprojects" in strict.reason
+    none = _calibrate(world, poses, "model", None)
+    assert none.phase == Phase.FAILED and "no camera model" in none.reason
