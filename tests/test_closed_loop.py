@@ -38,6 +38,15 @@ SERVO_SYSTEMS = {
 }
 ALLOWED_SIMULATION_OUTPUTS = {"color_image", "joint_state"}
 
+# Measured with the rendered camera (see the issue notes): the planned frame's path
+# against its straight line, kept as regression bounds with margin.
+RENDERED_MAX_PATH_RATIO = {
+    ("case1", "ibuvs-c"): 1.10,
+    ("case2", "ibuvs-r"): 1.20,
+    ("other", "ibuvs-c"): 1.10,
+}
+RENDERED_MAX_ROTATION_RATIO = 1.05
+
 
 def with_servo(scenario, **changes):
     """A scenario with some servo settings changed, e.g. supervisor__time_limit_s=3."""
@@ -135,3 +144,38 @@ def test_a_failed_run_still_writes_its_report_figures_and_log(tmp_path: Path) ->
         assert (tmp_path / png).stat().st_size > 10_000
     log = np.load(tmp_path / "log.npz")
     assert log["t"][-1] == pytest.approx(r["sim_time_s"], abs=0.06)
+
+
+# ---------------------------------------------------------------- the product: rendered camera
+
+
+def rendered_run(name: str, method: str):
+    scenario = load_scenario(name)
+    return scenario, run_servo_task(scenario, method, camera="rendered")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name, method, frame, max_ratio",
+    [
+        ("case1", "ibuvs-c", "camera", RENDERED_MAX_PATH_RATIO["case1", "ibuvs-c"]),
+        ("case2", "ibuvs-r", "ee", RENDERED_MAX_PATH_RATIO["case2", "ibuvs-r"]),
+        (str(OTHER), "ibuvs-c", "camera", RENDERED_MAX_PATH_RATIO["other", "ibuvs-c"]),
+    ],
+)
+def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_ratio) -> None:
+    _, result = rendered_run(name, method)
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert r[f"{frame}_path_ratio"] <= max_ratio
+    assert r[f"{frame}_rotation_ratio"] <= RENDERED_MAX_ROTATION_RATIO
+    assert r["refine_cycles"] >= 1
+
+
+@pytest.mark.slow
+def test_rendered_classical_ibuvs_fails_case2_safely_and_says_why() -> None:
+    _, result = rendered_run("case2", "ibuvs")
+    r = result.report
+    assert not r["converged"] and r["failure"]
+    assert np.all(result.final_command() == 0.0)

@@ -15,8 +15,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from pydrake.common.value import AbstractValue
 
-import synthetic as syn
 from uvs.systems.features import ImageFeatures
+from arm_camera import Q0, ArmCamera
 from uvs.systems.jacobian_estimator import JacobianEstimate
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import RobotKinematics
@@ -29,43 +29,7 @@ from uvs.systems.servo_controller import (
     servo_law,
 )
 
-Q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
 N = 8
-
-
-class ArmCamera:
-    """Ground truth: a random K on a random mount roughly along the tool's z
-    axis, N random points 0.6-1.2 m in front of the camera at Q0."""
-
-    def __init__(self, kinematics: RobotKinematics, seed: int) -> None:
-        rng = np.random.default_rng(seed)
-        self.kin = kinematics
-        self.K = syn.random_K(rng, (400.0, 700.0))
-        tilt = rng.normal(size=3)
-        tilt[2] = 0.0
-        tilt *= np.radians(15.0) * rng.uniform() / np.linalg.norm(tilt)
-        R_FC = syn.rot(tilt) @ syn.rot([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
-        d = rng.normal(size=3)
-        self.X_FC = syn.Pose(R_FC, d / np.linalg.norm(d) * rng.uniform(0.05, 0.15))
-        uv = rng.uniform([120.0, 90.0], [520.0, 390.0], size=(N, 2))
-        z = rng.uniform(0.6, 1.2, size=N)
-        p_C = np.linalg.solve(self.K, np.column_stack([uv, np.ones(N)]).T).T * z[:, None]
-        X_WF = kinematics.tool_pose(Q0)
-        self.p_W = (syn.Pose(X_WF.rotation().matrix(), X_WF.translation()) @ self.X_FC).transform(p_C)
-
-    def y(self, q: np.ndarray) -> np.ndarray:
-        X_WF = self.kin.tool_pose(q)
-        px, z = syn.project(self.K, syn.Pose(X_WF.rotation().matrix(), X_WF.translation()) @ self.X_FC, self.p_W)
-        assert z.min() > 0.05
-        return px.reshape(-1)
-
-    def J(self, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
-        cols = []
-        for i in range(q.shape[0]):
-            e = np.zeros(q.shape[0])
-            e[i] = h
-            cols.append((self.y(q + e) - self.y(q - e)) / (2.0 * h))
-        return np.column_stack(cols)
 
 
 @pytest.fixture(scope="module")
