@@ -38,14 +38,11 @@ SERVO_SYSTEMS = {
 }
 ALLOWED_SIMULATION_OUTPUTS = {"color_image", "joint_state"}
 
-# Measured with the rendered camera (see the issue notes): the planned frame's path
-# against its straight line, kept as regression bounds with margin.
-RENDERED_MAX_PATH_RATIO = {
-    ("case1", "ibuvs-c"): 1.10,
-    ("case2", "ibuvs-r"): 1.20,
-    ("other", "ibuvs-c"): 1.10,
-}
-RENDERED_MAX_ROTATION_RATIO = 1.05
+# The issue's bounds for the rendered camera: the planned frame's path within 2 % of its
+# straight line and its rotation within 2 % of the geodesic, final pose within 0.5 mm and
+# 0.05 deg. Measured (uvs demo, drake 1.51.1): 1.005-1.010 and 1.000-1.002, 0.19-0.25 mm.
+RENDERED_MAX_PATH_RATIO = 1.02
+RENDERED_MAX_ROTATION_RATIO = 1.02
 
 
 def with_servo(scenario, **changes):
@@ -156,21 +153,20 @@ def rendered_run(name: str, method: str):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "name, method, frame, max_ratio",
-    [
-        ("case1", "ibuvs-c", "camera", RENDERED_MAX_PATH_RATIO["case1", "ibuvs-c"]),
-        ("case2", "ibuvs-r", "ee", RENDERED_MAX_PATH_RATIO["case2", "ibuvs-r"]),
-        (str(OTHER), "ibuvs-c", "camera", RENDERED_MAX_PATH_RATIO["other", "ibuvs-c"]),
-    ],
+    "name, method, frame",
+    [("case1", "ibuvs-c", "camera"), ("case2", "ibuvs-r", "ee"), (str(OTHER), "ibuvs-r", "ee")],
+    ids=["case1-ibuvs-c", "case2-ibuvs-r", "other-ibuvs-r"],
 )
-def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_ratio) -> None:
+def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame) -> None:
     _, result = rendered_run(name, method)
     r = result.report
-    assert r["converged"], r["failure"] or r.get("note")
+    assert r["converged"], r["failure"]
     assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
-    assert r[f"{frame}_path_ratio"] <= max_ratio
+    assert r[f"{frame}_path_ratio"] <= RENDERED_MAX_PATH_RATIO
     assert r[f"{frame}_rotation_ratio"] <= RENDERED_MAX_ROTATION_RATIO
     assert r["refine_cycles"] >= 1
+    if method == "ibuvs-r":
+        assert any("hand-eye term from" in e for e in r["events"])
 
 
 @pytest.mark.slow
