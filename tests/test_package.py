@@ -26,3 +26,12 @@ def test_no_sys_path_edits_in_the_code() -> None:
         and ("sys.path.insert" in p.read_text() or "sys.path.append" in p.read_text())
     ]
     assert offenders == []
+
+
+def test_uvs_bench_runs_the_geometry_benchmark(capsys) -> None:
+    from uvs.cli import main
+
+    assert main(["bench", "geometry", "--repeats", "1", "--number", "1"]) == 0
+    out = capsys.readouterr().out
+    for name in ("estimate_homography", "plan_tool_trajectory", "TrajectoryGenerator reference_features"):
+        assert name in out
