@@ -273,6 +273,7 @@ def run_servo_task(
         phase_durations_s=status.phase_durations(sim_time),
         calibration_angles_deg=list(status.calibration_angles_deg),
         hand_eye_rank=status.hand_eye_rank or None,
+        hand_eye_source=status.hand_eye_source or None,
         refine_cycles=status.refine_cycles,
         refine_error_px=_finite(status.refine_error_px),
         plan_requests=status.plan_requests,

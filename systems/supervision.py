@@ -187,6 +187,7 @@ class SupervisorState:
     calibration_angles_deg: tuple[float, ...] = ()
     hand_eye_term: np.ndarray | None = None
     hand_eye_rank: int = 0
+    hand_eye_source: str = ""
     plan_request: int = 0
     last_plan_time: float = math.nan
     invalid_steps: tuple[int, ...] = ()
@@ -226,6 +227,7 @@ class SupervisorStatus:
     hand_eye_rank: int
     plan_requests: int
     events: tuple[str, ...]
+    hand_eye_source: str = ""  # "model" or "homography" (IBUVS-R), "" before / otherwise
     refine_cycles: int = 0
     refine_error_px: float = math.nan
 
@@ -556,7 +558,7 @@ class SupervisorLogic:
         if source != "homography":
             x, why = self._model_hand_eye_term(inp)
             if x is not None:
-                state = replace(state, hand_eye_term=x, hand_eye_rank=3)
+                state = replace(state, hand_eye_term=x, hand_eye_rank=3, hand_eye_source="model")
                 state = self._event(state, t, f"hand-eye term from the camera model ({why})")
                 return self._enter(state, Phase.PLAN, t, motion=Motion())
             if source == "model":
@@ -566,7 +568,8 @@ class SupervisorLogic:
             solution = solve_hand_eye_term(est0.H, state.rotations, inp.desired.points, H_inf=est0.H_inf)
         except ValueError as err:
             return self._fail(state, t, f"hand-eye term: {err}")
-        state = replace(state, hand_eye_term=np.array(solution.x), hand_eye_rank=int(solution.rank))
+        state = replace(state, hand_eye_term=np.array(solution.x), hand_eye_rank=int(solution.rank),
+                        hand_eye_source="homography")
         state = self._event(state, t, f"hand-eye term from {len(state.rotations)} rotations (rank {solution.rank})")
         return self._enter(state, Phase.PLAN, t, motion=Motion())
 
@@ -718,6 +721,7 @@ class SupervisorLogic:
             history=state.history,
             calibration_angles_deg=state.calibration_angles_deg,
             hand_eye_rank=state.hand_eye_rank,
+            hand_eye_source=state.hand_eye_source,
             plan_requests=state.plan_request,
             events=state.events,
             refine_cycles=state.refine_cycle,

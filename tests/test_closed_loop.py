@@ -98,6 +98,16 @@ def test_planned_methods_take_the_shortest_path_with_ideal_features(name: str, m
         assert r["geodesic_deg"] == pytest.approx(r["scenario_geodesic_deg"], abs=0.05)
 
 
+@pytest.mark.parametrize("source", ["model", "homography"])
+def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(source: str) -> None:
+    """The paper's calibration homographies (eq. 17-18) and the camera model agree on exact features."""
+    _, result = ideal_run("case2", "ibuvs-r", supervisor__hand_eye_source=source)
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    assert r["hand_eye_source"] == source and r["hand_eye_rank"] == 3
+    assert r["ee_path_ratio"] <= 1.02 and r["ee_rotation_ratio"] <= 1.02
+
+
 def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
     # Case I: it converges, along a much longer path than the planned methods.
     _, result = ideal_run("case1", "ibuvs")
@@ -166,7 +176,7 @@ def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method
     assert r[f"{frame}_rotation_ratio"] <= RENDERED_MAX_ROTATION_RATIO
     assert r["refine_cycles"] >= 1
     if method == "ibuvs-r":
-        assert any("hand-eye term from" in e for e in r["events"])
+        assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
 
 
 @pytest.mark.slow

@@ -321,6 +321,7 @@ def test_hand_eye_term_from_the_camera_model_at_its_taught_pose(world, poses):
     truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
     assert np.linalg.norm(state.hand_eye_term - truth) / np.linalg.norm(truth) < 1e-6
     assert any("hand-eye term from the camera model" in e for e in state.events)
+    assert state.hand_eye_source == "model"
 
 
 def test_a_model_that_cannot_reproject_the_taught_image_is_not_used(world, poses):
@@ -330,6 +331,7 @@ def test_a_model_that_cannot_reproject_the_taught_image_is_not_used(world, poses
     assert any("camera model not used for the hand-eye term" in e and "px RMS" in e for e in auto.events)
     truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
     assert np.linalg.norm(auto.hand_eye_term - truth) / np.linalg.norm(truth) < 1e-4  # the homographies' x
+    assert auto.hand_eye_source == "homography"
     strict = _calibrate(world, poses, "model", bad)
     assert strict.phase == Phase.FAILED and "hand-eye term: taught pose reprojects" in strict.reason
     none = _calibrate(world, poses, "model", None)
