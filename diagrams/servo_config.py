@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from uvs.diagrams.config_io import require
+from uvs.systems.feature_averager import FeatureAveragerConfig
 from uvs.systems.feature_detector import DetectorConfig
 from uvs.systems.jacobian_estimator import JacobianEstimatorConfig
 from uvs.systems.servo_controller import ServoControllerConfig
@@ -21,7 +22,7 @@ class ServoConfig:
         plan_off_plane: also plan (plane + parallax) and track the rig-edge
             midpoints; False tracks the plane marks only and adds the midpoints
             when settling.
-        detector, jacobian, controller, planner, supervisor: the systems' configs
+        detector, jacobian, controller, planner, supervisor, averager: the systems' configs
             (the Jacobian estimator defaults to method "model" here).
     """
 
@@ -36,6 +37,7 @@ class ServoConfig:
         default_factory=lambda: TrajectoryGeneratorConfig(max_image_speed_px_per_s=60.0, min_duration_s=3.0)
     )
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+    averager: FeatureAveragerConfig = field(default_factory=FeatureAveragerConfig)
 
     def validate(self, path: str = "servo") -> None:
         require(1.0 <= self.rate_hz <= 200.0, f"{path}.rate_hz", f"must be in [1, 200] Hz, got {self.rate_hz}")

@@ -30,6 +30,7 @@ from uvs.systems.feature_detector import FeatureDetector
 from uvs.systems.feature_vectorizer import FeatureVectorizer
 from uvs.systems.dither import dither_offsets, dither_phases
 from uvs.systems.features import ImageFeatures, servo_features
+from uvs.systems.feature_averager import FeatureAverager, FeatureAveragerConfig, average_still_frames
 from uvs.systems.homography_estimator import HomographyEstimator
 from uvs.systems.ideal_feature_camera import IdealFeatureCamera
 from uvs.systems.jacobian_estimator import JacobianEstimator
@@ -82,16 +83,18 @@ def taught_dither_average(simulation: ArmCameraSimulation, features_at, config) 
     return np.mean(samples, axis=0)
 
 
-def _features_at(simulation: ArmCameraSimulation, camera_system, camera: str):
+def _features_at(simulation: ArmCameraSimulation, camera_system, camera: str, num_frames: int = 1,
+                 period_s: float = 0.05):
     """A function q -> ImageFeatures that the loop's camera sees with the arm held at q.
 
     "Teach by showing" uses it at the desired pose. It works in scratch contexts (the
-    run's own context is untouched); noise, if configured, is drawn as for a frame at
-    time -1 s.
+    run's own context is untouched). The arm stands still, so it averages
+    ``num_frames`` frames taken ``period_s`` apart before time -1 s (the noise, if
+    configured, is drawn as for those frames); identical frames (no noise) cost one.
     """
     sim_context = simulation.diagram.CreateDefaultContext()
     camera_context = camera_system.CreateDefaultContext()
-    camera_context.SetTime(-1.0)
+    still = FeatureAveragerConfig(max_frames=max(int(num_frames), 1), still_rms_px=1e6)
 
     def features_at(q: np.ndarray) -> ImageFeatures:
         simulation.set_arm_positions(sim_context, q)
@@ -103,7 +106,21 @@ def _features_at(simulation: ArmCameraSimulation, camera_system, camera: str):
             camera_system.GetInputPort("X_WC").FixValue(
                 camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(sim_context)
             )
-        return camera_system.GetOutputPort("features").Eval(camera_context)
+
+        def frame(k: int) -> ImageFeatures:
+            camera_context.SetTime(-1.0 - k * period_s)
+            return camera_system.GetOutputPort("features").Eval(camera_context)
+
+        first = frame(0)
+        if still.max_frames == 1:
+            return first
+        second = frame(1)
+        if np.array_equal(first.points, second.points, equal_nan=True) and np.array_equal(
+            first.segments, second.segments, equal_nan=True
+        ):
+            return first
+        others = (second,) + tuple(frame(k) for k in range(2, still.max_frames))
+        return average_still_frames(first, others, still)[0]
 
     return features_at
 
@@ -148,7 +165,7 @@ def build_servo_loop(
         )
         detector.set_name("ideal_feature_camera (stand-in)")
         builder.Connect(sim.GetOutputPort("X_WC"), detector.GetInputPort("X_WC"))
-    features_at = _features_at(simulation, detector, camera)
+    features_at = _features_at(simulation, detector, camera, config.averager.max_frames, period)
     taught = features_at(simulation.desired_positions())
     num_points = taught.num_points
     refined = taught_dither_average(simulation, features_at, config)
@@ -197,9 +214,14 @@ def build_servo_loop(
 
     generator = homographies = None
     if method in FRAME_OF_METHOD:
+        # Plans are made at rest: H and H_inf from the frames averaged while still.
+        averager = builder.AddSystem(FeatureAverager(period, config.averager, taught))
+        averager.set_name("feature_averager")
+        builder.Connect(features, averager.get_input_port())
+        still_features = averager.GetOutputPort("averaged_features")
         homographies = builder.AddSystem(HomographyEstimator())
         homographies.set_name("homography_estimator")
-        builder.Connect(features, homographies.GetInputPort("current_features"))
+        builder.Connect(still_features, homographies.GetInputPort("current_features"))
         builder.Connect(taught_source.get_output_port(), homographies.GetInputPort("desired_features"))
         planner = config.planner
         if planner.update_period_s != period:
@@ -218,7 +240,7 @@ def build_servo_loop(
         builder.Connect(taught_source.get_output_port(), generator.GetInputPort("desired_features"))
         builder.Connect(supervisor.GetOutputPort("hand_eye_term"), generator.GetInputPort("hand_eye_term"))
         builder.Connect(supervisor.GetOutputPort("plan_request"), generator.GetInputPort("plan_request"))
-        builder.Connect(features, generator.GetInputPort("current_features"))
+        builder.Connect(still_features, generator.GetInputPort("current_features"))
         builder.Connect(generator.GetOutputPort("plan_status"), supervisor.GetInputPort("plan_status"))
         reference = generator.GetOutputPort("reference_features")
         reference_velocity = generator.GetOutputPort("reference_velocity")

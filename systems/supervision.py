@@ -81,6 +81,9 @@ class SupervisorConfig:
             when it is in use and reprojects the taught image within
             ``hand_eye_model_max_rms_px``, else the homographies).
         hand_eye_model_max_rms_px: see ``hand_eye_source``.
+        plan_hold_s: hold still this long before each plan request (not a
+            re-plan while tracking), so the plan's H and H_inf can average the
+            frames seen at rest (FeatureAverager).
     """
 
     time_limit_s: float = 120.0
@@ -117,6 +120,7 @@ class SupervisorConfig:
     refine_tolerance_px: float = 0.02
     hand_eye_source: str = "auto"
     hand_eye_model_max_rms_px: float = 3.0
+    plan_hold_s: float = 0.5
 
     def validate(self, path: str = "SupervisorConfig") -> None:
         def need(ok: bool, name: str, what: str) -> None:
@@ -146,6 +150,39 @@ class SupervisorConfig:
         need(self.hand_eye_source in ("auto", "model", "homography"), "hand_eye_source",
              "must be 'auto', 'model' or 'homography'")
         need(self.hand_eye_model_max_rms_px > 0, "hand_eye_model_max_rms_px", "must be positive")
+        need(0 <= self.plan_hold_s <= 5.0, "plan_hold_s", "must be in [0, 5] s")
+
+
+def settle_test(
+    window: tuple[tuple[np.ndarray, np.ndarray], ...], tolerance_px: float, rest_speed_rad_s: float
+) -> tuple[bool, float]:
+    """Whether the servo has settled over a window of (feature error, joint velocity) samples.
+
+    Settled: the arm is at rest on average (|mean joint velocity| below
+    ``rest_speed_rad_s``) and the RMS of the window-mean feature error is within
+    ``tolerance_px`` plus three standard errors of that mean. The feature noise is
+    estimated from the median successive difference (a slow convergence trend
+    hardly enters, a step not at all), so noise-free features are held to the tolerance itself and noisy ones are not
+    asked for what averaging n frames cannot give.
+
+    Returns:
+        (settled, RMS of the mean error in px).
+    """
+    errors = np.array([e for e, _ in window], dtype=float)
+    speeds = np.array([v for _, v in window], dtype=float)
+    n = errors.shape[0]
+    if n < 2:
+        return False, math.nan
+    with np.errstate(invalid="ignore"):
+        mean = np.nanmean(errors, axis=0).reshape(-1, 2)
+        rms = float(np.sqrt(np.nanmean(np.sum(mean**2, axis=1))))
+        # Per coordinate, robust: a step in the window (a jump, the hold starting) does not count as noise.
+        sigma = float(np.nanmedian(np.abs(np.diff(errors, axis=0)))) / (0.6745 * math.sqrt(2.0))
+    if not math.isfinite(rms):
+        return False, rms
+    allowance = 3.0 * math.sqrt(2.0) * (sigma if math.isfinite(sigma) else 0.0) / math.sqrt(n)
+    at_rest = bool(np.all(np.abs(speeds.mean(axis=0)) < rest_speed_rad_s))
+    return at_rest and rms <= tolerance_px + allowance, rms
 
 
 @dataclass(frozen=True)
@@ -195,6 +232,7 @@ class SupervisorState:
     best_error: float = math.inf
     diverge_since: float = math.nan
     settle_since: float = math.nan
+    settle_window: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_error_px: float = math.nan
@@ -321,6 +359,8 @@ class SupervisorLogic:
     # ---- helpers -------------------------------------------------------
 
     def _enter(self, state: SupervisorState, phase: Phase, t: float, **changes) -> SupervisorState:
+        if phase == Phase.SETTLE:
+            changes.setdefault("settle_window", ())
         return replace(
             state,
             phase=phase,
@@ -600,6 +640,10 @@ class SupervisorLogic:
         t = inp.t
         status = inp.plan_status
         if state.step == "":
+            return replace(state, step="hold", step_started=t, motion=Motion())
+        if state.step == "hold":
+            if t - state.step_started < self.config.plan_hold_s - 1e-9:
+                return state
             return replace(state, step="requested", plan_request=state.plan_request + 1, step_started=t)
         if status is None:
             return self._fail(state, t, "no trajectory generator connected")
@@ -649,18 +693,22 @@ class SupervisorLogic:
         state, reason = self._servo_checks(state, inp)
         if reason:
             return self._fail(state, t, reason)
-        if inp.error_rms_px < cfg.converged_rms_px and self._at_rest(inp):
-            since = state.settle_since if math.isfinite(state.settle_since) else t
-            if t - since >= cfg.settle_hold_s:
+        n = max(int(round(cfg.settle_hold_s / self.period_s)) + 1, 2)
+        error = (servo_features(inp.features).points - servo_features(inp.desired).points).reshape(-1)
+        window = (state.settle_window + ((error, np.array(inp.v, dtype=float)),))[-n:]
+        state = replace(state, settle_window=window)
+        rms = inp.error_rms_px
+        if len(window) == n:
+            settled, rms = settle_test(window, cfg.converged_rms_px, cfg.rest_speed_rad_s)
+            if settled:
+                since = t - cfg.settle_hold_s
                 if cfg.refine_cycles > 0 and inp.refined_reference is not None:
                     return self._enter(replace(state, settle_since=since), Phase.REFINE, t, motion=Motion(),
                                        refine_cycle=0, refine_samples=())
                 return self._enter(replace(state, settle_since=since), Phase.DONE, t, motion=Motion())
-            return replace(state, settle_since=since)
-        state = replace(state, settle_since=math.nan)
         if t - state.phase_started > cfg.settle_timeout_s:
             return self._fail(
-                state, t, f"did not settle in {cfg.settle_timeout_s:g} s: feature error {inp.error_rms_px:.3f} px "
+                state, t, f"did not settle in {cfg.settle_timeout_s:g} s: feature error {rms:.3f} px "
                           f"(tolerance {cfg.converged_rms_px:g} px)"
             )
         return state

@@ -30,6 +30,7 @@ SERVO_SYSTEMS = {
     "servo_controller",
     "supervisor",
     "homography_estimator",
+    "feature_averager",
     "trajectory_generator",
     "taught_image_features",
     "taught_reference",

@@ -18,6 +18,7 @@ from uvs.systems.supervision import (
     SupervisorInputs,
     SupervisorLogic,
     motion_command,
+    settle_test,
 )
 
 DT = 0.05
@@ -178,16 +179,24 @@ def test_settle_ends_done_only_after_holding_below_tolerance(world, poses):
     state = _servoing_state(logic, world, poses[1])
     state = logic.step(state, _inputs(world, poses[1], 0.05, error=1.0))
     assert state.phase == Phase.SETTLE
+    exact = world.features(poses[1])
+
+    def seen(offset_px: float) -> ImageFeatures:
+        return replace(exact, points=exact.points + offset_px, segments=exact.segments + offset_px)
+
     t = 0.1
-    for e in (0.04, 0.04, 0.2):  # a jump above tolerance restarts the hold
-        state = logic.step(state, _inputs(world, poses[1], t, error=e))
+    # Above tolerance (0.2 px on every coordinate: 0.28 px per point) for longer than the hold.
+    for _ in range(15):
+        state = logic.step(state, _inputs(world, poses[1], t, error=0.28, features=seen(0.2)))
         t += DT
     assert state.phase == Phase.SETTLE
-    while state.phase == Phase.SETTLE and t < 2.0:
-        state = logic.step(state, _inputs(world, poses[1], t, error=0.01))
+    t_ok = t
+    while state.phase == Phase.SETTLE and t < 3.0:
+        state = logic.step(state, _inputs(world, poses[1], t, error=0.01, features=seen(0.005)))
         t += DT
     assert state.phase == Phase.DONE
-    assert t >= 0.1 + 3 * DT + config.settle_hold_s - 1e-9
+    # The whole hold window must see the settled image before it counts.
+    assert t >= t_ok + config.settle_hold_s - 1e-9
     durations = logic.status(state).phase_durations(t)
     assert set(durations) >= {"teach", "track", "settle", "done"}
 
@@ -336,3 +345,29 @@ def test_a_model_that_cannot_reproject_the_taught_image_is_not_used(world, poses
     assert strict.phase == Phase.FAILED and "hand-eye term: taught pose reprojects" in strict.reason
     none = _calibrate(world, poses, "model", None)
     assert none.phase == Phase.FAILED and "no camera model" in none.reason
+
+
+def _window(rng, n=11, num=20, bias_px=0.0, sigma=0.0, trend_px=0.0, speed=0.0):
+    e = [np.full(2 * num, bias_px) + trend_px * (n - 1 - k) / (n - 1) + rng.normal(scale=sigma, size=2 * num)
+         if sigma else np.full(2 * num, bias_px) + trend_px * (n - 1 - k) / (n - 1) for k in range(n)]
+    return tuple((x, np.full(6, speed)) for x in e)
+
+
+def test_settle_test_holds_noise_free_features_to_the_tolerance():
+    rng = np.random.default_rng(0)
+    tol = 0.15
+    assert settle_test(_window(rng, bias_px=0.09), tol, 2e-3)[0]  # RMS per point 0.127 px
+    assert not settle_test(_window(rng, bias_px=0.12), tol, 2e-3)[0]  # 0.17 px
+    assert not settle_test(_window(rng, bias_px=0.09, speed=5e-3), tol, 2e-3)[0]  # still moving
+    # A slow convergence trend is not mistaken for noise: 0.4 px to 0.1 px over the window.
+    assert not settle_test(_window(rng, bias_px=0.1, trend_px=0.3), tol, 2e-3)[0]
+
+
+def test_settle_test_does_not_ask_noisy_features_for_what_averaging_cannot_give():
+    rng = np.random.default_rng(1)
+    tol = 0.15
+    passed = [settle_test(_window(rng, sigma=0.5), tol, 2e-3)[0] for _ in range(200)]
+    # Zero-mean 0.5 px noise (instantaneous RMS 0.7 px, far above the tolerance) settles
+    # nearly always; a real 1 px offset under the same noise never does.
+    assert np.mean(passed) > 0.95
+    assert not any(settle_test(_window(rng, bias_px=0.7, sigma=0.5), tol, 2e-3)[0] for _ in range(200))

@@ -1,0 +1,190 @@
+"""FeatureAverager: the features averaged over the trailing frames in which they stood still.
+
+Detector noise reaches the plan through H and H_inf (issue 3: 7.4 px median plan
+error at 0.5 px noise). A plan is made with the arm at rest, where averaging K
+frames divides that noise by sqrt(K); in motion the window shrinks to the current
+frame, so nothing downstream lags.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from .features import ImageFeatures
+
+__all__ = ["FeatureAveragerConfig", "FeatureAverager", "align_segments", "average_still_frames"]
+
+
+@dataclass(frozen=True)
+class FeatureAveragerConfig:
+    """Settings of the FeatureAverager.
+
+    Attributes:
+        max_frames: at most this many frames are averaged (1 disables it).
+        still_rms_px: an older frame belongs to the window while the RMS distance
+            of its valid points to the current frame's is at most this: well
+            above the detector's noise, below the motion of one control period
+            at the planner's speed (60 px/s at 20 Hz is 3 px).
+    """
+
+    max_frames: int = 10
+    still_rms_px: float = 2.0
+
+    def __post_init__(self) -> None:
+        if int(self.max_frames) < 1:
+            raise ValueError(f"FeatureAveragerConfig.max_frames must be >= 1, got {self.max_frames!r}")
+        if not (math.isfinite(self.still_rms_px) and self.still_rms_px > 0):
+            raise ValueError(f"FeatureAveragerConfig.still_rms_px must be positive, got {self.still_rms_px!r}")
+
+
+def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray:
+    """``other``'s segments reordered to correspond row by row to ``reference``'s.
+
+    Segment identity is per direction only (see ImageFeatures): within each
+    direction the rows, and the order of each segment's end points, are matched
+    to the reference by least total end-point distance.
+
+    Returns:
+        (M, 2, 2) segments (NaN where ``other`` has no valid segment to match).
+    """
+    out = np.full_like(np.asarray(reference.segments, dtype=float), np.nan)
+    if other.num_segments != reference.num_segments:
+        raise ValueError(f"the frames have {other.num_segments} and {reference.num_segments} segments")
+    for d in np.unique(reference.segment_direction):
+        rows = np.flatnonzero(reference.segment_direction == d)
+        ref_rows = [r for r in rows if reference.segment_valid[r]]
+        cand = [r for r in rows if other.segment_valid[r]]
+        if not ref_rows or not cand:
+            continue
+        best, best_cost = None, math.inf
+        for perm in itertools.permutations(cand, min(len(ref_rows), len(cand))):
+            cost, pairs = 0.0, []
+            for r, c in zip(ref_rows, perm):
+                a, b = reference.segments[r], other.segments[c]
+                direct = float(np.sum((a - b) ** 2))
+                swapped = float(np.sum((a - b[::-1]) ** 2))
+                cost += min(direct, swapped)
+                pairs.append((r, b if direct <= swapped else b[::-1]))
+            if cost < best_cost:
+                best, best_cost = pairs, cost
+        for r, seg in best or ():
+            out[r] = seg
+    return out
+
+
+def _rms_distance(a: ImageFeatures, b: ImageFeatures) -> float:
+    both = a.point_valid & b.point_valid
+    if not both.any():
+        return math.inf
+    return float(np.sqrt(np.mean(np.sum((a.points[both] - b.points[both]) ** 2, axis=1))))
+
+
+def average_still_frames(current: ImageFeatures, previous: tuple[ImageFeatures, ...], config: FeatureAveragerConfig
+                         ) -> tuple[ImageFeatures, int]:
+    """The current frame averaged with the trailing previous frames that stood still.
+
+    Args:
+        current: the newest frame.
+        previous: older frames, newest first.
+        config: window length and stillness threshold.
+
+    Returns:
+        (averaged features, number of frames averaged). Validity is the current
+        frame's: a feature lost now stays lost; one lost in an older frame is
+        averaged over the frames that saw it.
+    """
+    window = [current]
+    for frame in previous[: config.max_frames - 1]:
+        if frame.num_points != current.num_points or _rms_distance(frame, current) > config.still_rms_px:
+            break
+        window.append(frame)
+    if len(window) == 1:
+        return current, 1
+    pts = np.stack([np.where(f.point_valid[:, None], f.points, np.nan) for f in window])
+    segs = np.stack([current.segments] + [align_segments(current, f) for f in window[1:]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: features lost in every frame
+        points = np.nanmean(pts, axis=0)
+        segments = np.nanmean(segs, axis=0)
+    points = np.where(current.point_valid[:, None], points, np.nan)
+    segments = np.where(current.segment_valid[:, None, None], segments, np.nan)
+    averaged = ImageFeatures(
+        points=points,
+        point_valid=current.point_valid,
+        segments=segments,
+        segment_valid=current.segment_valid,
+        segment_direction=current.segment_direction,
+        image_size=current.image_size,
+    )
+    return averaged, len(window)
+
+
+class FeatureAverager(LeafSystem):
+    """Averages the features over the trailing frames in which they stood still.
+
+    .. pydrake_system::
+
+        name: FeatureAverager
+        input_ports:
+        - features
+        output_ports:
+        - averaged_features
+        - num_frames
+
+    Every ``period_s`` a periodic update samples the input frame (the last
+    ``max_frames`` samples are kept in the Context); the output averages the
+    latest sample with the older ones that stood still (see
+    :func:`average_still_frames`), so in motion it is the latest sample, without
+    lag. Before the first sample it passes the input through. ``num_frames``
+    says how many frames the output averages.
+    """
+
+    def __init__(self, period_s: float, config: FeatureAveragerConfig | None = None,
+                 features_model: ImageFeatures | None = None) -> None:
+        """
+        Args:
+            period_s: the frame (control) period.
+            config: window settings.
+            features_model: an ImageFeatures with the right sizes (for the ports' model values).
+        """
+        super().__init__()
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be positive, got {period_s!r}")
+        self._config = config or FeatureAveragerConfig()
+        model = features_model or ImageFeatures(points=np.zeros((0, 2)), point_valid=np.zeros(0, bool))
+        self._input = self.DeclareAbstractInputPort("features", AbstractValue.Make(model))
+        self._state = self.DeclareAbstractState(AbstractValue.Make(()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._store)
+        # The input is a prerequisite only for the pass-through before the first sample.
+        self._average = self.DeclareCacheEntry(
+            "average",
+            ValueProducer(allocate=lambda: AbstractValue.Make((model, 1)), calc=self._calc_average),
+            prerequisites_of_calc={self._input.ticket(), self.abstract_state_ticket(self._state)},
+        )
+        deps = {self._average.ticket()}
+        self.DeclareAbstractOutputPort("averaged_features", lambda: AbstractValue.Make(model),
+                                       lambda c, out: out.set_value(self._average.Eval(c)[0]), deps)
+        self.DeclareVectorOutputPort("num_frames", 1,
+                                     lambda c, out: out.SetAtIndex(0, float(self._average.Eval(c)[1])), deps)
+
+    @property
+    def config(self) -> FeatureAveragerConfig:
+        return self._config
+
+    def _calc_average(self, context, value) -> None:
+        frames = context.get_abstract_state(self._state).get_value()
+        if not frames:
+            value.set_value((self._input.Eval(context), 1))
+            return
+        value.set_value(average_still_frames(frames[0], tuple(frames[1:]), self._config))
+
+    def _store(self, context, state) -> None:
+        frames = (self._input.Eval(context),) + tuple(context.get_abstract_state(self._state).get_value())
+        state.get_mutable_abstract_state(self._state).set_value(frames[: self._config.max_frames])
