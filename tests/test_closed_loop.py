@@ -109,6 +109,19 @@ def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(s
     assert r["ee_path_ratio"] <= 1.02 and r["ee_rotation_ratio"] <= 1.02
 
 
+def test_noisy_features_still_bring_the_arm_near_the_taught_pose() -> None:
+    """0.5 px of noise on every feature: the task finishes (no false failure) within a few mm.
+
+    Measured: Case II IBUVS-C 2.05 mm / 0.088 deg, camera path 1.34 (the noise reaches the
+    joints through the planar target's weak directions). Not "converged": that needs 0.5 mm.
+    """
+    scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=0.5)
+    r = run_servo_task(scenario, "ibuvs-c", camera="ideal").report
+    assert r["failure"] is None and r["phase"] == "done"
+    assert r["final_translation_error_m"] <= 4e-3 and r["final_rotation_error_deg"] <= 0.2
+    assert r["camera_rotation_ratio"] <= 1.1
+
+
 def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
     # Case I: it converges, along a much longer path than the planned methods.
     _, result = ideal_run("case1", "ibuvs")
