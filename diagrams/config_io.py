@@ -70,10 +70,21 @@ def _convert(value: Any, hint: Any, path: str) -> Any:
     raise ConfigError(f"{path}: unsupported field type {hint}")
 
 
-def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def from_mapping(cls: type[T], data: Any, path: str = "", base: T | None = None) -> T:
     """Builds dataclass ``cls`` from a mapping, refusing unknown keys and wrong types.
 
-    Missing keys take the dataclass defaults. Each dataclass may define
+    Missing keys take the defaults: those of ``base`` when given, else the
+    dataclass's. A nested dataclass starts from its field's default in the
+    parent (e.g. ``servo.jacobian`` from the ServoConfig's JacobianEstimatorConfig,
+    whose method is "model"), so setting one key keeps the others. Each dataclass may define
     ``validate(self, path)`` to check ranges; it is called after construction.
     """
     where = path or cls.__name__
@@ -91,9 +102,15 @@ def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
         )
     kwargs = {}
     for name, value in data.items():
-        kwargs[name] = _convert(value, hints[name], f"{path}.{name}" if path else name)
+        where_name = f"{path}.{name}" if path else name
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            inner = getattr(base, name) if base is not None else _field_default(fields[name])
+            kwargs[name] = from_mapping(hint, value, where_name, inner if isinstance(inner, hint) else None)
+        else:
+            kwargs[name] = _convert(value, hint, where_name)
     try:
-        obj = cls(**kwargs)
+        obj = dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
         validate = getattr(obj, "validate", None)
         if callable(validate):
             validate(path)

@@ -23,7 +23,8 @@ class ServoConfig:
             midpoints; False tracks the plane marks only and adds the midpoints
             when settling.
         detector, jacobian, controller, planner, supervisor, averager: the systems' configs
-            (the Jacobian estimator defaults to method "model" here).
+            (here the Jacobian estimator defaults to method "model" and the
+            controller to error_filter_s 0.25 s).
     """
 
     rate_hz: float = 20.0
@@ -32,7 +33,9 @@ class ServoConfig:
     # The fitted camera model keeps the planar target's weak directions that
     # Broyden's rank-1 updates corrupt under detector noise (see the notes).
     jacobian: JacobianEstimatorConfig = field(default_factory=lambda: JacobianEstimatorConfig(method="model"))
-    controller: ServoControllerConfig = field(default_factory=ServoControllerConfig)
+    # Low-pass the feedback error (lambda tau = 0.25, critically damped): under 0.5 px of
+    # noise the planned frame's path drops from 1.24-1.34 to 1.08-1.11 x its straight line.
+    controller: ServoControllerConfig = field(default_factory=lambda: ServoControllerConfig(error_filter_s=0.25))
     planner: TrajectoryGeneratorConfig = field(
         default_factory=lambda: TrajectoryGeneratorConfig(max_image_speed_px_per_s=60.0, min_duration_s=3.0)
     )

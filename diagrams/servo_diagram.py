@@ -180,7 +180,7 @@ def build_servo_loop(
     estimator = builder.AddSystem(JacobianEstimator(kinematics, num_servo, config.jacobian, period))
     estimator.set_name("jacobian_estimator")
     controller = builder.AddSystem(
-        ServoController(kinematics.num_joints, num_servo, config.controller, kinematics.v_limit)
+        ServoController(kinematics.num_joints, num_servo, config.controller, kinematics.v_limit, period)
     )
     controller.set_name("servo_controller")
     supervisor = builder.AddSystem(

@@ -32,6 +32,7 @@ __all__ = [
     "feature_error_rms",
     "limit_joint_velocity",
     "servo_law",
+    "filter_error",
 ]
 
 
@@ -199,6 +200,11 @@ class ServoControllerConfig:
             (inf: none).
         min_valid_points: fewer usable points than this (at least 4) give a
             zero command.
+        error_filter_s: time constant of a first-order low-pass on the feature
+            error of the feedback term (the feedforward ẏ* is not filtered); 0
+            disables it. Detector noise reaches the joints through the weak
+            directions of J; with gain λ, λτ = 0.25 is critically damped. Needs
+            the controller's ``period_s``.
     """
 
     gain: float = 1.0
@@ -207,6 +213,7 @@ class ServoControllerConfig:
     max_damping: float = 2.0
     max_feature_speed_px_per_s: float = math.inf
     min_valid_points: int = 4
+    error_filter_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.gain > 0.0 and math.isfinite(self.gain)):
@@ -221,11 +228,35 @@ class ServoControllerConfig:
             raise ValueError(f"max_feature_speed_px_per_s must be positive, got {self.max_feature_speed_px_per_s}")
         if int(self.min_valid_points) != self.min_valid_points or self.min_valid_points < 4:
             raise ValueError(f"min_valid_points must be an integer >= 4, got {self.min_valid_points}")
+        if not (0.0 <= self.error_filter_s <= 5.0):
+            raise ValueError(f"error_filter_s must be in [0, 5] s, got {self.error_filter_s}")
 
     @property
     def effective_settle_gain(self) -> float:
         """The gain used in SETTLE: ``settle_gain``, or ``gain`` when it is None."""
         return self.gain if self.settle_gain is None else float(self.settle_gain)
+
+
+def filter_error(previous: np.ndarray | None, error: np.ndarray, alpha: float) -> np.ndarray:
+    """One step of the first-order low-pass e_f <- e_f + alpha (e - e_f), per coordinate.
+
+    A coordinate without a previous value (None, NaN: just became valid) starts
+    at the current error; a non-finite error gives NaN (the point is left out).
+    """
+    error = np.asarray(error, dtype=float)
+    if previous is None:
+        return error.copy()
+    previous = np.asarray(previous, dtype=float)
+    out = np.where(np.isfinite(previous), previous + alpha * (error - previous), error)
+    return np.where(np.isfinite(error), out, np.nan)
+
+
+@dataclass(frozen=True)
+class _FilterState:
+    """The low-pass feature error of the last control period and the phase it belongs to."""
+
+    phase: int = -1
+    error: np.ndarray | None = None
 
 
 def _jacobian_model(num_points: int, num_joints: int) -> JacobianEstimate:
@@ -280,13 +311,16 @@ class ServoController(LeafSystem):
     ``feature_error_rms_px`` (1): RMS over valid points of |p_i - p*_i| against
     ``reference_features`` (NaN when no point is valid), in every phase.
 
-    The system is stateless.
+    With ``error_filter_s`` = 0 the system is stateless. Otherwise a periodic
+    update (every ``period_s``) low-passes the feature error y - y* in TRACK and
+    SETTLE (restarted at each phase change) and the feedback term uses it.
 
     Args:
         num_joints: n.
         num_points: N.
         config: servo settings.
         v_limit: (n,) joint speed limits in rad/s.
+        period_s: the control period (needed by ``error_filter_s``).
     """
 
     def __init__(
@@ -295,6 +329,7 @@ class ServoController(LeafSystem):
         num_points: int,
         config: ServoControllerConfig | None = None,
         v_limit: np.ndarray | None = None,
+        period_s: float | None = None,
     ) -> None:
         super().__init__()
         if int(num_joints) < 1 or int(num_points) < 1:
@@ -318,6 +353,14 @@ class ServoController(LeafSystem):
         self._reference_velocity = self.DeclareVectorInputPort("reference_velocity", R)
         self._phase = self.DeclareVectorInputPort("phase", 1)
         self._override = self.DeclareVectorInputPort("override_velocity", self._n)
+        self._filter_alpha = 0.0
+        self._filter_state = None
+        if self._config.error_filter_s > 0.0:
+            if period_s is None or not (math.isfinite(period_s) and period_s > 0):
+                raise ValueError(f"error_filter_s > 0 needs the control period_s, got {period_s!r}")
+            self._filter_alpha = float(period_s) / (self._config.error_filter_s + float(period_s))
+            self._filter_state = self.DeclareAbstractState(AbstractValue.Make(_FilterState()))
+            self.DeclarePeriodicUnrestrictedUpdateEvent(float(period_s), 0.0, self._update_filter)
         self.DeclareVectorOutputPort("joint_velocity_command", BasicVector(self._n), self._calc_command)
         self.DeclareVectorOutputPort(
             "feature_error_rms_px",
@@ -384,6 +427,11 @@ class ServoController(LeafSystem):
         if int(point_ok.sum()) < c.min_valid_points or not np.all(np.isfinite(J[rows])):
             return zero
         gain = c.gain if phase is Phase.TRACK else c.effective_settle_gain
+        if self._filter_state is not None:
+            held = context.get_abstract_state(self._filter_state).get_value()
+            if held.phase == int(phase) and held.error is not None:
+                # The feedback acts on the filtered error; rows it has no value for keep the raw one.
+                y = np.where(np.isfinite(held.error), y_ref + held.error, y)
         return servo_law(
             y,
             y_ref,
@@ -394,6 +442,21 @@ class ServoController(LeafSystem):
             sigma_threshold=c.sigma_threshold,
             max_damping=c.max_damping,
             max_feature_speed_px_per_s=c.max_feature_speed_px_per_s,
+        )
+
+    def _update_filter(self, context, state) -> None:
+        phase = self._read_phase(context)
+        if phase is None or not phase.servoing:
+            state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState())
+            return
+        features = self._features_now(context)
+        y = np.where(np.repeat(np.asarray(features.point_valid, bool), 2),
+                     np.asarray(features.points, dtype=float).reshape(-1), np.nan)
+        error = y - np.asarray(self._reference.Eval(context), dtype=float)
+        held = context.get_abstract_state(self._filter_state).get_value()
+        previous = held.error if held.phase == int(phase) else None
+        state.get_mutable_abstract_state(self._filter_state).set_value(
+            _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha))
         )
 
     def _calc_command(self, context, output) -> None:

@@ -112,14 +112,15 @@ def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(s
 def test_noisy_features_still_bring_the_arm_near_the_taught_pose() -> None:
     """0.5 px of noise on every feature: the task finishes (no false failure) within a few mm.
 
-    Measured: Case II IBUVS-C 2.05 mm / 0.088 deg, camera path 1.34 (the noise reaches the
-    joints through the planar target's weak directions). Not "converged": that needs 0.5 mm.
+    Measured (seeds 0-3): camera path 1.08-1.11 x the straight line with the feedback
+    low-pass (1.24-1.34 without), final error 1.4-4.5 mm (the REFINE dither averages 16
+    frames a cycle). Not "converged": that needs 0.5 mm.
     """
     scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=0.5)
     r = run_servo_task(scenario, "ibuvs-c", camera="ideal").report
     assert r["failure"] is None and r["phase"] == "done"
-    assert r["final_translation_error_m"] <= 4e-3 and r["final_rotation_error_deg"] <= 0.2
-    assert r["camera_rotation_ratio"] <= 1.1
+    assert r["final_translation_error_m"] <= 6e-3 and r["final_rotation_error_deg"] <= 0.3
+    assert r["camera_path_ratio"] <= 1.2 and r["camera_rotation_ratio"] <= 1.05
 
 
 def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:

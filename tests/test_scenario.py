@@ -162,6 +162,16 @@ def test_missing_keys_take_the_defaults(tmp_path: Path) -> None:
     assert scenario.camera == Scenario().camera
 
 
+def test_one_servo_key_keeps_the_servo_defaults_of_its_section(tmp_path: Path) -> None:
+    """servo.jacobian starts from the ServoConfig's estimator (method "model"), not the bare class's."""
+    text = "servo:\n  jacobian:\n    broyden_gain: 0.5\n  controller:\n    gain: 0.7\n"
+    servo = load_scenario(write(tmp_path, text, "one_key.yaml")).servo
+    default = Scenario().servo
+    assert servo.jacobian.broyden_gain == 0.5 and servo.jacobian.method == default.jacobian.method == "model"
+    assert servo.controller.gain == 0.7 and servo.controller.error_filter_s == default.controller.error_filter_s > 0
+    assert servo.supervisor == default.supervisor
+
+
 @pytest.mark.parametrize("name", BUILT_IN_SCENARIOS)
 def test_dump_and_load_round_trip(tmp_path: Path, name: str) -> None:
     scenario = load_scenario(name)
