@@ -23,12 +23,7 @@ class ArmCamera:
         rng = np.random.default_rng(seed)
         self.kin = kinematics
         self.K = syn.random_K(rng, (400.0, 700.0))
-        tilt = rng.normal(size=3)
-        tilt[2] = 0.0
-        tilt *= np.radians(15.0) * rng.uniform() / np.linalg.norm(tilt)
-        R_FC = syn.rot(tilt) @ syn.rot([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
-        d = rng.normal(size=3)
-        self.X_FC = syn.Pose(R_FC, d / np.linalg.norm(d) * rng.uniform(0.05, 0.15))
+        self.X_FC = syn.random_mount(rng)
         uv = rng.uniform([120.0, 90.0], [520.0, 390.0], size=(num_points, 2))
         z = rng.uniform(0.6, 1.2, size=num_points)
         p_C = np.linalg.solve(self.K, np.column_stack([uv, np.ones(num_points)]).T).T * z[:, None]

@@ -71,6 +71,17 @@ def random_K(rng: np.random.Generator, f_range: tuple[float, float] = (300.0, 90
     return np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def random_mount(rng: np.random.Generator) -> Pose:
+    """A camera mount X_FC looking roughly along the tool's z axis: tilted up to 15 deg,
+    random roll, 5-15 cm off the flange."""
+    tilt = rng.normal(size=3)
+    tilt[2] = 0.0
+    tilt *= np.radians(15.0) * rng.uniform() / np.linalg.norm(tilt)
+    R_FC = rot(tilt) @ rot([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+    d = rng.normal(size=3)
+    return Pose(R_FC, d / np.linalg.norm(d) * rng.uniform(0.05, 0.15))
+
+
 def project(K: np.ndarray, X_WC: Pose, p_W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) and depths (N,) of world points seen from camera C."""
     p_C = X_WC.inverse().transform(p_W)

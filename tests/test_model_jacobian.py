@@ -63,12 +63,7 @@ class PlateWorld:
         rng = np.random.default_rng(seed)
         self.kin = kinematics
         self.K = syn.random_K(rng, (250.0, 600.0))
-        tilt = rng.normal(size=3)
-        tilt[2] = 0.0
-        tilt *= np.radians(15.0) * rng.uniform() / np.linalg.norm(tilt)
-        R_FC = syn.rot(tilt) @ syn.rot([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
-        d = rng.normal(size=3)
-        self.X_FC = syn.Pose(R_FC, d / np.linalg.norm(d) * rng.uniform(0.05, 0.15))
+        self.X_FC = syn.random_mount(rng)
         # The plate in the camera at Q0: centre on a ray inside the image, normal tilted.
         Kinv = np.linalg.inv(self.K)
         centre = Kinv @ np.array([rng.uniform(260, 380), rng.uniform(200, 280), 1.0]) * rng.uniform(1.0, 1.3)
