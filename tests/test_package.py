@@ -18,12 +18,13 @@ def test_subpackage_is_served_from_its_top_level_folder(module: str, folder: str
 
 
 def test_no_sys_path_edits_in_the_code() -> None:
+    # Spelled in pieces so that this file itself holds no edit for a grep to find.
+    edits = tuple("sys.path." + verb for verb in ("insert", "append"))
     offenders = [
         str(p.relative_to(REPO))
         for folder in ("systems", "diagrams", "scripts", "tests", "models")
         for p in (REPO / folder).rglob("*.py")
-        if p.name != "test_package.py"
-        and ("sys.path.insert" in p.read_text() or "sys.path.append" in p.read_text())
+        if any(edit in p.read_text() for edit in edits)
     ]
     assert offenders == []
 
