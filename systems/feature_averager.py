@@ -11,7 +11,7 @@ from __future__ import annotations
 import itertools
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -113,15 +113,10 @@ def average_still_frames(current: ImageFeatures, previous: tuple[ImageFeatures, 
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: features lost in every frame
         points = np.nanmean(pts, axis=0)
         segments = np.nanmean(segs, axis=0)
-    points = np.where(current.point_valid[:, None], points, np.nan)
-    segments = np.where(current.segment_valid[:, None, None], segments, np.nan)
-    averaged = ImageFeatures(
-        points=points,
-        point_valid=current.point_valid,
-        segments=segments,
-        segment_valid=current.segment_valid,
-        segment_direction=current.segment_direction,
-        image_size=current.image_size,
+    averaged = replace(
+        current,
+        points=np.where(current.point_valid[:, None], points, np.nan),
+        segments=np.where(current.segment_valid[:, None, None], segments, np.nan),
     )
     return averaged, len(window)
 

@@ -61,9 +61,11 @@ EstimatorSpace = Literal["tool", "joint"]
 
 #: Largest condition number of a row's probe regressor that is still fitted.
 DEFAULT_MAX_CONDITION = 1e6
-# No recursive updates here: no motion (teach, done, failed) or, in REFINE, a
-# dither of a pixel or two whose steps are mostly the detector's quantization.
-_FROZEN_PHASES = (None, Phase.TEACH, Phase.REFINE, Phase.DONE, Phase.FAILED)
+# Phases without motion to learn from: no samples, no updates.
+_STILL_PHASES = (None, Phase.TEACH, Phase.DONE, Phase.FAILED)
+# No recursive updates (or model refits) in REFINE either: its dither of a pixel
+# or two gives steps that are mostly the detector's quantization.
+_FROZEN_PHASES = _STILL_PHASES + (Phase.REFINE,)
 #: Default step below which the pure update functions change nothing.
 DEFAULT_MIN_STEP = 1e-9
 #: Default eigenvalue bounds the recursive covariance is clipped to.
@@ -1011,7 +1013,7 @@ class JacobianEstimator(LeafSystem):
             X_WF = self._kinematics.tool_pose(q).GetAsMatrix4()
         point_valid = valid.reshape(N, 2).all(axis=1)
         # Every phase where the arm may move and the image is meaningful adds samples.
-        active = phase not in (None, Phase.TEACH, Phase.DONE, Phase.FAILED)
+        active = phase not in _STILL_PHASES
         if active:
             samples, permanent, added = add_model_sample(
                 ms.samples, ms.permanent, X_WF, y.reshape(N, 2), point_valid, phase is Phase.PROBE,
@@ -1036,8 +1038,7 @@ class JacobianEstimator(LeafSystem):
             and ms.model is not None
             and ms.new_samples > 0
             and active
-            and phase is not Phase.PROBE
-            and phase is not Phase.REFINE
+            and phase not in _FROZEN_PHASES + (Phase.PROBE,)
             and t - ms.last_fit_time >= c.model_refit_period_s - 1e-9
         )
         if due:

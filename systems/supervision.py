@@ -162,8 +162,9 @@ def settle_test(
     ``rest_speed_rad_s``) and the RMS of the window-mean feature error is within
     ``tolerance_px`` plus three standard errors of that mean. The feature noise is
     estimated from the median successive difference (a slow convergence trend
-    hardly enters, a step not at all), so noise-free features are held to the tolerance itself and noisy ones are not
-    asked for what averaging n frames cannot give.
+    hardly enters, a step not at all), so noise-free features are held to the
+    tolerance itself and noisy ones are not asked for what averaging n frames
+    cannot give.
 
     Returns:
         (settled, RMS of the mean error in px).
@@ -231,7 +232,6 @@ class SupervisorState:
     last_seen: np.ndarray | None = None
     best_error: float = math.inf
     diverge_since: float = math.nan
-    settle_since: float = math.nan
     settle_window: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
@@ -701,11 +701,9 @@ class SupervisorLogic:
         if len(window) == n:
             settled, rms = settle_test(window, cfg.converged_rms_px, cfg.rest_speed_rad_s)
             if settled:
-                since = t - cfg.settle_hold_s
                 if cfg.refine_cycles > 0 and inp.refined_reference is not None:
-                    return self._enter(replace(state, settle_since=since), Phase.REFINE, t, motion=Motion(),
-                                       refine_cycle=0, refine_samples=())
-                return self._enter(replace(state, settle_since=since), Phase.DONE, t, motion=Motion())
+                    return self._enter(state, Phase.REFINE, t, motion=Motion(), refine_cycle=0, refine_samples=())
+                return self._enter(state, Phase.DONE, t, motion=Motion())
         if t - state.phase_started > cfg.settle_timeout_s:
             return self._fail(
                 state, t, f"did not settle in {cfg.settle_timeout_s:g} s: feature error {rms:.3f} px "
