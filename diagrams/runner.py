@@ -22,9 +22,8 @@ from uvs.diagrams.metrics import (
     servo_segment,
 )
 from uvs.diagrams.scenario import Scenario
-from uvs.diagrams.servo_config import ServoConfig
+from uvs.systems.servo_config import ServoConfig
 from uvs.diagrams.servo_diagram import ServoLoop, build_servo_loop
-from uvs.systems.phase import Phase
 
 
 @dataclass(frozen=True)
@@ -193,8 +192,8 @@ def run_servo_task(
 
     def monitor(root_context) -> EventStatus:
         status = loop.supervisor.get_status(loop.supervisor.GetMyContextFromRoot(root_context))
-        if status.phase.stopped:
-            return EventStatus.ReachedTermination(loop.supervisor, f"supervisor: {status.phase.name.lower()}")
+        if status.stopped:
+            return EventStatus.ReachedTermination(loop.supervisor, f"supervisor: {status.phase}")
         return EventStatus.Succeeded()
 
     simulator.set_monitor(monitor)
@@ -220,11 +219,11 @@ def run_servo_task(
             if progress is not None:
                 rms = float(loop.controller.GetOutputPort("feature_error_rms_px").Eval(
                     loop.controller.GetMyContextFromRoot(context))[0])
-                phase = status.phase.name.lower()
+                phase = status.phase
                 mark = "" if phase == last_phase else " <-"
                 progress(f"{method:>7} t={context.get_time():6.2f} s  {phase:<9} feature error {rms:8.3f} px{mark}")
                 last_phase = phase
-            if result.reason() == result.ReturnReason.kReachedTerminationCondition or status.phase.stopped:
+            if result.reason() == result.ReturnReason.kReachedTerminationCondition or status.stopped:
                 break
     except Exception as exc:  # noqa: BLE001 - any failure must still produce a report
         error = f"{type(exc).__name__}: {exc}"
@@ -242,16 +241,16 @@ def run_servo_task(
         "scenario": scenario.name,
         "converged": False,
         "failure": None,
-        "phase": status.phase.name.lower(),
+        "phase": status.phase,
         "camera": camera,
     }
     report.update(measure(loop, log, scenario, tolerances))
     if error is not None:
         report["failure"] = f"simulation error: {error}"
-    elif status.phase == Phase.FAILED:
-        report["failure"] = status.reason
-    elif status.phase != Phase.DONE:
-        report["failure"] = f"stopped in {status.phase.name.lower()} at the time limit ({time_limit:g} s)"
+    elif status.failed:
+        report["failure"] = status.failure
+    elif not status.done:
+        report["failure"] = f"stopped in {status.phase} at the time limit ({time_limit:g} s)"
     if report["failure"] is None:
         report["converged"] = bool(
             report.get("final_translation_error_m", math.inf) <= tolerances.translation_m

@@ -25,8 +25,9 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.common.eigen_geometry import AngleAxis
 
 from uvs.diagrams.config_io import ConfigError, from_mapping, require, to_mapping
-from uvs.diagrams.servo_config import ServoConfig
+from uvs.systems.servo_config import ServoConfig
 from uvs.models import model_path
+from uvs.systems.robot_kinematics import RobotKinematics
 
 BUILT_IN_SCENARIOS = ("case1", "case2")
 
@@ -108,11 +109,6 @@ class InitialOffsetConfig:
         _finite_vector(self.rotvec_deg, f"{p}rotvec_deg")
         angle = float(np.linalg.norm(self.rotvec_deg))
         require(angle < 180.0, f"{p}rotvec_deg", f"rotation angle must be below 180 deg, got {angle:.2f}")
-        require(
-            float(np.linalg.norm(self.xyz_mm)) <= 1500.0,
-            f"{p}xyz_mm",
-            f"offset longer than the arm's reach (1500 mm), got {list(self.xyz_mm)}",
-        )
 
     def rigid_transform(self) -> RigidTransform:
         """X_F1F0."""
@@ -143,14 +139,48 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """The arm model and the seed for placing it by inverse kinematics."""
+    """The arm: its model file, its frames, and the seed for placing it by inverse kinematics.
+
+    Attributes:
+        model: a model file shipped in uvs.models (``ur10e.urdf``, ``iiwa7.urdf``)
+            or a path to the user's own URDF/SDF.
+        base_frame: the model's frame welded to the world at the origin.
+        tool_frame: the task frame F (the camera is mounted on it; IBUVS-R moves it
+            straight).
+        ik_seed_deg: one angle per joint: the IK seed for the taught pose (the
+            start pose is seeded from the taught one).
+    """
 
     model: str = "ur10e.urdf"
-    ik_seed_deg: tuple[float, float, float, float, float, float] = (114.0, -87.0, -108.0, -85.0, 88.0, 189.0)
+    base_frame: str = "base_link"
+    tool_frame: str = "tool"
+    ik_seed_deg: tuple[float, ...] = (114.0, -87.0, -108.0, -85.0, 88.0, 189.0)
 
     def validate(self, path: str) -> None:
         p = f"{path}." if path else ""
+        found = Path(self.model).is_file()
+        if not found:
+            try:
+                model_path(self.model)
+                found = True
+            except FileNotFoundError:
+                pass
+        require(found, f"{p}model", f"no such robot model file {self.model!r}")
         _finite_vector(self.ik_seed_deg, f"{p}ik_seed_deg")
+        try:
+            kinematics = self.kinematics()
+        except ValueError as err:
+            raise ConfigError(f"{p}model: {err}") from err
+        require(
+            len(self.ik_seed_deg) == kinematics.num_joints,
+            f"{p}ik_seed_deg",
+            f"needs one angle per joint of {Path(self.model).name} ({kinematics.num_joints}), "
+            f"got {len(self.ik_seed_deg)}",
+        )
+
+    def kinematics(self) -> RobotKinematics:
+        """The arm's own kinematic model."""
+        return RobotKinematics(self.model, self.base_frame, self.tool_frame)
 
 
 @dataclass(frozen=True)
@@ -197,6 +227,14 @@ class Scenario:
 
     def validate(self, path: str) -> None:
         p = f"{path}." if path else ""
+        reach = self.robot.kinematics().reach_m
+        offset = float(np.linalg.norm(self.initial_offset.xyz_mm)) / 1000.0
+        require(
+            offset <= 2.0 * reach,
+            f"{p}initial_offset.xyz_mm",
+            f"offset of {offset * 1000:.0f} mm is longer than the arm can move the tool (twice its reach, "
+            f"{2000 * reach:.0f} mm for {Path(self.robot.model).name}), got {list(self.initial_offset.xyz_mm)}",
+        )
         require(
             0.0 <= self.feature_noise_px <= 10.0,
             f"{p}feature_noise_px",

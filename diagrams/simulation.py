@@ -14,6 +14,7 @@ Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import (
@@ -40,12 +41,11 @@ from uvs.diagrams.arm_kinematics import solve_frame_ik
 from uvs.diagrams.scenario import Scenario
 from uvs.models import model_path
 from uvs.models.target_model import TargetModel, load_target_model
-from uvs.systems.frame_pose_sensor import FramePoseSensor
-from uvs.systems.image_binning import ImageBinning
-from uvs.systems.joint_velocity_integrator import JointVelocityIntegrator
+from uvs.diagrams.frame_pose_sensor import FramePoseSensor
+from uvs.diagrams.image_binning import ImageBinning
+from uvs.diagrams.joint_velocity_integrator import JointVelocityIntegrator
 
 RENDERER_NAME = "uvs_vtk"
-TOOL_FRAME = "tool"
 CAMERA_FRAME = "camera"
 _GREY_FLOOR = [0.35, 0.35, 0.35, 1.0]
 _GREY_STAND = [0.45, 0.45, 0.46, 1.0]
@@ -61,8 +61,10 @@ def _soft_lights() -> list[LightParameter]:
 
 
 def _add_arm(plant: MultibodyPlant, scenario: Scenario) -> ModelInstanceIndex:
-    (arm,) = Parser(plant).AddModels(str(model_path(scenario.robot.model)))
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm))
+    robot = scenario.robot
+    path = Path(robot.model) if Path(robot.model).is_file() else model_path(robot.model)
+    (arm,) = Parser(plant).AddModels(str(path))
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(robot.base_frame, arm))
     return arm
 
 
@@ -180,7 +182,7 @@ def build_simulation(
     scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
 
     arm = _add_arm(plant, scenario)
-    tool_body_frame = plant.GetFrameByName(TOOL_FRAME, arm)
+    tool_body_frame = plant.GetFrameByName(scenario.robot.tool_frame, arm)
     X_FC = scenario.X_FC()
     camera_frame = plant.AddFrame(FixedOffsetFrame(CAMERA_FRAME, tool_body_frame, X_FC))
     # Camera housing behind the optical centre (outside its own view).

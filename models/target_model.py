@@ -16,6 +16,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uvs.models import model_path
+from uvs.models.target_appearance import load_target_appearance
+from uvs.systems.features import MarkAppearance
 
 
 @dataclass(frozen=True)
@@ -48,16 +50,6 @@ class EdgeMark:
 
 
 @dataclass(frozen=True)
-class MarkAppearance:
-    """What a detector may know about a mark: its identity, kind and colour."""
-
-    kind: str  # "point" (a plane mark) or "edge"
-    index: int  # point index, or segment index in the ImageFeatures order
-    direction_index: int  # edges only; -1 for points
-    rgba: tuple[float, float, float, float]
-
-
-@dataclass(frozen=True)
 class TargetModel:
     """All marks of a target, in the identity order used by ImageFeatures."""
 
@@ -83,11 +75,7 @@ class TargetModel:
 
     def appearance(self) -> tuple[MarkAppearance, ...]:
         """The detector's view of the target: identities and colours only."""
-        points = tuple(MarkAppearance("point", m.index, -1, m.rgba) for m in self.plane_marks)
-        edges = tuple(
-            MarkAppearance("edge", j, e.direction_index, e.rgba) for j, e in enumerate(self.edge_marks)
-        )
-        return points + edges
+        return load_target_appearance(self.source)
 
 
 def _floats(text: str | None, count: int, where: str) -> np.ndarray:

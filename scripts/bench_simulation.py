@@ -142,7 +142,7 @@ def bench_full_loop(scenario: Scenario, method: str, seconds: float) -> dict:
     t0 = time.perf_counter()
     simulator.AdvanceTo(seconds)
     wall = time.perf_counter() - t0
-    phase = loop.supervisor.get_status(loop.supervisor.GetMyContextFromRoot(context)).phase.name.lower()
+    phase = loop.supervisor.get_status(loop.supervisor.GetMyContextFromRoot(context)).phase
     return {
         "loop": f"full servo loop ({method})",
         "supersampling": scenario.camera.supersampling,

@@ -17,7 +17,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from .features import ImageFeatures
+from .features import ImageFeatures, empty_features
 
 __all__ = ["FeatureAveragerConfig", "FeatureAverager", "align_segments", "average_still_frames"]
 
@@ -153,7 +153,7 @@ class FeatureAverager(LeafSystem):
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s must be positive, got {period_s!r}")
         self._config = config or FeatureAveragerConfig()
-        model = features_model or ImageFeatures(points=np.zeros((0, 2)), point_valid=np.zeros(0, bool))
+        model = features_model or empty_features(0)
         self._input = self.DeclareAbstractInputPort("features", AbstractValue.Make(model))
         self._state = self.DeclareAbstractState(AbstractValue.Make(()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._store)

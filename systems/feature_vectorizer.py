@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from uvs.systems.features import ImageFeatures
+from uvs.systems.features import ImageFeatures, empty_features
 
 
 def feature_vector(features: ImageFeatures) -> np.ndarray:
@@ -16,7 +16,18 @@ def feature_vector(features: ImageFeatures) -> np.ndarray:
 
 
 class FeatureVectorizer(LeafSystem):
-    """Input ``features`` (ImageFeatures, N points); output ``feature_vector`` (3N): see feature_vector.
+    """ImageFeatures as a plain vector, for loggers and plots.
+
+    .. pydrake_system::
+
+        name: FeatureVectorizer
+        input_ports:
+        - features
+        output_ports:
+        - feature_vector
+
+    Input ``features`` (ImageFeatures, N points); output ``feature_vector`` (3N):
+    see :func:`feature_vector`.
 
     Args:
         num_points: N, the number of plane marks.
@@ -25,7 +36,7 @@ class FeatureVectorizer(LeafSystem):
     def __init__(self, num_points: int) -> None:
         super().__init__()
         self._n = int(num_points)
-        model = ImageFeatures(points=np.zeros((self._n, 2)), point_valid=np.zeros(self._n, dtype=bool))
+        model = empty_features(self._n)
         self._input = self.DeclareAbstractInputPort("features", AbstractValue.Make(model))
         self.DeclareVectorOutputPort("feature_vector", BasicVector(3 * self._n), self._calc)
 

@@ -8,6 +8,23 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class MarkAppearance:
+    """What a detector may know about a mark: its identity, kind and colour (never its geometry).
+
+    Attributes:
+        kind: "point" (a plane mark) or "edge" (a bar of the edge rig).
+        index: point index, or segment index in the ImageFeatures order.
+        direction_index: edges only (the 3-D direction the bar follows); -1 for points.
+        rgba: the mark's colour, 0..1.
+    """
+
+    kind: str
+    index: int
+    direction_index: int
+    rgba: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
 class ImageFeatures:
     """Features detected in one image, in a fixed identity order.
 
@@ -77,6 +94,30 @@ class ImageFeatures:
     def homogeneous_points(self) -> np.ndarray:
         """(N, 3) homogeneous pixels [u, v, 1] (NaN rows where invalid)."""
         return np.hstack([self.points, np.ones((self.num_points, 1))])
+
+
+def empty_features(
+    num_points: int,
+    num_segments: int = 0,
+    image_size: tuple[int, int] = (640, 480),
+    segment_direction: np.ndarray | None = None,
+) -> ImageFeatures:
+    """ImageFeatures with every point and segment missing (NaN, invalid): a port's model value.
+
+    Args:
+        num_points: N plane marks.
+        num_segments: M rig edges.
+        image_size: (width, height).
+        segment_direction: (M,) direction of each edge (zeros if None).
+    """
+    return ImageFeatures(
+        points=np.full((num_points, 2), np.nan),
+        point_valid=np.zeros(num_points, dtype=bool),
+        segments=np.full((num_segments, 2, 2), np.nan),
+        segment_valid=np.zeros(num_segments, dtype=bool),
+        segment_direction=np.zeros(num_segments, dtype=int) if segment_direction is None else segment_direction,
+        image_size=image_size,
+    )
 
 
 def servo_features(features: ImageFeatures) -> ImageFeatures:

@@ -13,7 +13,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from .features import ImageFeatures
+from .features import ImageFeatures, empty_features
 from .vision_geometry import (
     fit_homography,
     fit_infinite_homography,
@@ -170,10 +170,6 @@ def estimate_homographies(
     return HomographyEstimate(H, H_inf, quality)
 
 
-def _empty_features() -> ImageFeatures:
-    return ImageFeatures(points=np.zeros((0, 2)), point_valid=np.zeros(0, dtype=bool))
-
-
 class HomographyEstimator(LeafSystem):
     """Estimates H and H_inf (desired -> current) from two feature sets.
 
@@ -211,7 +207,7 @@ class HomographyEstimator(LeafSystem):
         if min_segments_per_direction < 2:
             raise ValueError("min_segments_per_direction must be at least 2")
         self._min_segments = int(min_segments_per_direction)
-        model = AbstractValue.Make(_empty_features())
+        model = AbstractValue.Make(empty_features(0))
         self._current = self.DeclareAbstractInputPort("current_features", model)
         self._desired = self.DeclareAbstractInputPort("desired_features", model)
         empty = _failed("not computed", 0, 0)

@@ -35,9 +35,9 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from .camera_model import CameraModel, ModelSamples, fit_camera_model, initial_camera_model
-from .features import ImageFeatures
+from .features import ImageFeatures, empty_features
 from .phase import Phase
-from .robot_kinematics import RobotKinematics, twist_between
+from .robot_kinematics import TASK_DOF, RobotKinematics, twist_between
 
 __all__ = [
     "DEFAULT_MAX_CONDITION",
@@ -461,7 +461,7 @@ class JacobianEstimatorConfig:
         model_refit_iterations: of a warm-started refit.
     """
 
-    method: EstimatorMethod = "broyden"
+    method: EstimatorMethod = "model"
     space: EstimatorSpace = "tool"
     broyden_gain: float = 0.5
     forgetting: float = 0.98
@@ -534,10 +534,13 @@ class JacobianEstimate:
         row_valid: (2N,) rows that have been initialised (by the probe or
             :meth:`JacobianEstimator.set_initial_estimate`).
         initialized: some rows have been initialised.
-        singular_values: of J restricted to the rows initialised and valid in
-            the current features (descending; empty when none).
-        condition_number: largest / smallest of them; inf when J restricted
-            that way has rank below n (or before initialisation).
+        singular_values: the min(6, n) largest of J restricted to the rows
+            initialised and valid in the current features (descending; empty
+            when none): the task space is the camera's 6-DOF pose, so a
+            redundant arm's further singular values are zero by construction.
+        condition_number: largest / smallest of them (conditioning judged in
+            the task space); inf when J restricted that way has rank below
+            min(6, n) (or before initialisation).
         updates: recursive updates applied since the last initialisation.
         space: "tool" or "joint" (what the recursive state holds).
         method: "broyden", "rls", "kalman" or "model" (the configured one).
@@ -576,6 +579,17 @@ class JacobianEstimate:
     model_fits: int = 0
     model_intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(0))
     model: CameraModel | None = None
+
+    @classmethod
+    def uninitialized(cls, num_points: int, num_joints: int, space: str = "tool", method: str = "model",
+                      **report) -> "JacobianEstimate":
+        """The estimate before any probe: J zero, no row valid (also a port's model value)."""
+        R = 2 * int(num_points)
+        return cls(
+            J=np.zeros((R, int(num_joints))), row_valid=np.zeros(R, dtype=bool), initialized=False,
+            singular_values=np.zeros(0), condition_number=math.inf, updates=0, space=space, method=method,
+            **report,
+        )
 
     def __post_init__(self) -> None:
         for name, dtype in (
@@ -706,10 +720,6 @@ def add_model_sample(
     return ModelSamples(X, P, V), perm, True
 
 
-def _features_model(num_points: int) -> ImageFeatures:
-    return ImageFeatures(points=np.full((num_points, 2), np.nan), point_valid=np.zeros(num_points, dtype=bool))
-
-
 def _feature_vector(features: ImageFeatures, num_points: int) -> tuple[np.ndarray, np.ndarray]:
     """y (2N,) and its row validity (a point's two rows are valid iff the point is)."""
     if features.num_points != num_points:
@@ -818,7 +828,7 @@ class JacobianEstimator(LeafSystem):
         self._num_inputs = 6 if self._config.space == "tool" else self._num_joints
 
         self._features = self.DeclareAbstractInputPort(
-            "features", AbstractValue.Make(_features_model(self._num_points))
+            "features", AbstractValue.Make(empty_features(self._num_points))
         )
         self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * self._num_joints)
         self._phase = self.DeclareVectorInputPort("phase", 1)
@@ -1088,17 +1098,8 @@ class JacobianEstimator(LeafSystem):
         return "broyden" if self._config.method == "model" else self._config.method
 
     def _uninitialized_output(self, st: _EstimatorState | None = None) -> JacobianEstimate:
-        R, n = 2 * self._num_points, self._num_joints
-        return JacobianEstimate(
-            J=np.zeros((R, n)),
-            row_valid=np.zeros(R, dtype=bool),
-            initialized=False,
-            singular_values=np.zeros(0),
-            condition_number=math.inf,
-            updates=0,
-            space=self._config.space,
-            method=self._config.method,
-            source="",
+        return JacobianEstimate.uninitialized(
+            self._num_points, self._num_joints, self._config.space, self._config.method,
             **(self._model_report(st) if st is not None else {}),
         )
 
@@ -1134,8 +1135,11 @@ class JacobianEstimator(LeafSystem):
             J = np.full((2 * self._num_points, n), np.nan)
             source = "model"
         rows = row_valid & valid_now & np.all(np.isfinite(J), axis=1)
-        sv = np.linalg.svd(J[rows], compute_uv=False) if rows.any() else np.zeros(0)
-        full_rank = sv.size == n and sv[-1] > sv[0] * max(J.shape) * np.finfo(float).eps
+        # Features constrain the camera's 6-DOF pose: J has rank min(6, n) at most, and a
+        # redundant arm's (n > 6) trailing singular values are zero by construction.
+        task_rank = min(TASK_DOF, n)
+        sv = np.linalg.svd(J[rows], compute_uv=False)[:task_rank] if rows.any() else np.zeros(0)
+        full_rank = sv.size == task_rank and sv[-1] > sv[0] * max(J.shape) * np.finfo(float).eps
         output.set_value(
             JacobianEstimate(
                 J=J,

@@ -21,9 +21,10 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from .features import ImageFeatures
+from .features import ImageFeatures, empty_features
 from .jacobian_estimator import JacobianEstimate
 from .phase import Phase
+from .robot_kinematics import TASK_DOF, RobotKinematics
 
 __all__ = [
     "ServoController",
@@ -40,7 +41,9 @@ __all__ = [
 # Pure functions
 
 
-def damped_pseudoinverse(J: np.ndarray, sigma_threshold: float, max_damping: float) -> np.ndarray:
+def damped_pseudoinverse(
+    J: np.ndarray, sigma_threshold: float, max_damping: float, rank: int | None = None
+) -> np.ndarray:
     """Damped least-squares inverse V diag(s / (s^2 + lambda^2)) U^T of J = U S V^T.
 
     Variable damping (Nakamura & Hanafusa; Chiaverini): lambda = 0 while the
@@ -52,10 +55,16 @@ def damped_pseudoinverse(J: np.ndarray, sigma_threshold: float, max_damping: flo
     Without damping, singular values below the usual rank tolerance are
     treated as zero (as numpy.linalg.pinv does). A non-finite J gives zeros.
 
+    With ``rank`` k, only the k largest singular values are inverted and s_min is
+    the k-th: the image Jacobian of a redundant arm (n > 6) has rank 6 at most, its
+    7th singular value is zero by construction and must neither damp the task
+    directions nor be inverted.
+
     Args:
         J: (r, n) matrix.
         sigma_threshold: s_min below which damping starts (units of J).
         max_damping: lambda at s_min = 0 (units of J).
+        rank: the task's rank (None: min(r, n)).
 
     Returns:
         (n, r) inverse, always finite.
@@ -65,7 +74,9 @@ def damped_pseudoinverse(J: np.ndarray, sigma_threshold: float, max_damping: flo
     if J.size == 0 or not np.all(np.isfinite(J)):
         return out
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    s_min = float(s[-1])  # smallest of the min(r, n) singular values
+    if rank is not None and 0 < rank < s.size:
+        U, s, Vt = U[:, :rank], s[:rank], Vt[:rank]
+    s_min = float(s[-1])  # smallest of the singular values kept
     damping2 = 0.0
     if s_min < sigma_threshold:
         damping2 = (1.0 - (s_min / sigma_threshold) ** 2) * float(max_damping) ** 2
@@ -117,6 +128,7 @@ def servo_law(
     sigma_threshold: float = 0.0,
     max_damping: float = 0.0,
     max_feature_speed_px_per_s: float = math.inf,
+    rank: int | None = TASK_DOF,
 ) -> np.ndarray:
     """Image-based servo law q̇ = J⁺ (ẏ* - gain (y - y*)) over the usable rows.
 
@@ -135,9 +147,11 @@ def servo_law(
         gain: lambda in 1/s.
         sigma_threshold, max_damping: see :func:`damped_pseudoinverse`.
         max_feature_speed_px_per_s: image-speed cap (inf: none).
+        rank: the task's rank (6: the camera's pose), see :func:`damped_pseudoinverse`.
 
     Returns:
-        (n,) joint velocities (zeros when no row is usable).
+        (n,) joint velocities (zeros when no row is usable); for n > 6 the least-norm
+        one (no null-space motion).
     """
     J = np.asarray(J, dtype=float)
     y, y_ref, ydot_ref = (np.asarray(a, dtype=float).reshape(-1) for a in (y, y_ref, ydot_ref))
@@ -153,7 +167,7 @@ def servo_law(
         return qdot
     Jr = J[rows]
     ydot_cmd = ydot_ref[rows] - float(gain) * (y[rows] - y_ref[rows])
-    qdot = damped_pseudoinverse(Jr, sigma_threshold, max_damping) @ ydot_cmd
+    qdot = damped_pseudoinverse(Jr, sigma_threshold, max_damping, rank) @ ydot_cmd
     if math.isfinite(max_feature_speed_px_per_s):
         ydot = np.zeros(y.shape[0])
         ydot[rows] = Jr @ qdot
@@ -204,7 +218,12 @@ class ServoControllerConfig:
             error of the feedback term (the feedforward ẏ* is not filtered); 0
             disables it. Detector noise reaches the joints through the weak
             directions of J; with gain λ, λτ = 0.25 is critically damped. Needs
-            the controller's ``period_s``.
+            the controller's ``period_s``. The default 0.25 s: under 0.5 px of
+            noise the planned frame's path drops from 1.24-1.34 to 1.08-1.11 x its
+            straight line (Case II, ideal camera).
+        null_space_gain: redundant arms (n > 6): gain (1/s) of the joint-centring
+            motion added in the tool Jacobian's null space in TRACK and SETTLE (it
+            moves no feature); 0 leaves the null space alone.
     """
 
     gain: float = 1.0
@@ -213,7 +232,8 @@ class ServoControllerConfig:
     max_damping: float = 2.0
     max_feature_speed_px_per_s: float = math.inf
     min_valid_points: int = 4
-    error_filter_s: float = 0.0
+    error_filter_s: float = 0.25
+    null_space_gain: float = 0.5
 
     def __post_init__(self) -> None:
         if not (self.gain > 0.0 and math.isfinite(self.gain)):
@@ -230,6 +250,8 @@ class ServoControllerConfig:
             raise ValueError(f"min_valid_points must be an integer >= 4, got {self.min_valid_points}")
         if not (0.0 <= self.error_filter_s <= 5.0):
             raise ValueError(f"error_filter_s must be in [0, 5] s, got {self.error_filter_s}")
+        if not (0.0 <= self.null_space_gain <= 10.0):
+            raise ValueError(f"null_space_gain must be in [0, 10] 1/s, got {self.null_space_gain}")
 
     @property
     def effective_settle_gain(self) -> float:
@@ -259,19 +281,6 @@ class _FilterState:
     error: np.ndarray | None = None
 
 
-def _jacobian_model(num_points: int, num_joints: int) -> JacobianEstimate:
-    return JacobianEstimate(
-        J=np.zeros((2 * num_points, num_joints)),
-        row_valid=np.zeros(2 * num_points, dtype=bool),
-        initialized=False,
-        singular_values=np.zeros(0),
-        condition_number=math.inf,
-        updates=0,
-        space="joint",
-        method="broyden",
-    )
-
-
 class ServoController(LeafSystem):
     """Joint-velocity command of the servo, by phase.
 
@@ -285,6 +294,7 @@ class ServoController(LeafSystem):
         - reference_velocity
         - phase
         - override_velocity
+        - joint_state
         output_ports:
         - joint_velocity_command
         - feature_error_rms_px
@@ -292,7 +302,10 @@ class ServoController(LeafSystem):
     Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate, J at
     the current q), ``reference_features`` y*(t) and ``reference_velocity``
     ẏ*(t) (2N each; an unconnected velocity reads as zero), ``phase`` (1) and
-    ``override_velocity`` (n, the Supervisor's own motion command).
+    ``override_velocity`` (n, the Supervisor's own motion command) and
+    ``joint_state`` ([q; v], 2n; read only for a redundant arm, whose
+    ``kinematics`` is given: in TRACK and SETTLE the joint-centring motion of
+    :meth:`RobotKinematics.null_space_velocity` is added, which moves no feature).
 
     ``joint_velocity_command`` (n), direct feedthrough, by phase:
 
@@ -321,6 +334,8 @@ class ServoController(LeafSystem):
         config: servo settings.
         v_limit: (n,) joint speed limits in rad/s.
         period_s: the control period (needed by ``error_filter_s``).
+        kinematics: the arm's own model (needed for the null-space motion of a
+            redundant arm; None: no null-space motion).
     """
 
     def __init__(
@@ -330,6 +345,7 @@ class ServoController(LeafSystem):
         config: ServoControllerConfig | None = None,
         v_limit: np.ndarray | None = None,
         period_s: float | None = None,
+        kinematics: RobotKinematics | None = None,
     ) -> None:
         super().__init__()
         if int(num_joints) < 1 or int(num_points) < 1:
@@ -342,17 +358,21 @@ class ServoController(LeafSystem):
             raise ValueError(f"v_limit must hold {self._n} positive speeds, got {v_limit}")
         self._v_limit = v_limit
         R = 2 * self._num_points
-        no_points = ImageFeatures(
-            points=np.full((self._num_points, 2), np.nan), point_valid=np.zeros(self._num_points, bool)
+        self._features = self.DeclareAbstractInputPort(
+            "features", AbstractValue.Make(empty_features(self._num_points))
         )
-        self._features = self.DeclareAbstractInputPort("features", AbstractValue.Make(no_points))
         self._jacobian = self.DeclareAbstractInputPort(
-            "jacobian", AbstractValue.Make(_jacobian_model(self._num_points, self._n))
+            "jacobian", AbstractValue.Make(JacobianEstimate.uninitialized(self._num_points, self._n))
         )
         self._reference = self.DeclareVectorInputPort("reference_features", R)
         self._reference_velocity = self.DeclareVectorInputPort("reference_velocity", R)
         self._phase = self.DeclareVectorInputPort("phase", 1)
         self._override = self.DeclareVectorInputPort("override_velocity", self._n)
+        self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * self._n)
+        if kinematics is not None and kinematics.num_joints != self._n:
+            raise ValueError(f"kinematics has {kinematics.num_joints} joints, the controller {self._n}")
+        # Only a redundant arm has a null space to use (and reads joint_state for it).
+        self._null_space = kinematics if kinematics is not None and kinematics.redundancy > 0 else None
         self._filter_alpha = 0.0
         self._filter_state = None
         if self._config.error_filter_s > 0.0:
@@ -432,7 +452,7 @@ class ServoController(LeafSystem):
             if held.phase == int(phase) and held.error is not None:
                 # The feedback acts on the filtered error; rows it has no value for keep the raw one.
                 y = np.where(np.isfinite(held.error), y_ref + held.error, y)
-        return servo_law(
+        qdot = servo_law(
             y,
             y_ref,
             ydot_ref,
@@ -443,6 +463,11 @@ class ServoController(LeafSystem):
             max_damping=c.max_damping,
             max_feature_speed_px_per_s=c.max_feature_speed_px_per_s,
         )
+        if self._null_space is not None and c.null_space_gain > 0.0:
+            q = np.asarray(self._joint_state.Eval(context), dtype=float)[: self._n]
+            if np.all(np.isfinite(q)):
+                qdot = qdot + self._null_space.null_space_velocity(q, c.null_space_gain)
+        return qdot
 
     def _update_filter(self, context, state) -> None:
         phase = self._read_phase(context)

@@ -256,26 +256,46 @@ class SupervisorInputs:
 
 @dataclass(frozen=True)
 class SupervisorStatus:
-    """The Supervisor's report (its ``status`` output)."""
+    """Where a servo task stands: the Supervisor's (and the servo block's) ``status`` output.
 
-    phase: Phase
-    reason: str
+    Attributes:
+        phase: the phase name: "teach", "probe", "calibrate", "plan", "track",
+            "settle", "refine", "done" or "failed".
+        failure: why the task stopped (None unless ``phase`` is "failed").
+        history: (phase name, start time in s) of every phase entered, in order.
+        calibration_angles_deg: the IBUVS-R calibration rotations achieved.
+        hand_eye_rank: rank of the hand-eye solution (0 before / otherwise).
+        plan_requests: plans (and re-plans) requested so far.
+        events: time-stamped lines of what happened ("12.30s ...").
+        hand_eye_source: "model" or "homography" (IBUVS-R), "" before / otherwise.
+        refine_cycles: REFINE dither cycles run.
+        refine_error_px: the last cycle's dithered feature error (NaN: none).
+    """
+
+    phase: str
+    failure: str | None
     history: tuple[tuple[str, float], ...]
     calibration_angles_deg: tuple[float, ...]
     hand_eye_rank: int
     plan_requests: int
     events: tuple[str, ...]
-    hand_eye_source: str = ""  # "model" or "homography" (IBUVS-R), "" before / otherwise
+    hand_eye_source: str = ""
     refine_cycles: int = 0
     refine_error_px: float = math.nan
 
     @property
-    def failed(self) -> bool:
-        return self.phase == Phase.FAILED
+    def done(self) -> bool:
+        """The task finished at the taught pose."""
+        return self.phase == "done"
 
     @property
-    def done(self) -> bool:
-        return self.phase == Phase.DONE
+    def failed(self) -> bool:
+        return self.phase == "failed"
+
+    @property
+    def stopped(self) -> bool:
+        """Done or failed: the command stays zero from now on."""
+        return self.phase in ("done", "failed")
 
     def phase_durations(self, end_time: float) -> dict[str, float]:
         """Seconds spent in each phase (a phase entered twice adds up)."""
@@ -508,25 +528,34 @@ class SupervisorLogic:
         return self._enter(state, Phase.TRACK, t, motion=Motion())
 
     def _rotation_plan(self, state: SupervisorState, inp: SupervisorInputs, axis: np.ndarray) -> tuple[float, float]:
-        """(signed angle, predicted margin): the calibration rotation about ``axis`` that keeps
-        the features in view, predicted linearly from the estimated Jacobian."""
+        """(signed angle, predicted margin): the largest calibration rotation about ``axis``, up
+        to the configured one, that keeps in view every plane mark and every rig edge seen
+        at the start (an edge by its midpoint, with half its image length added to the
+        margin), predicted linearly from the estimated Jacobian of the servo points."""
         cfg = self.config
-        y0 = state.y_start.points
-        # The Jacobian's first rows are the plane marks (servo features list them first).
-        J = np.asarray(inp.jacobian.J)[: 2 * len(y0)]
+        start = state.y_start
+        servo = servo_features(start)
+        half = np.concatenate([np.zeros(start.num_points),
+                               np.linalg.norm(start.segments[:, 1] - start.segments[:, 0], axis=1) / 2.0])
+        J = np.asarray(inp.jacobian.J)
         qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, np.concatenate([axis, np.zeros(3)]))
-        dy = (J @ qdot).reshape(-1, 2)  # px per rad
+        dy = (J @ qdot).reshape(-1, 2)[: servo.num_points]  # px per rad
+        keep = servo.point_valid & np.all(np.isfinite(dy), axis=1) & np.isfinite(half)
+        y0, dy, half = servo.points[keep], dy[keep], half[keep]
+
+        def margin(angle: float) -> float:
+            return float(np.min(_border_margin(y0 + angle * dy, inp.features.image_size) - half))
+
         best = (0.0, -math.inf)
         for sign in (1.0, -1.0):
             reach = 0.0
             for angle in np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))[1:]:
-                margin = float(np.min(_border_margin(y0 + sign * angle * dy, inp.features.image_size)))
-                if margin < cfg.keep_in_view_px:
+                if margin(sign * angle) < cfg.keep_in_view_px:
                     break
                 reach = angle
-            margin = float(np.min(_border_margin(y0 + sign * reach * dy, inp.features.image_size)))
-            if reach > abs(best[0]) + 1e-9 or (reach == abs(best[0]) and margin > best[1]):
-                best = (sign * reach, margin)
+            m = margin(sign * reach)
+            if reach > abs(best[0]) + 1e-9 or (reach == abs(best[0]) and m > best[1]):
+                best = (sign * reach, m)
         return best
 
     def _calibrate(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
@@ -547,11 +576,16 @@ class SupervisorLogic:
                 angle = np.radians(cfg.min_calibration_angle_deg)
             X_target = self.kinematics.rotate_tool(state.q_start, axis, angle)
             motion = Motion(kind="tool", X_target=_homogeneous(X_target), max_rate=np.radians(cfg.calibration_rate_deg_per_s))
+            smaller = (f" (smaller than the configured {cfg.calibration_angle_deg:g} deg: a larger one would take "
+                       f"a mark or a rig edge out of view)"
+                       if np.degrees(abs(angle)) < cfg.calibration_angle_deg - 1e-6 else "")
             state = self._event(state, t, f"calibration rotation {state.index}: {np.degrees(angle):+.1f} deg about "
-                                          f"tool axis {np.round(axis, 3).tolist()}")
+                                          f"tool axis {np.round(axis, 3).tolist()}{smaller}")
             return replace(state, step="rotate", step_started=t, motion=motion)
         if state.step == "rotate":
-            margin = float(np.min(_border_margin(inp.features.points, inp.features.image_size)))
+            f = inp.features
+            ends = f.segments[f.segment_valid].reshape(-1, 2)
+            margin = float(np.min(_border_margin(np.vstack([f.points, ends]), f.image_size)))
             if margin < cfg.keep_in_view_px and state.motion.kind == "tool":
                 # Stop where we are: the features must stay in view.
                 here = self.kinematics.tool_pose(inp.q)
@@ -762,8 +796,8 @@ class SupervisorLogic:
 
     def status(self, state: SupervisorState) -> SupervisorStatus:
         return SupervisorStatus(
-            phase=state.phase,
-            reason=state.reason,
+            phase=state.phase.name.lower(),
+            failure=state.reason if state.phase == Phase.FAILED else None,
             history=state.history,
             calibration_angles_deg=state.calibration_angles_deg,
             hand_eye_rank=state.hand_eye_rank,

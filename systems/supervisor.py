@@ -8,9 +8,10 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from uvs.systems.features import ImageFeatures
-from uvs.systems.phase import Phase
+from uvs.systems.features import empty_features
+from uvs.systems.jacobian_estimator import JacobianEstimate
 from uvs.systems.robot_kinematics import RobotKinematics
+from uvs.systems.trajectory_generator import PlanStatus
 from uvs.systems.supervision import (
     SupervisorConfig,
     SupervisorInputs,
@@ -19,10 +20,6 @@ from uvs.systems.supervision import (
     SupervisorStatus,
     motion_command,
 )
-
-
-def _empty_features(num_points: int) -> ImageFeatures:
-    return ImageFeatures(points=np.full((num_points, 2), np.nan), point_valid=np.zeros(num_points, dtype=bool))
 
 
 class Supervisor(LeafSystem):
@@ -81,15 +78,18 @@ class Supervisor(LeafSystem):
         n = kinematics.num_joints
         self._n = n
         self._num_points = num_points
-        self._features = self.DeclareAbstractInputPort("features", AbstractValue.Make(_empty_features(num_points)))
+        self._features = self.DeclareAbstractInputPort("features", AbstractValue.Make(empty_features(num_points)))
         self._desired = self.DeclareAbstractInputPort(
-            "desired_features", AbstractValue.Make(_empty_features(num_points))
+            "desired_features", AbstractValue.Make(empty_features(num_points))
         )
         self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * n)
-        self._jacobian = self.DeclareAbstractInputPort("jacobian", AbstractValue.Make(object()))
+        self._jacobian = self.DeclareAbstractInputPort(
+            "jacobian", AbstractValue.Make(JacobianEstimate.uninitialized(num_servo_points or num_points, n))
+        )
         self._error = self.DeclareVectorInputPort("feature_error_rms_px", 1)
         self._plan_status = (
-            self.DeclareAbstractInputPort("plan_status", AbstractValue.Make(object())) if method != "ibuvs" else None
+            self.DeclareAbstractInputPort("plan_status", AbstractValue.Make(PlanStatus.none()))
+            if method != "ibuvs" else None
         )
         self._refined = (
             self.DeclareVectorInputPort("refined_reference", 2 * num_servo_points) if num_servo_points else None

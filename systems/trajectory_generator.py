@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from .features import ImageFeatures
+from .features import ImageFeatures, empty_features
 from .vision_geometry import DEFAULT_MAX_ROTATION_DEG, ImageTrajectoryPlan, make_trajectory_plan, max_image_speed
 
 __all__ = [
@@ -64,15 +64,12 @@ class TrajectoryGeneratorConfig:
             duration is the shortest that respects it (see ``plan_duration``).
         min_duration_s: the duration is never shorter than this.
         time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
-        update_period_s: how often the plan request input is checked (the
-            plan starts at the first check after the request).
         max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
     """
 
-    max_image_speed_px_per_s: float = 100.0
-    min_duration_s: float = 2.0
+    max_image_speed_px_per_s: float = 60.0
+    min_duration_s: float = 3.0
     time_scaling: TimeScaling = "quintic"
-    update_period_s: float = 0.01
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
 
     def __post_init__(self) -> None:
@@ -82,8 +79,6 @@ class TrajectoryGeneratorConfig:
             raise ValueError("min_duration_s must be positive and finite")
         if self.time_scaling not in ("quintic", "cubic"):
             raise ValueError(f"time_scaling must be 'quintic' or 'cubic', got {self.time_scaling!r}")
-        if not self.update_period_s > 0:
-            raise ValueError("update_period_s must be positive")
         if not 0 < self.max_rotation_deg < 180:
             raise ValueError("max_rotation_deg must lie in (0, 180)")
 
@@ -132,6 +127,12 @@ class PlanStatus:
     failures: int
     rotation_angle_deg: float
 
+    @classmethod
+    def none(cls, frame: str = "camera") -> "PlanStatus":
+        """No request seen and no plan yet (also a port's model value)."""
+        return cls(plan_id=0, request=0.0, frame=frame, start_time=math.nan, duration=math.nan, s=0.0,
+                   active=False, finished=False, ok=True, reason="", failures=0, rotation_angle_deg=math.nan)
+
 
 @dataclass(frozen=True)
 class _GeneratorState:
@@ -148,10 +149,6 @@ class _GeneratorState:
     failures: int = 0
 
 
-def _features_model() -> ImageFeatures:
-    return ImageFeatures(points=np.zeros((0, 2)), point_valid=np.zeros(0, dtype=bool))
-
-
 class TrajectoryGenerator(LeafSystem):
     """Plays back an image-space plan of the shortest camera or tool motion.
 
@@ -164,6 +161,7 @@ class TrajectoryGenerator(LeafSystem):
         - desired_features
         - hand_eye_term
         - plan_request
+        - current_features (num_off_plane > 0)
         output_ports:
         - reference_features
         - reference_velocity
@@ -175,7 +173,7 @@ class TrajectoryGenerator(LeafSystem):
     only read when frame="tool"; may stay unconnected for "camera"), and
     ``plan_request`` (vector of size 1).
 
-    Planning: every ``update_period_s`` (and at initialization) an
+    Planning: every ``period_s`` (and at initialization) an
     unrestricted update reads ``plan_request``; when its value *increases*
     (a rising 0 -> 1 edge, or a new, larger request id) it freezes a new plan
     from the present H, H_inf (eq. 12 for frame="camera", eq. 20 for
@@ -205,6 +203,7 @@ class TrajectoryGenerator(LeafSystem):
         config: TrajectoryGeneratorConfig | None = None,
         num_off_plane: int = 0,
         plan_off_plane: bool = True,
+        period_s: float = 0.05,
     ) -> None:
         """
         Args:
@@ -219,6 +218,8 @@ class TrajectoryGenerator(LeafSystem):
             plan_off_plane: False leaves the off-plane references NaN while a plan
                 plays (the servo then tracks the plane marks only) and holds them at
                 the desired midpoints once it has ended (for settling).
+            period_s: how often the plan request input is checked (the plan
+                starts at the first check after the request): the control period.
         """
         super().__init__()
         if frame not in ("camera", "tool"):
@@ -236,15 +237,18 @@ class TrajectoryGenerator(LeafSystem):
         nan33 = np.full((3, 3), np.nan)
         self._H = self.DeclareAbstractInputPort("homography", AbstractValue.Make(nan33))
         self._H_inf = self.DeclareAbstractInputPort("infinite_homography", AbstractValue.Make(nan33.copy()))
-        self._desired = self.DeclareAbstractInputPort("desired_features", AbstractValue.Make(_features_model()))
+        self._desired = self.DeclareAbstractInputPort("desired_features", AbstractValue.Make(empty_features(0)))
         self._hand_eye = self.DeclareAbstractInputPort(
             "hand_eye_term", AbstractValue.Make(np.zeros((self._n_plane, 3)))
         )
-        self._current = self.DeclareAbstractInputPort("current_features", AbstractValue.Make(_features_model()))
+        self._current = self.DeclareAbstractInputPort("current_features", AbstractValue.Make(empty_features(0)))
         self._request = self.DeclareVectorInputPort("plan_request", 1)
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(_GeneratorState()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self._config.update_period_s, 0.0, self._update)
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ValueError(f"period_s must be positive and finite, got {period_s}")
+        self._period_s = float(period_s)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period_s, 0.0, self._update)
         deps = {self.time_ticket(), self.abstract_state_ticket(self._state_index), self._desired.ticket()}
         self.DeclareVectorOutputPort(
             "reference_features", BasicVector(2 * self._n), self._calc_reference, prerequisites_of_calc=deps

@@ -22,22 +22,16 @@ from uvs.run import save_run
 HERE = Path(__file__).resolve().parent
 OTHER = HERE / "scenarios" / "other_camera_and_mount.yaml"
 
-# What the servo side may be wired to: its own systems, the taught image, the camera's
-# image and the joint state. Ground truth (X_WF, X_WC, the plant's poses) never.
-SERVO_SYSTEMS = {
-    "feature_detector",
-    "jacobian_estimator",
-    "servo_controller",
-    "supervisor",
-    "homography_estimator",
-    "feature_averager",
-    "trajectory_generator",
-    "taught_image_features",
-    "taught_reference",
-    "zero_reference_velocity",
-    "taught_dither_average",
-}
+# What the servo block may be wired to in our station: the camera's image and the joint
+# state (or, with the ideal stand-in or simulated noise, the station's own feature source).
+# Ground truth (X_WF, X_WC, the plant's poses) never.
 ALLOWED_SIMULATION_OUTPUTS = {"color_image", "joint_state"}
+SERVO_BLOCK_SYSTEMS = {
+    "feature_detector", "servo_feature_selector", "jacobian_estimator", "servo_controller", "supervisor",
+    "homography_estimator", "feature_averager", "trajectory_generator", "taught_features",
+    "taught_refine_reference", "taught_reference", "zero_reference_velocity", "command_hold",
+}
+
 
 # The bounds for the rendered camera: the planned frame's path within 2 % of its
 # straight line and its rotation within 2 % of the geodesic, final pose within 0.5 mm and
@@ -67,18 +61,19 @@ def ideal_run(name: str, method: str, **servo_changes):
 def test_servo_side_is_wired_to_images_and_joint_states_only(method: str, scenario: str) -> None:
     loop = build_servo_loop(load_scenario(scenario), method)
     sim_name = loop.simulation.diagram.get_name()
-    seen = set()
+    servo = loop.servo
+    fed = set()
     for (sink, in_index), (source, out_index) in loop.diagram.connection_map().items():
-        if sink.get_name() not in SERVO_SYSTEMS:
+        if sink is not servo:
             continue
-        seen.add(sink.get_name())
-        src_port = source.get_output_port(out_index).get_name()
-        where = f"{sink.get_name()}.{sink.get_input_port(in_index).get_name()} <- {source.get_name()}.{src_port}"
-        if source.get_name() == sim_name:
-            assert src_port in ALLOWED_SIMULATION_OUTPUTS, where
-        else:
-            assert source.get_name() in SERVO_SYSTEMS, where
-    assert {"feature_detector", "jacobian_estimator", "servo_controller", "supervisor"} <= seen
+        fed.add(sink.get_input_port(in_index).get_name())
+        assert source.get_name() == sim_name, source.get_name()
+        assert source.get_output_port(out_index).get_name() in ALLOWED_SIMULATION_OUTPUTS
+    assert fed == {"color_image", "joint_state"}
+    # Inside the block: its own systems and its exported inputs, nothing else.
+    names = {s.get_name() for s in servo.GetSystems()}
+    assert names <= SERVO_BLOCK_SYSTEMS, names - SERVO_BLOCK_SYSTEMS
+    assert {"feature_detector", "jacobian_estimator", "servo_controller", "supervisor", "command_hold"} <= names
     # The taught image is what the camera saw at the desired pose, nothing else.
     assert loop.taught_features.point_valid.all() and loop.taught_features.segment_valid.all()
 

@@ -8,7 +8,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import ImageRgba8U
 
-from uvs.systems.image_binning import ImageBinning, bin_image
+from uvs.diagrams.image_binning import ImageBinning, bin_image
 
 
 def random_image(rng: np.random.Generator, h: int, w: int, c: int = 4) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""JointVelocityIntegrator: zero-order hold of joint-velocity commands, clipped to the
-velocity limits and stopped at the position limits, ramped into a desired state."""
+"""JointVelocityIntegrator: a held joint-velocity command, clipped to the velocity limits
+and stopped at the position limits, integrated into a desired state."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydrake.systems.analysis import Simulator
 
-from uvs.systems.joint_velocity_integrator import JointVelocityIntegrator, integrate_velocity_command
+from uvs.diagrams.joint_velocity_integrator import JointVelocityIntegrator, integrate_velocity_command
 
 LOWER = np.array([-1.0, -2.0, -0.5])
 UPPER = np.array([1.0, 2.0, 0.5])
@@ -97,8 +97,8 @@ def test_ports_and_period() -> None:
 def test_set_position_holds_the_arm_at_rest() -> None:
     q0 = np.array([0.3, -0.4, 0.1])
     system, simulator, context = make(q0, t0=0.37)
-    np.testing.assert_allclose(desired(system, context), np.concatenate([q0, np.zeros(3)]))
     system.get_input_port(0).FixValue(context, np.zeros(3))
+    np.testing.assert_allclose(desired(system, context), np.concatenate([q0, np.zeros(3)]))
     simulator.AdvanceTo(1.0)
     np.testing.assert_allclose(desired(system, context), np.concatenate([q0, np.zeros(3)]), atol=1e-15)
 
@@ -114,15 +114,16 @@ def test_a_constant_command_ramps_the_desired_position() -> None:
         np.testing.assert_allclose(desired(system, context), np.concatenate([q0 + v * t, v]), atol=1e-12)
 
 
-def test_the_command_is_sampled_and_held_between_samples() -> None:
+def test_a_held_command_drives_from_the_position_reached() -> None:
+    # The command is held by its source (the servo block's ZeroOrderHold): a new value
+    # takes effect at once, from the position reached so far, with no extra period of delay.
     q0 = np.zeros(3)
     v1, v2 = np.array([0.2, 0.0, 0.0]), np.array([-0.4, 0.6, 0.0])
     system, simulator, context = make(q0)
     system.get_input_port(0).FixValue(context, v1)
-    simulator.AdvanceTo(0.07)
-    system.get_input_port(0).FixValue(context, v2)
-    simulator.AdvanceTo(0.09)  # the new command is not seen before the sample at 0.10
-    np.testing.assert_allclose(desired(system, context), np.concatenate([v1 * 0.09, v1]), atol=1e-12)
+    simulator.AdvanceTo(0.11)  # the tick at 0.10 has stored the position reached
+    np.testing.assert_allclose(desired(system, context), np.concatenate([v1 * 0.11, v1]), atol=1e-12)
+    system.get_input_port(0).FixValue(context, v2)  # as a hold that changed at the tick
     simulator.AdvanceTo(0.125)
     np.testing.assert_allclose(desired(system, context), np.concatenate([v1 * 0.10 + v2 * 0.025, v2]), atol=1e-12)
 
@@ -150,6 +151,9 @@ def test_one_discrete_update_by_evaluation() -> None:
     system, _, context = make(q0)
     system.get_input_port(0).FixValue(context, np.array([0.5, 5.0, -0.2]))
     update = system.EvalUniquePeriodicDiscreteUpdate(context).get_vector().CopyToVector()
-    np.testing.assert_allclose(update[:3], q0)
-    np.testing.assert_allclose(update[3:6], [0.5, 3.0, -0.2])
-    assert update[6] == 0.0
+    np.testing.assert_allclose(update[:3], q0)  # no time has passed since set_position
+    assert update[3] == 0.0
+    context.SetTime(0.02)
+    update = system.EvalUniquePeriodicDiscreteUpdate(context).get_vector().CopyToVector()
+    np.testing.assert_allclose(update[:3], q0 + np.array([0.5, 3.0, -0.2]) * 0.02)  # speed-clipped
+    assert update[3] == 0.02

@@ -229,7 +229,7 @@ def edit(data: dict, dotted: str, value) -> dict:
         ("camera.supersampling", 0, "camera.supersampling"),
         ("initial_offset.rotvec_deg", [0.0, 0.0, 180.0], "initial_offset.rotvec_deg"),
         ("initial_offset.rotvec_deg", [130.0, 130.0, 0.0], "initial_offset.rotvec_deg"),
-        ("initial_offset.xyz_mm", [1600.0, 0.0, 0.0], "initial_offset.xyz_mm"),
+        ("initial_offset.xyz_mm", [4000.0, 0.0, 0.0], "initial_offset.xyz_mm"),  # > twice the reach
         ("feature_noise_px", -0.1, "feature_noise_px"),
         ("seed", -1, "seed"),
         ("simulation.time_step_s", 0.0, "simulation.time_step_s"),

@@ -254,8 +254,8 @@ def estimate(J: np.ndarray, initialized: bool = True, row_valid: np.ndarray | No
 @pytest.fixture
 def rig(cam):
     """A controller with every input fixed to a plausible TRACK situation."""
-    config = ServoControllerConfig(gain=1.2, settle_gain=0.4, sigma_threshold=2.0, max_damping=2.0)
-    ctrl = ServoController(6, N, config, V_LIMIT)
+    config = ServoControllerConfig(gain=1.2, settle_gain=0.4, sigma_threshold=2.0, max_damping=2.0, error_filter_s=0.0)
+    ctrl = ServoController(6, N, config, V_LIMIT, 0.05)
     context = ctrl.CreateDefaultContext()
     y = cam.y(Q0)
     inputs = dict(
@@ -375,9 +375,11 @@ def test_feature_error_output(rig, cam):
 
 
 def test_output_ports_and_feedthrough():
-    ctrl = ServoController(6, N, ServoControllerConfig(), V_LIMIT)
+    ctrl = ServoController(6, N, ServoControllerConfig(), V_LIMIT, 0.05)
     names = [ctrl.get_input_port(i).get_name() for i in range(ctrl.num_input_ports())]
-    assert names == ["features", "jacobian", "reference_features", "reference_velocity", "phase", "override_velocity"]
+    assert names == [
+        "features", "jacobian", "reference_features", "reference_velocity", "phase", "override_velocity", "joint_state"
+    ]
     err = ctrl.GetOutputPort("feature_error_rms_px").get_index()
     cmd = ctrl.GetOutputPort("joint_velocity_command").get_index()
     assert not ctrl.HasDirectFeedthrough(ctrl.GetInputPort("phase").get_index(), err)

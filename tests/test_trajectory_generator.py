@@ -19,7 +19,8 @@ from uvs.systems import (
 from uvs.systems.features import ImageFeatures
 from uvs.systems import vision_geometry as vg
 
-CONFIG = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, update_period_s=0.01)
+CONFIG = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0)
+PERIOD_S = 0.01
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def desired_features(v: syn.View) -> ImageFeatures:
 
 
 def build(frame="camera", config=CONFIG, n=8):
-    system = TrajectoryGenerator(n, frame, config)
+    system = TrajectoryGenerator(n, frame, config, period_s=PERIOD_S)
     simulator = Simulator(system)
     return system, simulator, simulator.get_mutable_context()
 
@@ -210,7 +211,7 @@ def test_replans_from_the_current_image_on_request(case, truth) -> None:
     system.GetInputPort("plan_request").FixValue(context, [1.0])
     simulator.AdvanceTo(0.25)
     status = outputs(system, context)[2]
-    assert status.plan_id == 1 and 0.2 <= status.start_time <= 0.2 + CONFIG.update_period_s + 1e-12
+    assert status.plan_id == 1 and 0.2 <= status.start_time <= 0.2 + PERIOD_S + 1e-12
     # Midway the robot is somewhere else (here: a new true pose); the estimator
     # would now give H, H_inf of that image. Request again.
     X_mid = syn.geodesic(case.X_WC0, case.X_WC1, 0.4)
@@ -302,7 +303,7 @@ def test_rotation_near_180_is_reported(case) -> None:
 
 def test_contexts_are_independent(truth) -> None:
     H, H_inf, v0, v1 = truth
-    system = TrajectoryGenerator(8, "camera", CONFIG)
+    system = TrajectoryGenerator(8, "camera", CONFIG, period_s=PERIOD_S)
     a, b = system.CreateDefaultContext(), system.CreateDefaultContext()
     for ctx, request in ((a, 1.0), (b, 0.0)):
         fix(system, ctx, H, H_inf, desired_features(v1), request=request)

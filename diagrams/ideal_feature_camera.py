@@ -60,8 +60,20 @@ def project_target(
 
 
 class IdealFeatureCamera(LeafSystem):
-    """Input ``X_WC`` (RigidTransform, the true camera pose); outputs ``features`` and
-    ``servo_features`` like the FeatureDetector's, computed by exact projection.
+    """Exact projections of the target's marks: a labelled stand-in for the rendered camera.
+
+    .. pydrake_system::
+
+        name: IdealFeatureCamera
+        input_ports:
+        - X_WC
+        output_ports:
+        - features
+        - servo_features
+
+    Input ``X_WC`` (RigidTransform, the true camera pose: simulator side only);
+    outputs ``features`` and ``servo_features`` like the FeatureDetector's,
+    computed by exact projection, with optional Gaussian noise.
 
     Args:
         K: intrinsics.

@@ -11,6 +11,14 @@ from pydrake.systems.framework import LeafSystem
 class FramePoseSensor(LeafSystem):
     """Outputs X_W<frame> for each given frame of a plant, from its ``body_poses``.
 
+    .. pydrake_system::
+
+        name: FramePoseSensor
+        input_ports:
+        - body_poses
+        output_ports:
+        - X_W<suffix> (one per frame)
+
     Ground truth: for metrics, logging and tests only, never for the servo.
 
     Input ``body_poses`` (the plant's body_poses output); one abstract

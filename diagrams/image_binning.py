@@ -39,6 +39,14 @@ def bin_image(rgba: np.ndarray, factor: int) -> np.ndarray:
 class ImageBinning(LeafSystem):
     """Box-filters a supersampled colour image down to the sensor resolution.
 
+    .. pydrake_system::
+
+        name: ImageBinning
+        input_ports:
+        - supersampled_image
+        output_ports:
+        - image
+
     Input ``supersampled_image`` (ImageRgba8U, factor*width x factor*height);
     output ``image`` (ImageRgba8U, width x height).
 

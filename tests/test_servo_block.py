@@ -1,0 +1,82 @@
+"""The servo as one block in a user's own Diagram: their arm, their camera, their actuation.
+
+The user's world (tests/user_diagram.py) uses nothing of our station: its own
+MultibodyPlant, an RgbdSensor on RenderEngineVtk with Drake's defaults (or the
+user's own detector), and the plant's PD or Drake's InverseDynamicsController on
+the integrated command. Ground truth (the tool's pose) is read from the user's
+plant, never by the servo.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from user_diagram import UR10E, build_user_world, run, servo_loop
+from uvs.diagrams.arm_kinematics import pose_error
+from uvs.systems import ImageFeatures, ServoConfig, UncalibratedServo
+
+MAX_TRANSLATION_M = 0.5e-3
+MAX_ROTATION_DEG = 0.05
+
+
+def assert_reached(world, status, X_WF) -> tuple[float, float]:
+    assert status.done and status.failure is None, status.failure
+    err_m, err_rad = pose_error(world.X_WF_taught, X_WF)
+    assert err_m <= MAX_TRANSLATION_M and np.degrees(err_rad) <= MAX_ROTATION_DEG, (err_m, np.degrees(err_rad))
+    return err_m, np.degrees(err_rad)
+
+
+def test_the_block_has_the_public_ports_and_its_systems_by_name() -> None:
+    world = build_user_world(UR10E, "idc", "features")
+    _, servo = servo_loop(world, "ibuvs-r")
+    inputs = {servo.get_input_port(i).get_name() for i in range(servo.num_input_ports())}
+    outputs = {servo.get_output_port(i).get_name() for i in range(servo.num_output_ports())}
+    assert inputs == {"features", "joint_state"}
+    assert {"joint_velocity_command", "status", "reference_features", "feature_error_rms_px"} <= outputs
+    for name in ("feature_averager", "homography_estimator", "trajectory_generator", "jacobian_estimator",
+                 "servo_controller", "supervisor", "servo_feature_selector"):
+        assert servo.HasSubsystemNamed(name), name
+    # The command is held: no input reaches it without a control tick in between.
+    command = servo.GetOutputPort("joint_velocity_command").get_index()
+    assert not any(servo.HasDirectFeedthrough(i, command) for i in range(servo.num_input_ports()))
+
+
+def test_bad_arguments_are_refused_naming_them() -> None:
+    taught = ImageFeatures(points=np.zeros((8, 2)), point_valid=np.ones(8, bool))
+    with pytest.raises(ValueError, match="method"):
+        UncalibratedServo("pbvs", taught_features=taught)
+    with pytest.raises(ValueError, match="exactly one of taught_image"):
+        UncalibratedServo("ibuvs")
+    with pytest.raises(ValueError, match="base_frame 'link_0'"):
+        UncalibratedServo("ibuvs", base_frame="link_0", taught_features=taught)
+    with pytest.raises(TypeError, match="config"):
+        UncalibratedServo("ibuvs", taught_features=taught, config={"rate_hz": 10})
+    with pytest.raises(TypeError, match="taught_image"):
+        UncalibratedServo("ibuvs", taught_image=np.zeros((480, 640, 4), np.uint8))
+
+
+def test_the_status_reports_phase_done_and_failure() -> None:
+    world = build_user_world(UR10E, "idc", "features")
+    diagram, servo = servo_loop(world, "ibuvs-c", config=ServoConfig())
+    context = diagram.CreateDefaultContext()
+    status = servo.GetOutputPort("status").Eval(servo.GetMyContextFromRoot(context))
+    assert (status.phase, status.done, status.failure) == ("teach", False, None)
+
+
+@pytest.mark.parametrize("actuation", ["idc", "pd"])
+def test_user_diagram_with_own_detector_reaches_the_taught_pose(actuation: str) -> None:
+    world = build_user_world(UR10E, actuation, "features")
+    diagram, servo = servo_loop(world, "ibuvs-r")
+    status, X_WF, _ = run(world, diagram, servo)
+    assert_reached(world, status, X_WF)
+
+
+@pytest.mark.slow
+def test_user_diagram_with_rendervtk_defaults_reaches_the_taught_pose() -> None:
+    # Drake's default renderer: default lights, default pale-blue background.
+    world = build_user_world(UR10E, "idc", "rendered")
+    diagram, servo = servo_loop(world, "ibuvs-r")
+    assert servo.taught_features.point_valid.all(), "the detector must find every mark in a default scene"
+    status, X_WF, _ = run(world, diagram, servo)
+    assert_reached(world, status, X_WF)
