@@ -29,7 +29,7 @@ from uvs.systems.servo_config import ServoConfig
 from uvs.models import model_path
 from uvs.systems.robot_kinematics import RobotKinematics
 
-BUILT_IN_SCENARIOS = ("case1", "case2")
+BUILT_IN_SCENARIOS = ("case1", "case2", "case1_iiwa7", "case2_iiwa7")
 
 
 def _finite_vector(values: tuple[float, ...], path: str) -> None:
