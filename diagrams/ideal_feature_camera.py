@@ -14,6 +14,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
+from uvs.diagrams.views import project
 from uvs.systems.features import ImageFeatures, servo_features
 
 
@@ -28,15 +29,6 @@ def project_target(
 ) -> ImageFeatures:
     """Exact features of a target seen from X_WC; marks out of the image (with margin) or
     behind the camera are invalid."""
-    X_CW = X_WC.inverse()
-
-    def proj(p_W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        p_C = X_CW.multiply(p_W.reshape(-1, 3).T).T
-        uvw = p_C @ K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = uvw[:, :2] / uvw[:, 2:3]
-        return uv, p_C[:, 2]
-
     w, h = image_size
 
     def inside(uv: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -44,8 +36,8 @@ def project_target(
             uv[:, 1] < h - margin_px
         )
 
-    pts, zp = proj(plane_W)
-    ends, ze = proj(segments_W)
+    pts, zp = project(K, X_WC, plane_W)
+    ends, ze = project(K, X_WC, np.asarray(segments_W).reshape(-1, 3))
     ok_p = inside(pts, zp)
     ok_e = inside(ends, ze).reshape(-1, 2).all(axis=1)
     segs = ends.reshape(-1, 2, 2)

@@ -1,4 +1,4 @@
-"""Run metrics (DESIGN.md §6), computed from logged joint positions and ground truth.
+"""Run metrics, computed from logged joint positions and ground truth.
 
 Metrics side only: these functions use the true tool and camera poses.
 """

@@ -28,7 +28,7 @@ from uvs.diagrams.servo_diagram import ServoLoop, build_servo_loop
 
 @dataclass(frozen=True)
 class Tolerances:
-    """When a run counts as converged (the metrics' definition, DESIGN.md §6)."""
+    """When a run counts as converged (final pose errors, eq. 21 and 22)."""
 
     translation_m: float = 0.5e-3
     rotation_deg: float = 0.05
@@ -106,7 +106,7 @@ def _finite(x: float) -> float | None:
 
 
 def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolerances) -> dict:
-    """The metrics of DESIGN.md §6 from a run's log (ground truth side)."""
+    """The run's metrics (path lengths and ratios, final errors) from its log (ground truth side)."""
     X_WF1 = scenario.X_WF_desired()
     X_WC1 = scenario.X_WC_desired()
     out: dict = {}

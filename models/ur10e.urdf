@@ -15,7 +15,8 @@
   transform, because it is a per-scenario choice.
 
   No drake:controller_gains: the diagram drives the arm with an
-  InverseDynamicsController (see DESIGN.md section 7 for the trap with gains).
+  InverseDynamicsController (an arm with gains whose desired-state input is
+  not connected silently ignores its actuation input).
 -->
 <robot name="ur10e">
   <material name="arm_grey"><color rgba="0.62 0.62 0.63 1"/></material>

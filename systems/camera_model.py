@@ -1,8 +1,8 @@
 """A pinhole camera model of the eye-in-hand set-up, fitted from images and the
 arm's known motions, and the image Jacobian it implies.
 
-The servo side may not read K, the hand-eye transform or the target (DESIGN.md
-§4); it may *estimate* them. Every sample pairs the tool pose X_WF(q) (from the
+The servo side may not read K, the hand-eye transform or the target; it may
+*estimate* them. Every sample pairs the tool pose X_WF(q) (from the
 arm's own kinematics) with the pixels seen there. A static target, a rigid
 camera mount and a pinhole camera explain all samples with few parameters:
 
@@ -721,7 +721,8 @@ def solve_tool_pose(
 
 
 def hand_eye_term(model: CameraModel, X_WF: np.ndarray) -> np.ndarray:
-    """x_i = K R_CF p_FCo / z_i of every modelled point at tool pose X_WF (DESIGN.md §3.6).
+    """x_i = K R_CF p_FCo / z_i of every modelled point at tool pose X_WF (eq. 18: the hand-eye offset seen in pixels over
+    the point's depth).
 
     With X_WF the taught pose (:func:`solve_tool_pose` of the taught image)
     this is the IBUVS-R hand-eye term of eq. 20, from the model instead of the

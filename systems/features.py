@@ -91,6 +91,14 @@ class ImageFeatures:
     def num_segments(self) -> int:
         return int(self.segments.shape[0])
 
+    def point_vector(self) -> np.ndarray:
+        """(2N,) [u0, v0, u1, v1, ...], NaN where a point is invalid."""
+        return np.where(self.point_valid[:, None], self.points, np.nan).reshape(-1)
+
+    def row_valid(self) -> np.ndarray:
+        """(2N,) validity of each coordinate of :meth:`point_vector` (finite and valid)."""
+        return np.repeat(self.point_valid, 2) & np.isfinite(self.points.reshape(-1))
+
     def homogeneous_points(self) -> np.ndarray:
         """(N, 3) homogeneous pixels [u, v, 1] (NaN rows where invalid)."""
         return np.hstack([self.points, np.ones((self.num_points, 1))])

@@ -17,7 +17,8 @@ fallback when the fit fails or is poor.
 The estimate is kept either in joint space (J_q, features vs joint angles) or
 in tool space (L, features vs the body twist of the tool frame F, mapped to
 the joints through the arm's known kinematics). Everything here reads only
-pixels, joint positions and the arm's kinematic model (DESIGN.md §4).
+pixels, joint positions and the arm's kinematic model: never K, the camera
+mount or the target.
 
 The LeafSystem is a thin wrapper over the pure functions below (numpy only,
 tested without a simulator).
@@ -724,9 +725,7 @@ def _feature_vector(features: ImageFeatures, num_points: int) -> tuple[np.ndarra
     """y (2N,) and its row validity (a point's two rows are valid iff the point is)."""
     if features.num_points != num_points:
         raise ValueError(f"features have {features.num_points} points, the estimator was built for {num_points}")
-    y = np.asarray(features.points, dtype=float).reshape(-1)
-    valid = np.repeat(np.asarray(features.point_valid, dtype=bool), 2) & np.isfinite(y)
-    return y, valid
+    return features.point_vector(), features.row_valid()
 
 
 class JacobianEstimator(LeafSystem):
@@ -754,7 +753,7 @@ class JacobianEstimator(LeafSystem):
     the current q. Why: L depends only on the image (the features, their
     depths, K and the hand-eye transform), not on the arm's configuration,
     while J_q also carries the arm's configuration-dependent Jacobian; the arm's
-    kinematics are known (DESIGN.md §1, §4), so the recursive estimate has less
+    kinematics are known to the servo (only the camera is not), so the recursive estimate has less
     to track over large motions when that part is computed exactly.
 
     Behaviour, at every periodic unrestricted update (period ``period_s``,
@@ -904,13 +903,7 @@ class JacobianEstimator(LeafSystem):
     # ---- update ---------------------------------------------------------
 
     def _read_phase(self, context) -> Phase | None:
-        value = float(self._phase.Eval(context)[0])
-        if not math.isfinite(value):
-            return None
-        try:
-            return Phase.from_value(value)
-        except ValueError:
-            return None
+        return Phase.read(self._phase.Eval(context)[0])
 
     def _recursive(self, st: _EstimatorState, du: np.ndarray, dy: np.ndarray, rows: np.ndarray):
         c = self._config

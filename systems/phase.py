@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 
 
 class Phase(enum.IntEnum):
@@ -30,6 +31,17 @@ class Phase(enum.IntEnum):
     def from_value(cls, value: float) -> "Phase":
         """The phase carried by a vector port value (rounded)."""
         return cls(int(round(float(value))))
+
+    @classmethod
+    def read(cls, value: float) -> "Phase | None":
+        """The phase a port value carries, or None for NaN or a number that is no phase."""
+        value = float(value)
+        if not math.isfinite(value):
+            return None
+        try:
+            return cls.from_value(value)
+        except ValueError:
+            return None
 
     @property
     def moves_by_supervisor(self) -> bool:

@@ -9,7 +9,7 @@ doubtful case the command is exactly zero (the arm stops).
 
 The LeafSystem is a thin wrapper over the pure functions below (numpy only,
 tested without a simulator). It reads pixels, the Jacobian estimate and the
-reference only (DESIGN.md §4).
+reference only: never K, the camera mount or the target.
 """
 
 from __future__ import annotations
@@ -398,13 +398,7 @@ class ServoController(LeafSystem):
         return self._v_limit.copy()
 
     def _read_phase(self, context) -> Phase | None:
-        value = float(self._phase.Eval(context)[0])
-        if not math.isfinite(value):
-            return None
-        try:
-            return Phase.from_value(value)
-        except ValueError:
-            return None
+        return Phase.read(self._phase.Eval(context)[0])
 
     def _features_now(self, context) -> ImageFeatures:
         features = self._features.Eval(context)
@@ -425,7 +419,7 @@ class ServoController(LeafSystem):
         if J.shape != (2 * self._num_points, self._n):
             raise ValueError(f"jacobian J has shape {J.shape}, expected {(2 * self._num_points, self._n)}")
         features = self._features_now(context)
-        y = np.asarray(features.points, dtype=float).reshape(-1)
+        y = features.point_vector()
         y_ref = np.asarray(self._reference.Eval(context), dtype=float)
         if phase is Phase.TRACK and self._reference_velocity.HasValue(context):
             ydot_ref = np.asarray(self._reference_velocity.Eval(context), dtype=float)
@@ -475,8 +469,7 @@ class ServoController(LeafSystem):
             state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState())
             return
         features = self._features_now(context)
-        y = np.where(np.repeat(np.asarray(features.point_valid, bool), 2),
-                     np.asarray(features.points, dtype=float).reshape(-1), np.nan)
+        y = features.point_vector()
         error = y - np.asarray(self._reference.Eval(context), dtype=float)
         held = context.get_abstract_state(self._filter_state).get_value()
         previous = held.error if held.phase == int(phase) else None

@@ -39,7 +39,9 @@ class SupervisorConfig:
         probe_step_deg: amplitude of each joint's out-and-back probe motion.
         probe_leg_s: duration of one joint's out-and-back motion.
         calibration_axes: tool-frame axes of the pure calibration rotations
-            (IBUVS-R), at least two different ones (DESIGN.md §3.6).
+            (IBUVS-R), at least two different ones: H_r_inf - I has rank 2, so one
+            rotation loses x's component along its axis (20-55 px of plan error
+            unless that axis happens to be the task's).
         calibration_angle_deg: the rotation aimed for about each axis.
         min_calibration_angle_deg: smaller achievable rotations fail the task.
         calibration_rate_deg_per_s: rotation speed cap during calibration.
@@ -653,7 +655,8 @@ class SupervisorLogic:
         The calibration homographies carry the detector's noise through a
         small rotation; the model is fitted to every sample of the probe and
         the calibration at once, and its taught pose follows from the taught
-        image (DESIGN.md §3.6: x_i = K R_CF p_FCo / z_i).
+        image: x_i = K R_CF p_FCo / z_i, the hand-eye offset seen in pixels
+        over point i's depth z_i at the taught pose.
         """
         model = getattr(inp.jacobian, "model", None)
         if model is None:
@@ -768,8 +771,7 @@ class SupervisorLogic:
                 return self._enter(state, Phase.DONE, t, motion=Motion())
             return state
         f = servo_features(inp.features)
-        sample = (np.array(inp.q, dtype=float), np.asarray(f.points, dtype=float).reshape(-1),
-                  np.repeat(np.asarray(f.point_valid, dtype=bool), 2))
+        sample = (np.array(inp.q, dtype=float), f.point_vector(), f.row_valid())
         samples = state.refine_samples + (sample,)
         if len(samples) < cfg.refine_samples:
             return replace(state, refine_samples=samples)

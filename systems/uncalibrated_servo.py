@@ -242,9 +242,9 @@ class UncalibratedServo(Diagram):
             samples = [servo_features(f) for f in frames_of(dither, "taught_dither_frames")]
             if not all(f.point_valid.all() for f in samples):
                 raise DitherFrameError("taught_dither_frames: a frame misses a feature")
-            refined = np.mean([np.asarray(f.points, dtype=float).reshape(-1) for f in samples], axis=0)
+            refined = np.mean([f.point_vector() for f in samples], axis=0)
         else:
-            refined = np.asarray(taught_servo.points, dtype=float).reshape(-1)
+            refined = taught_servo.point_vector()
 
         def connect_features(port) -> None:
             if features is None:
@@ -316,7 +316,7 @@ class UncalibratedServo(Diagram):
         else:
             # Classical IBUVS regulates onto the taught image.
             ref = builder.AddNamedSystem(
-                "taught_reference", ConstantVectorSource(np.asarray(taught_servo.points, dtype=float).reshape(-1))
+                "taught_reference", ConstantVectorSource(taught_servo.point_vector())
             )
             zero = builder.AddNamedSystem("zero_reference_velocity", ConstantVectorSource(np.zeros(2 * num_servo)))
             reference, reference_velocity = ref.get_output_port(), zero.get_output_port()

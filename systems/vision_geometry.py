@@ -1,7 +1,7 @@
 """Projective geometry of the homography trajectory planner (paper eq. 2-20).
 
-Pure numpy/scipy, no Drake. The conventions and the math follow DESIGN.md
-sections 2 and 3, which were checked against ground truth:
+Pure numpy/scipy, no Drake. The conventions and the math below were checked
+against ground truth (noise-free plan error <= 1e-11 px against true trajectories):
 
 - ``H`` and ``H_inf`` map the **desired** image to the **current** one,
   ``P0 ~ H P1``; calibration homographies map image 0 to image r.
@@ -72,7 +72,7 @@ __all__ = [
 
 #: Default largest rotation the planner accepts. Near 180 deg the complex
 #: eigenvalue pair of H_inf meets the negative real axis and noise can make the
-#: principal power complex (DESIGN.md 3.4).
+#: principal power complex.
 DEFAULT_MAX_ROTATION_DEG = 175.0
 
 # Relative tolerance for exact degeneracy, in conditioned (unit-scale)
@@ -362,8 +362,8 @@ def fit_homography(p_from: ArrayLike, p_to: ArrayLike) -> HomographyFit:
 def estimate_homography(p_from: ArrayLike, p_to: ArrayLike) -> np.ndarray:
     """Plane homography ``p_to ~ H p_from`` by normalized DLT (Hartley).
 
-    For the planner pass ``p_from`` = desired, ``p_to`` = current (DESIGN.md
-    2: H maps desired -> current). The scale is arbitrary (unit Frobenius
+    For the planner pass ``p_from`` = desired, ``p_to`` = current (H maps
+    desired -> current; the other direction puts the plan off by ~1000 px). The scale is arbitrary (unit Frobenius
     norm); ``scale_homography`` gives the one eq. 12/20 need.
 
     Args:
@@ -483,7 +483,7 @@ def estimate_infinite_homography(
 
     For the planner pass ``v_from`` = desired, ``v_to`` = current. Use six or
     more well-spread directions: four random ones have a heavy error tail
-    (DESIGN.md 3.2).
+    (measured against ground truth).
 
     Args:
         v_from, v_to: (N, 3) homogeneous vanishing points, N >= 4 (see
@@ -554,7 +554,8 @@ def vanishing_point(segments: ArrayLike) -> np.ndarray:
 
 @_value_errors
 def normalize_infinite_homography(H_inf: ArrayLike) -> np.ndarray:
-    """``H_inf / cbrt(det H_inf)``: the det-1 representative (DESIGN.md 3.3).
+    """``H_inf / cbrt(det H_inf)``: the det-1 representative (the ``- I`` terms of
+    eq. 18 and 20 need det H_inf = 1).
 
     Raises:
         ValueError: non-finite, zero or singular input.
@@ -610,7 +611,7 @@ def scale_homography(H: ArrayLike, H_inf: ArrayLike, p_desired: ArrayLike | None
     """H rescaled so that ``H - H_inf`` has rank 1 (with det(H_inf) = 1).
 
     ``H_inf^-1 H`` has a double eigenvalue (the third is ``1 - n^T R^T t / d``);
-    H is divided by it (DESIGN.md 3.3; other normalizations, H[2,2] = 1 or
+    H is divided by it (so that H - H_inf has rank 1; other normalizations, H[2,2] = 1 or
     unit Frobenius, give 7-350 px plan errors). Under noise the pair splits:
     the mean of the two closest eigenvalues (real part) is the first guess,
     and, when ``p_desired`` is given, it is refined to the scale that makes

@@ -146,7 +146,7 @@ def test_the_desired_state_stops_at_the_limit_and_respects_speed_limits() -> Non
 
 
 def test_one_discrete_update_by_evaluation() -> None:
-    # CalcDiscreteVariableUpdate is not bound in Python (DESIGN.md section 7).
+    # CalcDiscreteVariableUpdate is not bound in Python: EvalUniquePeriodicDiscreteUpdate is.
     q0 = np.array([0.1, 0.2, 0.3])
     system, _, context = make(q0)
     system.get_input_port(0).FixValue(context, np.array([0.5, 5.0, -0.2]))

@@ -26,7 +26,7 @@ from uvs.diagrams.scenario import (
 )
 from uvs.models.target_model import load_target_model
 
-# DESIGN.md section 3: the paper's offsets as straight line (m) and geodesic (deg).
+# The paper's offsets as straight line (m) and geodesic (deg).
 PAPER_OFFSETS = {"case1": (0.2872, 61.64), "case2": (0.4153, 103.92)}
 
 
@@ -75,7 +75,7 @@ def test_built_in_cases_load_by_name_with_the_papers_offsets(name: str) -> None:
     straight, geodesic = PAPER_OFFSETS[name]
     assert np.linalg.norm(X_F1F0.translation()) == pytest.approx(straight, abs=5e-5)
     assert np.degrees(X_F1F0.rotation().ToAngleAxis().angle()) == pytest.approx(geodesic, abs=5e-3)
-    # Near the stand-off and field of view DESIGN.md section 3 suggests (640x480, f ~ 300-380 px);
+    # Near the stand-off and field of view the paper's cases need (1.0-1.2 m; 640x480, f ~ 300-380 px);
     # the built-in cases use f = 280 px, a little wider, to fit a larger target (longer rig edges
     # for the vanishing points) in every view.
     assert (scenario.camera.width, scenario.camera.height) == (640, 480)
