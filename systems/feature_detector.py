@@ -1,10 +1,25 @@
 """FeatureDetector: coloured target marks in an image to identified pixel features.
 
-Each mark is recognised by its colour alone (the detector knows the marks'
-colours, as any detector knows what it looks for; never their geometry). Colour
-is compared in an opponent plane, where a pixel that mixes a mark with a grey
-background keeps the mark's hue, so anti-aliased edge pixels can weigh in with
-their coverage and centres come out sub-pixel.
+A mark is a blob of the right hue, size and shape, not whatever shares its hue.
+The detector knows the marks' colours (as any detector knows what it looks for)
+and that a plane mark is a disc and an edge a bar, never where they are or how
+large they look:
+
+* Colour: a pixel belongs to a mark's colour class when its chroma is high both
+  absolutely and relative to its brightness (a pale or grey background is
+  neither) and its hue is within the tolerance of that mark's. Colour is
+  compared in an opponent plane, where a pixel that mixes a mark with a grey
+  background keeps the mark's hue, so anti-aliased edge pixels can weigh in with
+  their coverage and centres come out sub-pixel.
+* Size: a blob touching the image border (the border may cut it) or covering a
+  large part of the image (a background, a wall) is no candidate for any mark,
+  and it does not make a real mark ambiguous either.
+* Shape: a plane mark is a compact blob (solid and not elongated, as a disc seen
+  from any usable angle); an edge is an elongated one. A point is the largest
+  compact blob of its colour, valid when no other compact blob of that colour
+  has a tenth of its area; the edges of a colour are its elongated blobs of a
+  tenth of the largest one's area or more, none when there are more than the rig
+  has of that colour.
 """
 
 from __future__ import annotations
@@ -17,8 +32,7 @@ from pydrake.common.value import Value
 from pydrake.systems.framework import LeafSystem, ValueProducer
 from pydrake.systems.sensors import ImageRgba8U
 
-from uvs.models.target_model import MarkAppearance
-from uvs.systems.features import ImageFeatures, servo_features
+from uvs.systems.features import ImageFeatures, MarkAppearance, servo_features
 
 # Opponent colour axes: adding grey to a colour moves it along neither.
 _OPP = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2.0)], [np.sqrt(6.0)]])
@@ -31,20 +45,31 @@ class DetectorConfig:
     Attributes:
         min_chroma: opponent-plane chroma (0..~0.8 for 0..1 RGB) a pixel needs to
             count as part of a mark; greys (the arm, the plate, the floor) have ~0.
+        min_saturation: chroma relative to the pixel's brightest channel (0..~0.8)
+            a pixel needs as well. Shading scales both, so a mark keeps its value
+            (0.55..0.71 for the target's colours) in light and shadow, while a pale,
+            bright background (RenderEngineVtk's default sky, 0.14) stays below it.
         hue_tolerance_deg: largest hue difference between a pixel and a mark colour.
         min_area_px: smallest blob kept, in pixels.
+        max_area_fraction: largest part of the image a mark's blob may cover; a larger
+            blob of a mark's colour is background, neither a mark nor a rival of one.
         min_point_solidity: area / convex-hull area below which a point blob is taken
-            as partly hidden (occluded or cut) and reported invalid.
+            as partly hidden (occluded or cut) or not a disc: no candidate.
+        max_point_elongation: ratio of principal extents above which a blob is no
+            disc (3 is a disc seen 70 deg off its axis): no candidate.
         min_edge_elongation: ratio of principal extents an edge blob must exceed.
-        border_px: a blob closer than this to the image border is reported invalid,
-            since the border may cut it.
+        border_px: a blob closer than this to the image border is no candidate (the
+            border may cut it), so a mark there is reported invalid.
         weight_radius_px: how far beyond a blob anti-aliased pixels are weighed in.
     """
 
     min_chroma: float = 0.08
+    min_saturation: float = 0.25
     hue_tolerance_deg: float = 7.0
     min_area_px: int = 4
+    max_area_fraction: float = 0.05
     min_point_solidity: float = 0.80
+    max_point_elongation: float = 3.0
     min_edge_elongation: float = 2.5
     border_px: float = 1.0
     weight_radius_px: int = 2
@@ -52,10 +77,16 @@ class DetectorConfig:
     def validate(self, path: str = "DetectorConfig") -> None:
         if not 0.0 < self.min_chroma < 0.8:
             raise ValueError(f"{path}.min_chroma must be in (0, 0.8), got {self.min_chroma}")
+        if not 0.0 <= self.min_saturation < 0.8:
+            raise ValueError(f"{path}.min_saturation must be in [0, 0.8), got {self.min_saturation}")
         if not 0.0 < self.hue_tolerance_deg < 90.0:
             raise ValueError(f"{path}.hue_tolerance_deg must be in (0, 90), got {self.hue_tolerance_deg}")
         if self.min_area_px < 1:
             raise ValueError(f"{path}.min_area_px must be >= 1, got {self.min_area_px}")
+        if not 0.0 < self.max_area_fraction <= 1.0:
+            raise ValueError(f"{path}.max_area_fraction must be in (0, 1], got {self.max_area_fraction}")
+        if not self.max_point_elongation >= 1.0:
+            raise ValueError(f"{path}.max_point_elongation must be >= 1, got {self.max_point_elongation}")
 
 
 @dataclass(frozen=True)
@@ -106,6 +137,15 @@ def _mark_classes(appearance: tuple[MarkAppearance, ...], tolerance_rad: float) 
     return classes
 
 
+def _upper_quartile(values: np.ndarray) -> float:
+    """np.percentile(values, 75) (linear interpolation), by partial sorting."""
+    pos = 0.75 * (values.size - 1)
+    lo = int(pos)
+    hi = min(lo + 1, values.size - 1)
+    part = np.partition(values, (lo, hi))
+    return float(part[lo] + (pos - lo) * (part[hi] - part[lo]))
+
+
 @dataclass(frozen=True)
 class _Blob:
     area: int
@@ -116,9 +156,23 @@ class _Blob:
     coords: np.ndarray  # (n, 2) continuous coordinates of weighted pixels
     weights: np.ndarray  # (n,)
 
+    @property
+    def elongation(self) -> float:
+        """Ratio of the principal extents (1 for a disc seen face on)."""
+        small, large = np.linalg.eigvalsh(self.cov)
+        return float(np.sqrt(large / small)) if small > 0 else np.inf
+
 
 class FeatureExtractor:
     """Pure detection of the target's marks in RGB(A) images (no Drake).
+
+    A mark is a blob of the right hue, size and shape: pixels of the mark's
+    colour (chroma and saturation above the thresholds, hue within the
+    tolerance) joined into blobs; blobs touching the border or covering more
+    than ``max_area_fraction`` of the image are dropped; a point is then the
+    largest compact blob of its colour (solidity and elongation), an edge an
+    elongated one. Whatever shares a mark's hue but not its size and shape is
+    ignored, so it neither becomes the mark nor makes it ambiguous.
 
     Args:
         appearance: the marks' identities and colours (TargetModel.appearance()).
@@ -148,49 +202,80 @@ class FeatureExtractor:
             raise ValueError("point marks must be numbered 0..N-1")
         self._hues = np.array([c.hue for c in self._classes])
         self._axes = np.array([c.axis for c in self._classes])
+        # uint8 RGB(A) straight to the opponent plane of 0..1 RGB (alpha weighs nothing).
+        self._to_opp = np.zeros((2, 4), dtype=np.float32)
+        self._to_opp[:, :3] = _OPP / 255.0
+        self._cos_tol2 = float(np.cos(self._tol) ** 2)
+        self._max_area = config.max_area_fraction * self.image_size[0] * self.image_size[1]
 
-    def _classify(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per pixel: index of the matching mark class (-1 for none) and the opponent vector."""
-        opp = rgb @ _OPP.T  # (H, W, 2)
+    def _classify(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+        """Per pixel of a uint8 image: the matching mark class (-1 for none) and the opponent vector;
+        and the (rows, columns, classes) of the labelled pixels, in raster order."""
+        opp = cv2.transform(rgb.astype(np.float32), self._to_opp[:, : rgb.shape[2]])  # (H, W, 2)
+        chroma2 = opp[..., 0] ** 2 + opp[..., 1] ** 2
+        # Chroma both absolute and relative to the brightest channel (shading scales both).
+        value = cv2.max(cv2.max(rgb[..., 0], rgb[..., 1]), rgb[..., 2]).astype(np.float32)
+        value *= self.config.min_saturation / 255.0
+        floor = np.maximum(value, np.float32(self.config.min_chroma))
         labels = np.full(rgb.shape[:2], -1, dtype=np.int16)
         # Marks cover a small part of the image: classify only the coloured pixels.
-        rows, cols = np.nonzero(opp[..., 0] ** 2 + opp[..., 1] ** 2 > self.config.min_chroma**2)
-        if rows.size:
-            o = opp[rows, cols]
-            hue = np.arctan2(o[:, 1], o[:, 0])
-            diff = np.abs((hue[:, None] - self._hues[None, :] + np.pi) % (2.0 * np.pi) - np.pi)
-            best = np.argmin(diff, axis=1)
-            ok = diff[np.arange(best.size), best] < self._tol
-            labels[rows[ok], cols[ok]] = best[ok]
-        return labels, opp
+        rows, cols = np.nonzero(chroma2 > floor * floor)
+        o = opp[rows, cols]
+        hue = np.arctan2(o[:, 1], o[:, 0])
+        diff = np.abs((hue[:, None] - self._hues[None, :] + np.pi) % (2.0 * np.pi) - np.pi)
+        best = np.argmin(diff, axis=1).astype(np.int16)
+        ok = diff[np.arange(best.size), best] < self._tol
+        rows, cols, best = rows[ok], cols[ok], best[ok]
+        labels[rows, cols] = best
+        return labels, opp, (rows, cols, best)
 
     def _blobs(self, labels: np.ndarray, opp: np.ndarray, k: int, rows: np.ndarray, cols: np.ndarray) -> list[_Blob]:
-        """Blobs of class k, given the rows and columns of its pixels."""
+        """Blobs of class k that may be marks (inside the image, not huge), given its pixels."""
         r = self.config.weight_radius_px
+        m = r + 2  # margin around a blob: its rim (one pixel) and the weighed pixels beyond
         h, w = labels.shape
         # Work in the bounding box of this colour only.
-        by0, by1 = max(0, rows.min() - r - 1), min(h, rows.max() + r + 2)
-        bx0, bx1 = max(0, cols.min() - r - 1), min(w, cols.max() + r + 2)
-        sub_labels = labels[by0:by1, bx0:bx1]
-        mask = (sub_labels == k).astype(np.uint8)
+        by0, by1 = max(0, rows.min() - m), min(h, rows.max() + m + 1)
+        bx0, bx1 = max(0, cols.min() - m), min(w, cols.max() + m + 1)
+        mask = (labels[by0:by1, bx0:bx1] == k).astype(np.uint8)
         count, comp, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        other = (sub_labels >= 0) & (sub_labels != k)
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        ring = np.ones((3, 3), dtype=np.uint8)
+        min_chroma2 = self.config.min_chroma**2
         sh, sw = mask.shape
         blobs = []
         for c in range(1, count):
             x, y, bw, bh, area = stats[c]
-            if area < self.config.min_area_px:
+            # Size first (cheap): specks, background-sized regions and blobs the border
+            # may cut are no marks, and they are dropped before they are measured.
+            if area < self.config.min_area_px or area > self._max_area:
                 continue
-            x0, y0 = max(0, x - r - 1), max(0, y - r - 1)
-            x1, y1 = min(sw, x + bw + r + 1), min(sh, y + bh + r + 1)
-            core = (comp[y0:y1, x0:x1] == c).astype(np.uint8)
-            window = cv2.dilate(core, kernel).astype(bool) & ~other[y0:y1, x0:x1]
+            if self._touches_border((bx0 + x, by0 + y, bx0 + x + bw, by0 + y + bh)):
+                continue
+            x0, y0 = max(0, x - m), max(0, y - m)
+            x1, y1 = min(sw, x + bw + m), min(sh, y + bh + m)
+            o = opp[by0 + y0 : by0 + y1, bx0 + x0 : bx0 + x1]
+            along = o @ self._axes[k]
+            chroma2 = o[..., 0] ** 2 + o[..., 1] ** 2
+            coloured = chroma2 > min_chroma2
+            same = coloured & (along > 0) & (along * along >= self._cos_tol2 * chroma2)
+            # The saturation gate keeps pale pixels out of the labels, and the mark's rim,
+            # mixed with a bright grey, is pale too: take back the rim pixels of its hue.
+            strong = (comp[y0:y1, x0:x1] == c).astype(np.uint8)
+            core = (strong.astype(bool) | (same & cv2.dilate(strong, ring).astype(bool))).astype(np.uint8)
+            cx, cy, cw, ch = cv2.boundingRect(core)
+            bbox = (int(bx0 + x0 + cx), int(by0 + y0 + cy), int(bx0 + x0 + cx + cw), int(by0 + y0 + cy + ch))
+            if self._touches_border(bbox):
+                continue
+            # Pixels of another colour (another mark, a coloured background: chroma above
+            # min_chroma at a hue off this mark's) are no part of it; greys and the mark
+            # mixed with grey are.
+            window = cv2.dilate(core, kernel).astype(bool) & ~(coloured & ~same)
             # Coverage of the mark's colour: its chroma along the mark's axis relative to
             # the blob's interior level, so shading inside the blob does not shift the
             # centre while partly covered edge pixels count by their coverage.
-            along = opp[by0 + y0 : by0 + y1, bx0 + x0 : bx0 + x1] @ self._axes[k]
-            interior = float(np.percentile(along[core.astype(bool)], 75))
+            inside = core.astype(bool)
+            interior = _upper_quartile(along[inside])
             weight = np.clip(along / max(interior, 1e-6), 0.0, 1.0) * window
             ys, xs = np.nonzero(weight > 0)
             wts = weight[ys, xs]
@@ -199,21 +284,28 @@ class FeatureExtractor:
             centre = (coords * wts[:, None]).sum(axis=0) / total
             d = coords - centre
             cov = (d * wts[:, None]).T @ d / total
+            area = int(np.count_nonzero(inside))
             contours, _ = cv2.findContours(core, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             hull_area = cv2.contourArea(cv2.convexHull(np.vstack(contours)))
             # Pixel-count area against the hull of pixel centres (which is ~perimeter/2 smaller).
             perimeter = sum(cv2.arcLength(cnt, True) for cnt in contours)
             solidity = float(area / max(hull_area + perimeter / 2.0 + 1.0, 1.0))
-            bbox = (int(bx0 + x), int(by0 + y), int(bx0 + x + bw), int(by0 + y + bh))
-            blobs.append(_Blob(int(area), centre, cov, bbox, solidity, coords, wts))
+            blobs.append(_Blob(area, centre, cov, bbox, solidity, coords, wts))
         blobs.sort(key=lambda b: -b.area)
         return blobs
 
-    def _touches_border(self, blob: _Blob) -> bool:
-        x0, y0, x1, y1 = blob.bbox
+    def _touches_border(self, bbox: tuple[int, int, int, int]) -> bool:
+        x0, y0, x1, y1 = bbox
         m = self.config.border_px
         w, h = self.image_size
         return x0 < m or y0 < m or x1 > w - m or y1 > h - m
+
+    def _is_disc(self, blob: _Blob) -> bool:
+        """Compact: solid (not partly hidden, not ragged) and not elongated."""
+        return (
+            blob.solidity >= self.config.min_point_solidity
+            and blob.elongation <= self.config.max_point_elongation
+        )
 
     def _segment(self, blob: _Blob) -> np.ndarray | None:
         evals, evecs = np.linalg.eigh(blob.cov)
@@ -251,15 +343,14 @@ class FeatureExtractor:
             raise ValueError(
                 f"expected a {self.image_size[0]}x{self.image_size[1]} image, got {rgb.shape[1]}x{rgb.shape[0]}"
             )
-        colour = rgb[..., :3].astype(np.float32) / 255.0
-        labels, opp = self._classify(colour)
+        if rgb.dtype != np.uint8:
+            rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+        labels, opp, (rows, cols, classes) = self._classify(rgb)
         points = np.full((self.num_points, 2), np.nan)
         point_valid = np.zeros(self.num_points, dtype=bool)
         segments = np.full((self.num_segments, 2, 2), np.nan)
         segment_valid = np.zeros(self.num_segments, dtype=bool)
         # One pass over the labelled pixels, grouped by class (a scan per class is slow).
-        rows, cols = np.nonzero(labels >= 0)
-        classes = labels[rows, cols]
         order = np.argsort(classes, kind="stable")
         rows, cols, classes = rows[order], cols[order], classes[order]
         starts = np.searchsorted(classes, np.arange(len(self._classes) + 1))
@@ -269,23 +360,19 @@ class FeatureExtractor:
             blobs = self._blobs(labels, opp, k, rows[starts[k]:starts[k + 1]], cols[starts[k]:starts[k + 1]])
             if cls.points:
                 (index,) = cls.points
-                # A second sizeable blob of the same colour makes the identity ambiguous.
-                if len(blobs) == 1 or (len(blobs) > 1 and blobs[1].area < 0.1 * blobs[0].area):
-                    blob = blobs[0]
-                    if not self._touches_border(blob) and blob.solidity >= self.config.min_point_solidity:
-                        points[index] = blob.centre
-                        point_valid[index] = True
+                # Candidates by shape; among them a second sizeable one makes the identity ambiguous.
+                discs = [b for b in blobs if self._is_disc(b)]
+                if len(discs) == 1 or (len(discs) > 1 and discs[1].area < 0.1 * discs[0].area):
+                    points[index] = discs[0].centre
+                    point_valid[index] = True
             else:
-                kept = [b for b in blobs if b.area >= 0.1 * blobs[0].area] if blobs else []
+                bars = [(b, seg) for b in blobs if (seg := self._segment(b)) is not None]
+                kept = [seg for b, seg in bars if b.area >= 0.1 * bars[0][0].area] if bars else []
                 if len(kept) > len(cls.segments):
                     continue  # more bars than the rig has: something is off, report none
-                for index, blob in zip(cls.segments, kept):
-                    if self._touches_border(blob):
-                        continue
-                    seg = self._segment(blob)
-                    if seg is not None:
-                        segments[index] = seg
-                        segment_valid[index] = True
+                for index, seg in zip(cls.segments, kept):
+                    segments[index] = seg
+                    segment_valid[index] = True
         return ImageFeatures(
             points=points,
             point_valid=point_valid,
@@ -314,6 +401,19 @@ def add_feature_noise(features: ImageFeatures, sigma_px: float, rng: np.random.G
 
 class FeatureDetector(LeafSystem):
     """Colour image in, identified pixel features (with a validity mask) out.
+
+    .. pydrake_system::
+
+        name: FeatureDetector
+        input_ports:
+        - image
+        output_ports:
+        - features
+        - servo_features
+
+    A mark is recognised by hue, size and shape (see FeatureExtractor): a blob of
+    its colour that is inside the image, not background-sized, and compact (a
+    plane mark) or elongated (an edge); a mark not seen so is reported invalid.
 
     Input ``image`` (ImageRgba8U); outputs ``features`` (ImageFeatures: plane
     marks and rig edges) and ``servo_features`` (the point features the servo

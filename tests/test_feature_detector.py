@@ -346,6 +346,91 @@ def test_a_speck_of_a_point_colour_does_not_hide_the_mark(extractor, target) -> 
     assert f.point_valid[3] and np.linalg.norm(f.points[3] - [100.2, 100.7]) < 0.05
 
 
+def test_a_partly_hidden_disc_is_no_candidate(extractor, target) -> None:
+    # A disc with a bite out of it (solidity well under min_point_solidity): not a whole mark.
+    image = grey_image()
+    whole, box = disc(200.4, 200.6, 9.0)
+    bite, _ = disc(207.0, 200.6, 6.0)
+    paint(image, supersampled_coverage(lambda u, v: whole(u, v) & ~bite(u, v), box), target.plane_marks[1].rgba)
+    paint(image, supersampled_coverage(*disc(400.3, 300.8, 7.0)), target.plane_marks[2].rgba)
+    f = extractor.detect(to_uint8(image))
+    assert np.flatnonzero(f.point_valid).tolist() == [2]
+
+
+def test_a_region_of_a_mark_colour_touching_the_border_does_not_hide_the_mark(extractor, target) -> None:
+    # A backdrop of exactly a plane mark's and a bar's colours, each reaching the image border,
+    # far larger than the marks: neither a mark nor a rival of one.
+    image = grey_image()
+    image[:, :150] = target.plane_marks[5].rgba[:3]
+    image[400:, 300:] = target.edge_marks[4].rgba[:3]
+    paint(image, supersampled_coverage(*disc(320.3, 200.7, 7.0)), target.plane_marks[5].rgba)
+    paint(image, supersampled_coverage(*bar(450.6, 250.2, 0.7, 22.0, 3.0)), target.edge_marks[4].rgba)
+    f = extractor.detect(to_uint8(image))
+    assert np.flatnonzero(f.point_valid).tolist() == [5]
+    assert np.linalg.norm(f.points[5] - [320.3, 200.7]) < 0.05
+    assert np.flatnonzero(f.segment_valid).tolist() == [4]
+    truth = bar_ends(450.6, 250.2, 0.7, 22.0)
+    assert min(np.abs(f.segments[4] - truth).max(), np.abs(f.segments[4][::-1] - truth).max()) < 0.3
+
+
+def test_a_huge_blob_of_a_mark_colour_inside_the_image_is_no_mark(extractor, target) -> None:
+    # 200 x 150 px (10 % of the image, over max_area_fraction), compact and wholly inside.
+    image = grey_image()
+    image[250:400, 50:250] = target.plane_marks[3].rgba[:3]
+    paint(image, supersampled_coverage(*disc(450.2, 120.9, 6.0)), target.plane_marks[3].rgba)
+    f = extractor.detect(to_uint8(image))
+    assert np.flatnonzero(f.point_valid).tolist() == [3]
+    assert np.linalg.norm(f.points[3] - [450.2, 120.9]) < 0.05
+
+
+def test_a_point_is_picked_by_shape_not_by_area(extractor, target) -> None:
+    # A long thin bar of a point's colour, larger than the disc, is no disc: the disc is the mark.
+    image = grey_image()
+    paint(image, supersampled_coverage(*bar(200.0, 300.0, 0.3, 60.0, 4.0)), target.plane_marks[6].rgba)
+    paint(image, supersampled_coverage(*disc(450.7, 200.1, 5.0)), target.plane_marks[6].rgba)
+    f = extractor.detect(to_uint8(image))
+    assert f.point_valid.tolist() == [i == 6 for i in range(8)]
+    assert np.linalg.norm(f.points[6] - [450.7, 200.1]) < 0.05
+    # The bar alone is no point either.
+    image = grey_image()
+    paint(image, supersampled_coverage(*bar(200.0, 300.0, 0.3, 60.0, 4.0)), target.plane_marks[6].rgba)
+    assert not extractor.detect(to_uint8(image)).point_valid.any()
+
+
+def test_a_pale_background_of_a_mark_hue_is_not_that_mark_colour(extractor, target) -> None:
+    # RenderEngineVtk's default clear colour (204, 229, 255): 6.6 deg in hue from dot_5, and chroma
+    # above min_chroma, but pale (chroma 0.14 of its brightness, the marks 0.55 or more).
+    background = np.array([204, 229, 255]) / 255.0
+    image = np.tile(background, (SIZE[1], SIZE[0], 1))
+    plate = lambda u, v: (u >= 100) & (u < 540) & (v >= 40) & (v < 440)  # noqa: E731
+    paint(image, supersampled_coverage(plate, (100, 40, 540, 440)), [0.8, 0.8, 0.8])
+    centres = np.array([[160.4 + 45.0 * i, 120.3 + 30.0 * i] for i in range(8)])
+    for mark, (cu, cv) in zip(target.plane_marks, centres):
+        paint(image, supersampled_coverage(*disc(cu, cv, 6.0)), mark.rgba)
+    f = extractor.detect(to_uint8(image))
+    assert f.point_valid.all()
+    assert np.linalg.norm(f.points - centres, axis=1).max() < 0.05
+
+
+def bar(cu: float, cv: float, angle: float, half: float, width: float):
+    """(inside test, bounding box) of a bar: a rectangle of half-length ``half`` along ``angle``."""
+    axis = np.array([np.cos(angle), np.sin(angle)])
+    normal = np.array([-axis[1], axis[0]])
+
+    def inside(u, v):
+        du, dv = u - cu, v - cv
+        along, across = du * axis[0] + dv * axis[1], du * normal[0] + dv * normal[1]
+        return (np.abs(along) <= half) & (np.abs(across) <= width / 2)
+
+    reach = half + width
+    return inside, (cu - reach, cv - reach, cu + reach, cv + reach)
+
+
+def bar_ends(cu: float, cv: float, angle: float, half: float) -> np.ndarray:
+    axis = np.array([np.cos(angle), np.sin(angle)])
+    return np.array([[cu, cv] - half * axis, [cu, cv] + half * axis])
+
+
 def test_bars_are_found_on_their_axes(extractor, target) -> None:
     # The two parallel bars of direction 1 (each with its own colour), drawn as thin rectangles.
     image = grey_image()
@@ -354,18 +439,8 @@ def test_bars_are_found_on_their_axes(extractor, target) -> None:
         (target.edge_marks[2], (200.3, 150.6), 0.4, 20.0, 3.0),
         (target.edge_marks[3], (380.7, 320.2), 0.4, 24.0, 3.5),
     ):
-        axis = np.array([np.cos(angle), np.sin(angle)])
-        normal = np.array([-axis[1], axis[0]])
-
-        def inside(u, v, cu=cu, cv=cv, axis=axis, normal=normal, half=half, width=width):
-            du, dv = u - cu, v - cv
-            along, across = du * axis[0] + dv * axis[1], du * normal[0] + dv * normal[1]
-            return (np.abs(along) <= half) & (np.abs(across) <= width / 2)
-
-        reach = half + width
-        box = (cu - reach, cv - reach, cu + reach, cv + reach)
-        paint(image, supersampled_coverage(inside, box), mark.rgba)
-        truth.append(np.array([[cu, cv] - half * axis, [cu, cv] + half * axis]))
+        paint(image, supersampled_coverage(*bar(cu, cv, angle, half, width)), mark.rgba)
+        truth.append(bar_ends(cu, cv, angle, half))
     f = extractor.detect(to_uint8(image))
     rows = np.flatnonzero(f.segment_valid).tolist()
     assert rows == [2, 3] and f.segment_direction[2] == f.segment_direction[3] == 1
@@ -390,6 +465,9 @@ def test_colour_rules_are_enforced_on_the_appearance(target) -> None:
     twin[1] = type(twin[1])("point", 1, -1, twin[0].rgba)
     with pytest.raises(ValueError, match="share colour"):
         FeatureExtractor(tuple(twin), SIZE)
+    for bad in (dict(min_saturation=0.9), dict(max_area_fraction=0.0), dict(max_point_elongation=0.5)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            FeatureExtractor(target.appearance(), SIZE, DetectorConfig(**bad))
 
 
 # ---------------------------------------------------------------------- noise
