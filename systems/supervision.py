@@ -542,8 +542,10 @@ class SupervisorLogic:
         J = np.asarray(inp.jacobian.J)
         qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, np.concatenate([axis, np.zeros(3)]))
         dy = (J @ qdot).reshape(-1, 2)[: servo.num_points]  # px per rad
-        keep = servo.point_valid & np.all(np.isfinite(dy), axis=1) & np.isfinite(half)
-        y0, dy, half = servo.points[keep], dy[keep], half[keep]
+        # A Jacobian of the plane marks alone predicts the marks alone.
+        y0, valid, half = servo.points[: len(dy)], servo.point_valid[: len(dy)], half[: len(dy)]
+        keep = valid & np.all(np.isfinite(dy), axis=1) & np.isfinite(half)
+        y0, dy, half = y0[keep], dy[keep], half[keep]
 
         def margin(angle: float) -> float:
             return float(np.min(_border_margin(y0 + angle * dy, inp.features.image_size) - half))

@@ -1,7 +1,9 @@
 """An ideal, kinematic stand-in for the simulation, for tests of servo logic.
 
-Features are the exact projections of the scenario's target (ground truth) from
-the camera pose the arm's forward kinematics give; joints follow the command
+Features are the exact projections of the scenario's target (ground truth, from
+tests/ground_truth.py: the pinhole model written in test code, not the
+simulator's ``uvs.diagrams.views``) from the camera pose the arm's forward
+kinematics give; joints follow the command
 exactly (q += qdot dt). No rendering, no dynamics: fast, and every quantity
 has a closed-form truth to compare with.
 """
@@ -15,10 +17,11 @@ from pydrake.math import RigidTransform
 
 from uvs.diagrams.scenario import Scenario, load_scenario
 from uvs.diagrams.simulation import build_simulation
-from uvs.diagrams.views import ground_truth_features, project
 from uvs.models.target_model import load_target_model
 from uvs.systems.features import ImageFeatures
 from uvs.systems.robot_kinematics import RobotKinematics
+
+import ground_truth as gt
 
 
 @dataclass
@@ -47,7 +50,7 @@ class KinematicWorld:
 
     def features(self, q: np.ndarray, margin_px: float = 8.0) -> ImageFeatures:
         """True projections; a point closer than ``margin_px`` to the border is invalid."""
-        f = ground_truth_features(self.K, self.X_WC(q), self.X_WT, self.target, self.size)
+        f = gt.target_features(self.K, self.X_WC(q), self.X_WT, self.target, self.size)
         w, h = self.size
         p = f.points
         inside = (p[:, 0] > margin_px) & (p[:, 0] < w - margin_px) & (p[:, 1] > margin_px) & (p[:, 1] < h - margin_px)
@@ -67,15 +70,15 @@ class KinematicWorld:
             dq = np.zeros(len(q))
             dq[i] = eps
             cols.append(
-                (ground_truth_features(self.K, self.X_WC(q + dq), self.X_WT, self.target, self.size).points
-                 - ground_truth_features(self.K, self.X_WC(q - dq), self.X_WT, self.target, self.size).points
+                (gt.target_features(self.K, self.X_WC(q + dq), self.X_WT, self.target, self.size).points
+                 - gt.target_features(self.K, self.X_WC(q - dq), self.X_WT, self.target, self.size).points
                  ).reshape(-1) / (2 * eps)
             )
         return np.column_stack(cols)
 
     def true_hand_eye_term(self, X_WC1: RigidTransform) -> np.ndarray:
-        """x_i = K R_CF p_FCo / z1_i (DESIGN.md §3.6), z1_i the depth of plane mark i at the desired pose."""
-        plane_W = self.X_WT.multiply(self.target.plane_points_T().T).T
-        _, z1 = project(self.K, X_WC1, plane_W)
+        """x_i = K R_CF p_FCo / z1_i , z1_i the depth of plane mark i at the desired pose."""
+        plane_W, _ = gt.target_points_W(self.target, self.X_WT)
+        _, z1 = gt.project(self.K, X_WC1, plane_W)
         R_CF = self.X_FC.rotation().inverse().matrix()
         return np.outer(1.0 / z1, self.K @ R_CF @ self.X_FC.translation())

@@ -8,12 +8,14 @@ code under test.
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from scipy.spatial.transform import Rotation
 
 import synthetic as syn
 from uvs.systems import vision_geometry as vg
@@ -281,7 +283,7 @@ def test_single_rotation_error_lies_along_the_rotation_axis_and_two_remove_it() 
 
 
 def test_single_rotation_is_exact_when_its_axis_is_the_task_axis() -> None:
-    # DESIGN 3.6: a lucky calibration axis equal to the task's rotation axis
+    # A lucky calibration axis equal to the task's rotation axis
     # hides the rank loss (unknowable in practice, hence two rotations).
     case = CASES[5]
     H, H_inf, v0, v1 = estimate(case)
@@ -532,8 +534,16 @@ def test_fit_reports_conditioning_and_residuals() -> None:
 
 
 # --------------------------------------------------------------------------
-# Property test: random valid and invalid input never crashes other than with
-# ValueError, and never returns NaN.
+# Property tests. Every example carries a valid input, built so by
+# construction (well-conditioned, in range) and with its true answer known
+# from the synthetic geometry, which must be accepted and answered correctly;
+# and an arbitrary input (NaN, inf, overflow, coincident points, wrong sizes,
+# random matrices) which may be refused, but only with ValueError, and is
+# never answered with NaN or inf. A function that refused everything (or
+# answered wrongly) fails on the valid half. Where valid geometry can still be
+# near-degenerate (parallel edges seen almost end-on or almost coplanar with
+# the camera centre), the test measures the conditioning itself and allows a
+# refusal only there, and requires at least 80 % well-conditioned examples.
 
 _coord = st.one_of(
     st.floats(-1e3, 1e3, allow_nan=False),
@@ -557,44 +567,253 @@ def _finite(out) -> bool:
     return True
 
 
+def _refused_or_finite(call) -> None:
+    """Arbitrary input: refused with ValueError (any other exception fails), or a finite answer."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", vg.HandEyeRankWarning)
+            out = call()
+    except ValueError:
+        return
+    assert _finite(out)
+
+
+def _transfer(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    q = np.c_[p, np.ones(len(p))] @ H.T
+    return q[:, :2] / q[:, 2:3]
+
+
 _PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_nonzero_scale = st.floats(0.1, 10.0) | st.floats(-10.0, -0.1)
+# Relative tolerance of the peak image speed (against _true_peak_image_speed).
+SPEED_TOL = 1e-5
+
+
+@st.composite
+def _point_pairs(draw) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """4-9 points in general position and their images under a known homography G.
+
+    The points lie on a circle (no three collinear; a conic is no degeneracy for
+    H), at angles jittered by at most a fifth of their spacing, so no two come
+    close. G = similarity x a perspective about the circle's centre with
+    w = 1 + g.(p - c) / r in [0.71, 1.29] on the circle: finite, positive depths,
+    det G > 0.
+    """
+    n = draw(st.integers(4, 9))
+    jitter = draw(hnp.arrays(float, n, elements=st.floats(-0.2, 0.2)))
+    theta = draw(st.floats(-np.pi, np.pi)) + 2.0 * np.pi * (np.arange(n) + jitter) / n
+    r = draw(st.floats(5.0, 500.0))
+    c = draw(hnp.arrays(float, 2, elements=st.floats(-1000.0, 1000.0)))
+    p = c + r * np.c_[np.cos(theta), np.sin(theta)]
+    g = draw(hnp.arrays(float, 2, elements=st.floats(-0.2, 0.2)))
+    T_c = np.array([[1.0, 0.0, -c[0]], [0.0, 1.0, -c[1]], [0.0, 0.0, 1.0]])
+    persp = np.eye(3)
+    persp[2, :2] = g / r
+    phi, k = draw(st.floats(-np.pi, np.pi)), draw(st.floats(0.3, 3.0))
+    t = draw(hnp.arrays(float, 2, elements=st.floats(-500.0, 500.0)))
+    S = np.array([[k * np.cos(phi), -k * np.sin(phi), t[0]], [k * np.sin(phi), k * np.cos(phi), t[1]], [0, 0, 1.0]])
+    G = S @ np.linalg.inv(T_c) @ persp @ T_c
+    q = np.c_[p, np.ones(n)] @ G.T
+    assert np.all(q[:, 2] > 0.7)  # the construction, not the code under test
+    return p, q[:, :2] / q[:, 2:3], G
 
 
 @_PROPERTY
-@given(a=_pixels(), b=_pixels(), homogeneous=st.booleans())
-def test_property_homography_estimators(a, b, homogeneous) -> None:
+@given(
+    pair=_point_pairs(),
+    w=hnp.arrays(float, (2, 9), elements=st.floats(0.5, 2.0) | st.floats(-2.0, -0.5)),
+    a=_pixels(),
+    b=_pixels(),
+    homogeneous=st.booleans(),
+)
+def test_property_homography_estimators(pair, w, a, b, homogeneous) -> None:
+    # Valid: exact correspondences in general position are accepted and H maps
+    # one set onto the other; as homogeneous rows (any nonzero w) too, and read
+    # as vanishing points they give H_inf = G at det 1.
+    p_from, p_to, G = pair
+    n = len(p_from)
+    tol = 1e-9 * (1.0 + np.abs(p_to).max())
+    H = vg.estimate_homography(p_from, p_to)
+    assert H.shape == (3, 3) and _finite(H)
+    assert np.abs(_transfer(H, p_from) - p_to).max() <= tol
+    h_from = w[0, :n, None] * np.c_[p_from, np.ones(n)]
+    h_to = w[1, :n, None] * np.c_[p_to, np.ones(n)]
+    H = vg.estimate_homography(h_from, h_to)
+    assert np.abs(_transfer(H, p_from) - p_to).max() <= tol
+    H_inf = vg.estimate_infinite_homography(h_from, h_to)
+    assert np.linalg.det(H_inf) == pytest.approx(1.0, abs=1e-9)
+    assert np.abs(_transfer(H_inf, p_from) - p_to).max() <= tol
+    G1 = G / np.cbrt(np.linalg.det(G))
+    assert np.abs(H_inf - G1).max() <= 1e-7 * np.abs(G1).max()
+    # Arbitrary.
     if homogeneous:
         a, b = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
         fns = [vg.estimate_infinite_homography, vg.estimate_homography]
     else:
         fns = [vg.estimate_homography]
     for fn in fns:
+        _refused_or_finite(lambda: fn(a, b))
+
+
+@st.composite
+def _parallel_edges(draw) -> tuple[np.ndarray, np.ndarray, float]:
+    """Image segments of 2-5 parallel 3-D edges, the true vanishing point K d and
+    an independent measure of how well the segments determine it.
+
+    Camera at the origin looking along +z (C = W); the edges' centres spread round
+    the optical axis at depths 1-3 m, so every end point is in front (z >= 0.7).
+    The measure: each edge and the camera centre span a plane with unit normal
+    n_j ~ c_j x d; the vanishing direction is the null vector of the stacked n_j,
+    well determined when their second singular value is not small and no edge is
+    seen end-on (|c_j x d| / |c_j| not small).
+    """
+    fx = draw(st.floats(200.0, 1500.0))
+    K = np.array([[fx, draw(st.floats(-0.05, 0.05)) * fx, draw(st.floats(0.0, 640.0))],
+                  [0.0, fx * draw(st.floats(0.9, 1.1)), draw(st.floats(0.0, 480.0))],
+                  [0.0, 0.0, 1.0]])
+    az, el = draw(st.floats(-np.pi, np.pi)), draw(st.floats(-np.pi / 2, np.pi / 2))
+    d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    m = draw(st.integers(2, 5))
+    phase = draw(st.floats(-np.pi, np.pi))
+    jit = draw(hnp.arrays(float, (m, 2), elements=st.floats(-0.1, 0.1)))
+    ang = phase + 2.0 * np.pi * np.arange(m) / (m + 1)
+    uv = 0.4 * np.c_[np.cos(ang), np.sin(ang)] + jit
+    z = draw(hnp.arrays(float, m, elements=st.floats(1.0, 3.0)))
+    centres = z[:, None] * np.c_[uv, np.ones(m)]
+    half = draw(hnp.arrays(float, m, elements=st.floats(0.05, 0.3)))
+    ends = np.stack([centres - half[:, None] * d, centres + half[:, None] * d], axis=1)  # (m, 2, 3)
+    pix = ends @ K.T
+    segs = pix[..., :2] / pix[..., 2:3]
+    normals = np.cross(centres, d)
+    end_on = np.linalg.norm(normals, axis=1) / np.linalg.norm(centres, axis=1)
+    spread = np.linalg.svd(normals / np.linalg.norm(normals, axis=1, keepdims=True), compute_uv=False)[1]
+    v_true = K @ d
+    return segs, v_true / np.linalg.norm(v_true), float(min(end_on.min(), spread))
+
+
+def test_property_vanishing_point() -> None:
+    tally = {"examples": 0, "well_conditioned": 0, "refused": 0}
+
+    @_PROPERTY
+    @given(edges=_parallel_edges(), seg=st.integers(0, 5).flatmap(lambda m: hnp.arrays(float, (m, 2, 2), elements=_coord)))
+    def check(edges, seg) -> None:
+        segs, v_true, quality = edges
+        tally["examples"] += 1
         try:
-            out = fn(a, b)
+            v = vg.vanishing_point(segs)
         except ValueError:
-            continue
-        assert _finite(out)
+            # Refusal is legitimate only where the geometry itself is (near) degenerate.
+            assert quality < 0.05, f"well-conditioned edges refused (quality {quality:.3f})"
+            tally["refused"] += 1
+        else:
+            assert v.shape == (3,) and _finite(v) and np.linalg.norm(v) == pytest.approx(1.0)
+            if quality >= 0.05:
+                assert np.linalg.norm(np.cross(v, v_true)) <= 1e-9
+        tally["well_conditioned"] += quality >= 0.05
+        # Arbitrary.
+        _refused_or_finite(lambda: vg.vanishing_point(seg))
+
+    check()
+    assert tally["well_conditioned"] >= 0.8 * tally["examples"], tally
+    assert tally["refused"] <= 0.2 * tally["examples"], tally
 
 
-@_PROPERTY
-@given(seg=st.integers(0, 5).flatmap(lambda m: hnp.arrays(float, (m, 2, 2), elements=_coord)))
-def test_property_vanishing_point(seg) -> None:
-    try:
-        out = vg.vanishing_point(seg)
-    except ValueError:
-        return
-    assert _finite(out) and out.shape == (3,)
+def _dense_camera_path(scene: syn.Scene, X_WC0: syn.Pose, X_WC1: syn.Pose, s: np.ndarray) -> np.ndarray:
+    """syn.true_camera_trajectory's pixels, vectorized over s (for dense paths):
+    R(s) = R0 exp(s w), p(s) = (1 - s) p0 + s p1, pixels K R(s)^T (p_W - p(s))."""
+    w = Rotation.from_matrix(X_WC0.R.T @ X_WC1.R).as_rotvec()
+    R = X_WC0.R @ Rotation.from_rotvec(s[:, None] * w).as_matrix()  # (S, 3, 3)
+    p = (1.0 - s)[:, None] * X_WC0.p + s[:, None] * X_WC1.p  # (S, 3)
+    p_C = np.einsum("sji,snj->sni", R, scene.plane_W[None] - p[:, None])  # (S, N, 3)
+    uvw = p_C @ scene.K.T
+    return uvw[..., :2] / uvw[..., 2:3]
 
 
-@_PROPERTY
+def test_dense_camera_path_is_the_true_camera_trajectory() -> None:
+    case = CASES[0]
+    s = np.linspace(0.0, 1.0, 7)
+    P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, s)
+    assert np.abs(_dense_camera_path(case.scene, case.X_WC0, case.X_WC1, s) - P_true).max() <= 1e-9
+
+
+def _true_peak_image_speed(scene: syn.Scene, X_WC0: syn.Pose, X_WC1: syn.Pose) -> float:
+    """max over s and points of |dP/ds| on the true camera path: chord speeds on
+    1001 samples locate the peak, central differences (h = 1e-6) on a fine grid
+    round it measure it."""
+    dense = np.linspace(0.0, 1.0, 1001)
+    P = _dense_camera_path(scene, X_WC0, X_WC1, dense)
+    chord = (np.linalg.norm(np.diff(P, axis=0), axis=2) / np.diff(dense)[:, None]).max(axis=1)
+    k = int(np.argmax(chord))
+    s = np.linspace(dense[max(k - 2, 0)], dense[min(k + 3, dense.size - 1)], 201)
+    lo, hi = np.maximum(s - 1e-6, 0.0), np.minimum(s + 1e-6, 1.0)
+    v = (_dense_camera_path(scene, X_WC0, X_WC1, hi) - _dense_camera_path(scene, X_WC0, X_WC1, lo)) / (hi - lo)[:, None, None]
+    return float(max(chord.max(), np.linalg.norm(v, axis=2).max()))
+
+
+def _case_from(seed_angle: tuple[int, float | None]) -> syn.Case:
+    seed, angle = seed_angle
+    rng = np.random.default_rng(seed)
+    return syn.random_case(rng) if angle is None else syn.random_large_rotation_case(rng, angle)
+
+
+# A valid task by construction: random scene and start/desired poses whose true
+# camera- and tool-frame paths keep the target at least 0.1 m in front of the
+# camera, rotations up to 170 deg (the planner's limit is 175).
+_task = st.tuples(st.integers(0, 2**32 - 1), st.none() | st.floats(100.0, 170.0)).map(_case_from)
+_s = st.floats(0.0, 1.0) | hnp.arrays(float, st.integers(1, 6), elements=st.floats(0.0, 1.0))
+
+
+# Shrinking a seed gives an unrelated task, not a simpler one: report the first failure.
+@settings(_PROPERTY, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 @given(
+    case=_task,
+    scales=st.tuples(_nonzero_scale, _nonzero_scale),
+    s_valid=_s,
+    calibration_deg=st.floats(15.0, 40.0),
     H=_matrix,
     H_inf=_matrix,
     p=_pixels(6),
     x=st.none() | hnp.arrays(float, (4, 3), elements=_coord),
     s=st.one_of(st.floats(-0.5, 1.5), st.just(np.nan), hnp.arrays(float, (3,), elements=st.floats(0, 1))),
 )
-def test_property_planner(H, H_inf, p, x, s) -> None:
+def test_property_planner(case, scales, s_valid, calibration_deg, H, H_inf, p, x, s) -> None:
+    # Valid: the exact homographies of a feasible task, at arbitrary nonzero
+    # scales, give the true scale, rotation power, image paths, hand-eye term
+    # and peak image speed.
+    sc = case.scene
+    H_true, H_inf_true = syn.true_homographies(sc, case.X_WC0, case.X_WC1)
+    a, b = scales
+    p1 = syn.view(sc, case.X_WC1).points
+    ss = np.atleast_1d(s_valid)
+
+    Hs = vg.scale_homography(a * H_true, b * H_inf_true, p1)
+    assert np.abs(Hs - H_true).max() <= 1e-9 * np.abs(H_true).max()
+
+    rotvec = Rotation.from_matrix(case.X_WC0.R.T @ case.X_WC1.R).as_rotvec()
+    K, K_inv = sc.K, np.linalg.inv(sc.K)
+    power = vg.infinite_homography_power(b * H_inf_true, ss)
+    truth = np.array([K @ syn.rot(sk * rotvec) @ K_inv for sk in ss])
+    assert np.abs(power - truth).max() <= 1e-9 * np.abs(truth).max()
+
+    P = vg.plan_camera_trajectory(a * H_true, b * H_inf_true, p1, s_valid)
+    assert P.shape == (ss.size, 8, 2)
+    assert np.abs(P - syn.true_camera_trajectory(sc, case.X_WC0, case.X_WC1, ss)[0]).max() <= 1e-6
+
+    x_true = syn.true_hand_eye_term(sc, case.X_WC1)
+    rotations = [syn.true_homographies(sc, X_WCr, case.X_WC0)
+                 for X_WCr in syn.calibration_poses(case.X_WF0, sc, AXES_2, calibration_deg)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", vg.HandEyeRankWarning)  # two axes: full rank
+        x_est = vg.estimate_hand_eye_term(H_true, rotations, p1)
+    assert np.linalg.norm(x_est - x_true) <= 1e-8 * np.linalg.norm(x_true)
+
+    P = vg.plan_tool_trajectory(a * H_true, b * H_inf_true, p1, x_true, s_valid)
+    assert np.abs(P - syn.true_tool_trajectory(sc, case.X_WF0, case.X_WF1, ss)[0]).max() <= 1e-6
+
+    speed = vg.max_image_speed(vg.make_trajectory_plan(a * H_true, b * H_inf_true, p1))
+    assert speed == pytest.approx(_true_peak_image_speed(sc, case.X_WC0, case.X_WC1), rel=SPEED_TOL)
+
+    # Arbitrary.
     for call in (
         lambda: vg.scale_homography(H, H_inf),
         lambda: vg.infinite_homography_power(H_inf, s),
@@ -603,10 +822,66 @@ def test_property_planner(H, H_inf, p, x, s) -> None:
         lambda: vg.estimate_hand_eye_term(H, [(H, H_inf), (H_inf, H)], p),
         lambda: vg.max_image_speed(vg.make_trajectory_plan(H, H_inf, p)),
     ):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", vg.HandEyeRankWarning)
-                out = call()
-        except ValueError:
-            continue
-        assert _finite(out)
+        _refused_or_finite(call)
+
+
+
+# --------------------------------------------------------------------------
+# The simulator's ground-truth projection (uvs.diagrams.views, what the
+# IdealFeatureCamera-free tests and `uvs render` compare against) checked
+# against the independent pinhole truth of tests/ground_truth.py.
+
+
+def test_independent_projection_by_hand() -> None:
+    import ground_truth as gt
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 480.0, 240.0], [0.0, 0.0, 1.0]])
+    # Camera at the origin looking along +z: u = 500 * 0.1 / 2 + 320, v = 480 * -0.2 / 2 + 240.
+    uv, z = gt.project(K, RigidTransform(), np.array([[0.1, -0.2, 2.0], [0.0, 0.0, 5.0]]))
+    assert np.allclose(uv, [[345.0, 192.0], [320.0, 240.0]], atol=1e-12) and np.allclose(z, [2.0, 5.0])
+    # Camera at (1, 2, 3) turned 90 deg about its z axis: world +x is camera -y.
+    X_WC = RigidTransform(RollPitchYaw(0.0, 0.0, np.pi / 2), [1.0, 2.0, 3.0])
+    uv, z = gt.project(K, X_WC, np.array([[1.5, 2.0, 5.0]]))
+    assert np.allclose(uv, [[320.0, 240.0 - 480.0 * 0.5 / 2.0]], atol=1e-9) and np.allclose(z, [2.0])
+
+
+# The third camera has fx != fy (300, 292 px) and another mount.
+_OTHER_SCENARIO = str(Path(__file__).parent / "scenarios" / "other_camera_and_mount.yaml")
+
+
+@pytest.mark.parametrize("name", ["case1", "case2", _OTHER_SCENARIO], ids=["case1", "case2", "other"])
+def test_views_ground_truth_matches_the_independent_projection(name: str) -> None:
+    import ground_truth as gt
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from uvs.diagrams import views
+    from uvs.diagrams.scenario import load_scenario
+    from uvs.models.target_model import load_target_model
+
+    scenario = load_scenario(name)
+    target = load_target_model(scenario.target.model)
+    K = scenario.camera.intrinsics()
+    size = (scenario.camera.width, scenario.camera.height)
+    X_WT = scenario.X_WT()
+    assert name != _OTHER_SCENARIO or K[0, 0] != K[1, 1]
+    rng = np.random.default_rng(sum(map(ord, scenario.name)))
+    poses = [scenario.X_WC_desired(), scenario.X_WC_start()]
+    for _ in range(3):  # the desired view, moved by a few cm and degrees
+        X_delta = RigidTransform(RollPitchYaw(rng.normal(scale=0.05, size=3)), rng.normal(scale=0.03, size=3))
+        poses.append(scenario.X_WC_desired() @ X_delta)
+    for X_WC in poses:
+        want = gt.target_features(K, X_WC, X_WT, target, size)
+        got = views.ground_truth_features(K, X_WC, X_WT, target, size)
+        assert got.points.shape == want.points.shape and got.segments.shape == want.segments.shape
+        assert want.num_points >= 4 and want.num_segments >= 8 and np.all(np.isfinite(want.points))
+        assert np.abs(got.points - want.points).max() <= 1e-9
+        assert np.abs(got.segments - want.segments).max() <= 1e-9
+        assert np.array_equal(got.point_valid, want.point_valid)
+        assert np.array_equal(got.segment_valid, want.segment_valid)
+        assert np.array_equal(got.segment_direction, want.segment_direction)
+        assert got.image_size == want.image_size == size
+        # And views.project itself, depths included, on points around the target.
+        p_W = gt.to_frame(X_WT, rng.uniform(-0.2, 0.2, size=(20, 3)))
+        (uv, z), (uv_gt, z_gt) = views.project(K, X_WC, p_W), gt.project(K, X_WC, p_W)
+        assert np.abs(uv - uv_gt).max() <= 1e-9 and np.abs(z - z_gt).max() <= 1e-12
