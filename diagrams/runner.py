@@ -243,6 +243,8 @@ def run_servo_task(
         "failure": None,
         "phase": status.phase,
         "camera": camera,
+        "robot": scenario.robot.model,
+        "num_joints": loop.simulation.num_joints,
     }
     report.update(measure(loop, log, scenario, tolerances))
     if error is not None:

@@ -11,15 +11,16 @@ from uvs.diagrams.runner import run_servo_task
 from uvs.diagrams.scenario import load_scenario
 from uvs.systems.supervision import METHODS
 
-SCENARIOS = ("case1", "case2")
+SCENARIOS = ("case1", "case2", "case1_iiwa7", "case2_iiwa7")
 
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo",
-        help="the main job: Case I and Case II with ibuvs, ibuvs-c and ibuvs-r, compared",
+        help="the main job: Case I and Case II on both arms with ibuvs, ibuvs-c and ibuvs-r, compared",
         description=(
-            "Runs the paper's Case I and Case II with classical IBUVS, IBUVS-C (shortest camera "
+            "Runs the paper's Case I and Case II, on the 6-DOF UR10e-class arm and on the 7-DOF "
+            "iiwa-class arm (case1_iiwa7, case2_iiwa7), with classical IBUVS, IBUVS-C (shortest camera "
             "path) and IBUVS-R (shortest tool path), all with the rendered camera, and prints a "
             "comparison table like the paper's: distance and rotation traveled by the camera and "
             "the tool, against the straight line and the geodesic, whether it converged, and the "
@@ -28,7 +29,7 @@ def add_parser(subparsers) -> None:
         ),
     )
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
-    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="scenarios to run (default: case1 case2)")
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="scenarios to run (default: case1 case2 case1_iiwa7 case2_iiwa7)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS, help="methods to run (default: all)")
     parser.add_argument("--no-replay", action="store_true", help="skip the Meshcat replays")
     parser.add_argument("--quiet", action="store_true", help="no per-second progress lines")
@@ -44,15 +45,15 @@ def _fmt(value, spec: str = ".3f") -> str:
 def comparison_table(reports: list[dict]) -> str:
     """A markdown table of the runs, one row per scenario and method."""
     head = (
-        "| scenario | method | converged | camera path m (straight) | camera rot deg (geodesic) | "
+        "| scenario | arm | method | converged | camera path m (straight) | camera rot deg (geodesic) | "
         "tool path m (straight) | tool rot deg (geodesic) | final error mm / deg | stop reason |\n"
-        "|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in reports:
         reason = r.get("failure") or r.get("note") or ""
         rows.append(
-            f"| {r['scenario']} | {r['method']} | {'yes' if r['converged'] else 'no'} | "
+            f"| {r['scenario']} | {r.get('robot', '')} | {r['method']} | {'yes' if r['converged'] else 'no'} | "
             f"{_fmt(r.get('camera_path_length_m'))} ({_fmt(r.get('camera_straight_line_m'))}) | "
             f"{_fmt(r.get('camera_rotation_traveled_deg'), '.1f')} ({_fmt(r.get('camera_geodesic_deg'), '.1f')}) | "
             f"{_fmt(r.get('ee_path_length_m'))} ({_fmt(r.get('straight_line_m'))}) | "
