@@ -1,0 +1,175 @@
+"""CALIBRATE (IBUVS-R): the pure tool rotations for the hand-eye term of eq. 20, and that term.
+
+A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
+``_event``, ``_fail``, ``_enter`` and ``_arrived``). For each configured tool axis
+the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
+edge in view (predicted from the estimated Jacobian) is made, the homographies of
+image 0 -> image r are kept, and the arm returns. The hand-eye term x then comes
+from the fitted camera model's taught pose, or from the rotations' homographies
+(eq. 17-18, least squares over >= 2 axes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from uvs.systems.camera_model import hand_eye_term, solve_tool_pose
+from uvs.systems.features import servo_features
+from uvs.systems.homography_estimator import estimate_homographies
+from uvs.systems.phase import Phase
+from uvs.systems.robot_kinematics import twist_between
+from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState, _border_margin, _homogeneous
+from uvs.systems.vision_geometry import solve_hand_eye_term
+
+
+class CalibrationPhase:
+    """The CALIBRATE phase of the Supervisor's state machine."""
+
+    def _rotation_plan(self, state: SupervisorState, inp: SupervisorInputs, axis: np.ndarray) -> tuple[float, float]:
+        """(signed angle, predicted margin): the largest calibration rotation about ``axis``, up
+        to the configured one, that keeps in view every plane mark and every rig edge seen
+        at the start (an edge by its midpoint, with half its image length added to the
+        margin), predicted linearly from the estimated Jacobian of the servo points."""
+        cfg = self.config
+        start = state.y_start
+        servo = servo_features(start)
+        half = np.concatenate([np.zeros(start.num_points),
+                               np.linalg.norm(start.segments[:, 1] - start.segments[:, 0], axis=1) / 2.0])
+        J = np.asarray(inp.jacobian.J)
+        qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, np.concatenate([axis, np.zeros(3)]))
+        dy = (J @ qdot).reshape(-1, 2)[: servo.num_points]  # px per rad
+        # A Jacobian of the plane marks alone predicts the marks alone.
+        y0, valid, half = servo.points[: len(dy)], servo.point_valid[: len(dy)], half[: len(dy)]
+        keep = valid & np.all(np.isfinite(dy), axis=1) & np.isfinite(half)
+        y0, dy, half = y0[keep], dy[keep], half[keep]
+
+        def margin(angle: float) -> float:
+            return float(np.min(_border_margin(y0 + angle * dy, inp.features.image_size) - half))
+
+        best = (0.0, -math.inf)
+        for sign in (1.0, -1.0):
+            reach = 0.0
+            for angle in np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))[1:]:
+                if margin(sign * angle) < cfg.keep_in_view_px:
+                    break
+                reach = angle
+            m = margin(sign * reach)
+            if reach > abs(best[0]) + 1e-9 or (reach == abs(best[0]) and m > best[1]):
+                best = (sign * reach, m)
+        return best
+
+    def _calibrate(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        cfg = self.config
+        t = inp.t
+        axes = np.array(cfg.calibration_axes, dtype=float).reshape(-1, 3)
+        if state.step == "wait_jacobian":
+            if not getattr(inp.jacobian, "initialized", False):
+                return state
+            state = replace(state, step="next", step_started=t)
+        if state.step == "next":
+            if state.index >= len(axes):
+                return self._finish_calibration(state, inp)
+            axis = axes[state.index] / np.linalg.norm(axes[state.index])
+            angle, _ = self._rotation_plan(state, inp, axis)
+            if abs(angle) < np.radians(cfg.min_calibration_angle_deg):
+                # Even the prediction says the features would leave: try at least the minimum.
+                angle = np.radians(cfg.min_calibration_angle_deg)
+            X_target = self.kinematics.rotate_tool(state.q_start, axis, angle)
+            motion = Motion(kind="tool", X_target=_homogeneous(X_target), max_rate=np.radians(cfg.calibration_rate_deg_per_s))
+            smaller = (f" (smaller than the configured {cfg.calibration_angle_deg:g} deg: a larger one would take "
+                       f"a mark or a rig edge out of view)"
+                       if np.degrees(abs(angle)) < cfg.calibration_angle_deg - 1e-6 else "")
+            state = self._event(state, t, f"calibration rotation {state.index}: {np.degrees(angle):+.1f} deg about "
+                                          f"tool axis {np.round(axis, 3).tolist()}{smaller}")
+            return replace(state, step="rotate", step_started=t, motion=motion)
+        if state.step == "rotate":
+            f = inp.features
+            ends = f.segments[f.segment_valid].reshape(-1, 2)
+            margin = float(np.min(_border_margin(np.vstack([f.points, ends]), f.image_size)))
+            if margin < cfg.keep_in_view_px and state.motion.kind == "tool":
+                # Stop where we are: the features must stay in view.
+                here = self.kinematics.tool_pose(inp.q)
+                state = self._event(state, t, f"calibration rotation {state.index} stopped early: a feature is "
+                                              f"{margin:.0f} px from the border")
+                state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
+                return state
+            if not self._arrived(state, inp):
+                return state
+            state = replace(state, step="hold_rotated")
+        if state.step == "hold_rotated":
+            if not self._arrived(state, inp):
+                return state
+            X0 = self.kinematics.tool_pose(state.q_start)
+            achieved = twist_between(X0, self.kinematics.tool_pose(inp.q))
+            angle_deg = float(np.degrees(np.linalg.norm(achieved[:3])))
+            if angle_deg < cfg.min_calibration_angle_deg:
+                return self._fail(state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
+                                            f"(< {cfg.min_calibration_angle_deg:g}) with the features in view")
+            est = estimate_homographies(inp.features, state.y_start)
+            if not est.quality.ok:
+                return self._fail(state, t, f"calibration rotation {state.index}: {est.quality.reason}")
+            state = replace(
+                state,
+                rotations=state.rotations + ((np.array(est.H), np.array(est.H_inf)),),
+                calibration_angles_deg=state.calibration_angles_deg + (angle_deg,),
+                step="return",
+                step_started=t,
+                motion=Motion(kind="joint", q_ref=state.q_start),
+            )
+            return self._event(state, t, f"calibration rotation {state.index} done: {angle_deg:.2f} deg")
+        if state.step == "return":
+            if not self._arrived(state, inp):
+                return state
+            return replace(state, step="next", index=state.index + 1, step_started=t, motion=Motion())
+        raise AssertionError(f"unknown calibration step {state.step!r}")
+
+    def _finish_calibration(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        t = inp.t
+        est0 = estimate_homographies(inp.features, inp.desired)
+        if not est0.quality.ok:
+            return self._fail(state, t, f"after calibration: {est0.quality.reason}")
+        source = self.config.hand_eye_source
+        if source != "homography":
+            x, why = self._model_hand_eye_term(inp)
+            if x is not None:
+                state = replace(state, hand_eye_term=x, hand_eye_rank=3, hand_eye_source="model")
+                state = self._event(state, t, f"hand-eye term from the camera model ({why})")
+                return self._enter(state, Phase.PLAN, t, motion=Motion())
+            if source == "model":
+                return self._fail(state, t, f"hand-eye term: {why}")
+            state = self._event(state, t, f"camera model not used for the hand-eye term: {why}")
+        try:
+            solution = solve_hand_eye_term(est0.H, state.rotations, inp.desired.points, H_inf=est0.H_inf)
+        except ValueError as err:
+            return self._fail(state, t, f"hand-eye term: {err}")
+        state = replace(state, hand_eye_term=np.array(solution.x), hand_eye_rank=int(solution.rank),
+                        hand_eye_source="homography")
+        state = self._event(state, t, f"hand-eye term from {len(state.rotations)} rotations (rank {solution.rank})")
+        return self._enter(state, Phase.PLAN, t, motion=Motion())
+
+    def _model_hand_eye_term(self, inp: SupervisorInputs) -> tuple[np.ndarray | None, str]:
+        """x of eq. 20 from the estimator's camera model, or (None, why not).
+
+        The calibration homographies carry the detector's noise through a
+        small rotation; the model is fitted to every sample of the probe and
+        the calibration at once, and its taught pose follows from the taught
+        image: x_i = K R_CF p_FCo / z_i, the hand-eye offset seen in pixels
+        over point i's depth z_i at the taught pose.
+        """
+        model = getattr(inp.jacobian, "model", None)
+        if model is None:
+            status = getattr(inp.jacobian, "model_status", "")
+            return None, status or "the Jacobian estimator has no camera model"
+        desired = servo_features(inp.desired)
+        X_WF, rms, why = solve_tool_pose(model, desired.points, desired.point_valid)
+        if X_WF is None:
+            return None, f"taught pose: {why}"
+        if not rms <= self.config.hand_eye_model_max_rms_px:
+            return None, f"taught pose reprojects at {rms:.2f} px RMS (> {self.config.hand_eye_model_max_rms_px:g})"
+        x = hand_eye_term(model, X_WF)[: inp.desired.num_points]
+        if not np.all(np.isfinite(x)):
+            return None, "a taught point is not modelled"
+        return x, f"taught pose reprojects at {rms:.2f} px RMS"

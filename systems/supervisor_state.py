@@ -1,0 +1,269 @@
+"""What the Supervisor is configured with, remembers, reads and reports (plain data, no Drake)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+from uvs.systems.features import ImageFeatures
+from uvs.systems.phase import Phase
+
+METHODS = ("ibuvs", "ibuvs-c", "ibuvs-r")
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Phase timing, motion and failure thresholds of a servo task.
+
+    Attributes:
+        time_limit_s: the task fails with "timeout" after this long.
+        probe_step_deg: amplitude of each joint's out-and-back probe motion.
+        probe_leg_s: duration of one joint's out-and-back motion.
+        calibration_axes: tool-frame axes of the pure calibration rotations
+            (IBUVS-R), at least two different ones: H_r_inf - I has rank 2, so one
+            rotation loses x's component along its axis (20-55 px of plan error
+            unless that axis happens to be the task's).
+        calibration_angle_deg: the rotation aimed for about each axis.
+        min_calibration_angle_deg: smaller achievable rotations fail the task.
+        calibration_rate_deg_per_s: rotation speed cap during calibration.
+        keep_in_view_px: calibration rotations keep every feature this far
+            from the image border.
+        motion_gain: 1/s, gain of the Supervisor's own point-to-point moves.
+        max_motion_speed_rad_s: joint speed cap of those moves.
+        rest_speed_rad_s: joints slower than this count as at rest.
+        rest_joint_tol_rad, rest_pose_tol_m, rest_angle_tol_rad: how close a
+            point-to-point move must end before it counts as arrived.
+        move_timeout_s: a point-to-point move that takes longer fails the task.
+        settle_enter_px: IBUVS switches from track to settle below this RMS error.
+        converged_rms_px: settle ends (done) once the RMS feature error stays
+            below this for ``settle_hold_s`` with the arm at rest.
+        settle_hold_s: see above.
+        settle_timeout_s: settle fails the task if it has not converged by then.
+        lost_feature_steps: consecutive control steps a feature may be missing.
+        left_image_px: a lost feature last seen this close to the border has
+            left the image (else it is reported lost, e.g. occluded).
+        diverge_factor, diverge_margin_px, diverge_s: the task fails as
+            diverging when the feature error stays above
+            factor * (best error so far) + margin for diverge_s.
+        max_condition: condition number of the Jacobian above which it is
+            taken as singular.
+        replan_period_s: re-plan from the current image this often during
+            track (receding horizon); 0 disables it.
+        replan_min_remaining_s: do not re-plan when less than this is left.
+        refine_cycles: after settling, at most this many dither cycles (REFINE)
+            average the detector's pixel quantization away; 0 ends at settle.
+        refine_samples: samples per dither cycle (one per control period).
+        refine_amplitude_deg: amplitude of the joint dither (a pixel or two).
+        refine_gain: fraction of each cycle's correction applied.
+        refine_tolerance_px: REFINE ends (done) when the cycle-averaged RMS error
+            is below this.
+        hand_eye_source: IBUVS-R's hand-eye term x (eq. 20): "homography"
+            (eq. 17-18 from the calibration rotations, the paper's way),
+            "model" (from the JacobianEstimator's fitted camera model at the
+            taught pose it implies; fails without one), or "auto" (the model
+            when it is in use and reprojects the taught image within
+            ``hand_eye_model_max_rms_px``, else the homographies).
+        hand_eye_model_max_rms_px: see ``hand_eye_source``.
+        plan_hold_s: hold still this long before each plan request (not a
+            re-plan while tracking), so the plan's H and H_inf can average the
+            frames seen at rest (FeatureAverager).
+    """
+
+    time_limit_s: float = 120.0
+    probe_step_deg: float = 1.5
+    probe_leg_s: float = 0.4
+    calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    calibration_angle_deg: float = 25.0
+    min_calibration_angle_deg: float = 8.0
+    calibration_rate_deg_per_s: float = 30.0
+    keep_in_view_px: float = 15.0
+    motion_gain: float = 5.0
+    max_motion_speed_rad_s: float = 0.6
+    rest_speed_rad_s: float = 2e-3
+    rest_joint_tol_rad: float = 5e-5
+    rest_pose_tol_m: float = 2e-5
+    rest_angle_tol_rad: float = 5e-5
+    move_timeout_s: float = 10.0
+    settle_enter_px: float = 2.0
+    converged_rms_px: float = 0.15
+    settle_hold_s: float = 0.5
+    settle_timeout_s: float = 10.0
+    lost_feature_steps: int = 3
+    left_image_px: float = 15.0
+    diverge_factor: float = 1.5
+    diverge_margin_px: float = 10.0
+    diverge_s: float = 1.5
+    max_condition: float = 1e4
+    replan_period_s: float = 0.0
+    replan_min_remaining_s: float = 1.0
+    refine_cycles: int = 5
+    refine_samples: int = 16
+    refine_amplitude_deg: float = 0.25
+    refine_gain: float = 0.8
+    refine_tolerance_px: float = 0.02
+    hand_eye_source: str = "auto"
+    hand_eye_model_max_rms_px: float = 3.0
+    plan_hold_s: float = 0.5
+
+    def validate(self, path: str = "SupervisorConfig") -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"{path}.{name}: {what}, got {getattr(self, name)!r}")
+
+        need(self.time_limit_s > 0, "time_limit_s", "must be positive")
+        need(0 < self.probe_step_deg <= 10, "probe_step_deg", "must be in (0, 10]")
+        need(self.probe_leg_s > 0, "probe_leg_s", "must be positive")
+        axes = np.array(self.calibration_axes, dtype=float).reshape(-1, 3)
+        need(len(axes) >= 1 and np.all(np.linalg.norm(axes, axis=1) > 0), "calibration_axes", "need non-zero axes")
+        need(0 < self.min_calibration_angle_deg <= self.calibration_angle_deg < 90, "calibration_angle_deg",
+             "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
+        need(self.calibration_rate_deg_per_s > 0, "calibration_rate_deg_per_s", "must be positive")
+        need(self.motion_gain > 0, "motion_gain", "must be positive")
+        need(self.max_motion_speed_rad_s > 0, "max_motion_speed_rad_s", "must be positive")
+        need(self.converged_rms_px > 0, "converged_rms_px", "must be positive")
+        need(self.settle_enter_px >= self.converged_rms_px, "settle_enter_px", "must be >= converged_rms_px")
+        need(self.lost_feature_steps >= 1, "lost_feature_steps", "must be >= 1")
+        need(self.max_condition > 1, "max_condition", "must be > 1")
+        need(self.replan_period_s >= 0, "replan_period_s", "must be >= 0")
+        need(self.refine_cycles >= 0, "refine_cycles", "must be >= 0")
+        need(self.refine_samples >= 7, "refine_samples", "must be >= 7")
+        need(0 < self.refine_amplitude_deg <= 2.0, "refine_amplitude_deg", "must be in (0, 2]")
+        need(0 < self.refine_gain <= 1.0, "refine_gain", "must be in (0, 1]")
+        need(self.refine_tolerance_px > 0, "refine_tolerance_px", "must be positive")
+        need(self.hand_eye_source in ("auto", "model", "homography"), "hand_eye_source",
+             "must be 'auto', 'model' or 'homography'")
+        need(self.hand_eye_model_max_rms_px > 0, "hand_eye_model_max_rms_px", "must be positive")
+        need(0 <= self.plan_hold_s <= 5.0, "plan_hold_s", "must be in [0, 5] s")
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A motion the Supervisor commands itself (probe, calibration, return).
+
+    kind: "hold" (zero velocity), "probe" (joint ``joint`` goes out by
+    ``amplitude`` and back over ``duration`` from ``t0``, around ``q_ref``),
+    "joint" (move to ``q_ref``), "tool" (move the tool frame to ``X_target``,
+    rotation speed capped at ``max_rate``), or "dither" (cycle of ``duration``
+    around ``q_ref`` from ``t0``, see ``uvs.systems.dither``).
+    """
+
+    kind: str = "hold"
+    q_ref: np.ndarray | None = None
+    joint: int = -1
+    t0: float = 0.0
+    duration: float = 0.0
+    amplitude: float = 0.0
+    X_target: np.ndarray | None = None  # 4x4 homogeneous X_WF
+    max_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class SupervisorState:
+    """Everything the Supervisor remembers (kept in the Context)."""
+
+    phase: Phase = Phase.TEACH
+    phase_started: float = 0.0
+    history: tuple[tuple[str, float], ...] = ()
+    reason: str = ""
+    step: str = ""
+    step_started: float = 0.0
+    index: int = 0
+    q_start: np.ndarray | None = None
+    y_start: ImageFeatures | None = None
+    motion: Motion = field(default_factory=Motion)
+    rotations: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    calibration_angles_deg: tuple[float, ...] = ()
+    hand_eye_term: np.ndarray | None = None
+    hand_eye_rank: int = 0
+    hand_eye_source: str = ""
+    plan_request: int = 0
+    last_plan_time: float = math.nan
+    invalid_steps: tuple[int, ...] = ()
+    last_seen: np.ndarray | None = None
+    best_error: float = math.inf
+    diverge_since: float = math.nan
+    settle_window: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    refine_cycle: int = 0
+    refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
+    refine_error_px: float = math.nan
+    events: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class SupervisorInputs:
+    """One sample of everything the Supervisor reads."""
+
+    t: float
+    features: ImageFeatures
+    desired: ImageFeatures
+    q: np.ndarray
+    v: np.ndarray
+    jacobian: Any  # JacobianEstimate (J, initialized, condition_number, ...)
+    error_rms_px: float  # feature error against the servo reference
+    plan_status: Any = None  # PlanStatus, for the planned methods
+    refined_reference: np.ndarray | None = None  # taught servo features averaged over the dither
+
+
+@dataclass(frozen=True)
+class SupervisorStatus:
+    """Where a servo task stands: the Supervisor's (and the servo block's) ``status`` output.
+
+    Attributes:
+        phase: the phase name: "teach", "probe", "calibrate", "plan", "track",
+            "settle", "refine", "done" or "failed".
+        failure: why the task stopped (None unless ``phase`` is "failed").
+        history: (phase name, start time in s) of every phase entered, in order.
+        calibration_angles_deg: the IBUVS-R calibration rotations achieved.
+        hand_eye_rank: rank of the hand-eye solution (0 before / otherwise).
+        plan_requests: plans (and re-plans) requested so far.
+        events: time-stamped lines of what happened ("12.30s ...").
+        hand_eye_source: "model" or "homography" (IBUVS-R), "" before / otherwise.
+        refine_cycles: REFINE dither cycles run.
+        refine_error_px: the last cycle's dithered feature error (NaN: none).
+    """
+
+    phase: str
+    failure: str | None
+    history: tuple[tuple[str, float], ...]
+    calibration_angles_deg: tuple[float, ...]
+    hand_eye_rank: int
+    plan_requests: int
+    events: tuple[str, ...]
+    hand_eye_source: str = ""
+    refine_cycles: int = 0
+    refine_error_px: float = math.nan
+
+    @property
+    def done(self) -> bool:
+        """The task finished at the taught pose."""
+        return self.phase == "done"
+
+    @property
+    def failed(self) -> bool:
+        return self.phase == "failed"
+
+    @property
+    def stopped(self) -> bool:
+        """Done or failed: the command stays zero from now on."""
+        return self.phase in ("done", "failed")
+
+    def phase_durations(self, end_time: float) -> dict[str, float]:
+        """Seconds spent in each phase (a phase entered twice adds up)."""
+        out: dict[str, float] = {}
+        for (name, start), nxt in zip(self.history, list(self.history[1:]) + [("", end_time)]):
+            out[name] = out.get(name, 0.0) + max(0.0, nxt[1] - start)
+        return out
+
+
+def _homogeneous(X: RigidTransform) -> np.ndarray:
+    return X.GetAsMatrix4()
+
+
+def _border_margin(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    w, h = image_size
+    return np.min(np.stack([points[:, 0], w - points[:, 0], points[:, 1], h - points[:, 1]]), axis=0)
+
