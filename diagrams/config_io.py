@@ -84,8 +84,9 @@ def from_mapping(cls: type[T], data: Any, path: str = "", base: T | None = None)
     Missing keys take the defaults: those of ``base`` when given, else the
     dataclass's. A nested dataclass starts from its field's default in the
     parent (e.g. ``servo.jacobian`` from the ServoConfig's JacobianEstimatorConfig,
-    whose method is "model"), so setting one key keeps the others. Each dataclass may define
-    ``validate(self, path)`` to check ranges; it is called after construction.
+    whose method is "model"), so setting one key keeps the others. Each dataclass checks
+    its ranges in ``__post_init__``, raising ValueError "<field>: <what>, got <value>";
+    the error is raised as a ConfigError with the field's dotted path.
     """
     where = path or cls.__name__
     if data is None:
@@ -110,16 +111,18 @@ def from_mapping(cls: type[T], data: Any, path: str = "", base: T | None = None)
         else:
             kwargs[name] = _convert(value, hint, where_name)
     try:
-        obj = dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
-        validate = getattr(obj, "validate", None)
-        if callable(validate):
-            validate(path)
-    except ConfigError:
-        raise
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ValueError as err:
-        # Component configs validate themselves; say where in the file the value is.
-        raise ConfigError(f"{where}: {err}") from err
-    return obj
+        # Configs validate themselves in __post_init__, naming the field ("width: ...");
+        # say where in the file it is ("camera.width: ...").
+        raise ConfigError(_located(str(err), path, fields)) from err
+
+
+def _located(message: str, path: str, fields) -> str:
+    head = message.split(":", 1)[0]
+    if head.split(".")[0].split("[")[0] in fields:
+        return f"{path}.{message}" if path else message
+    return f"{path or 'config'}: {message}"
 
 
 def to_mapping(obj: Any) -> Any:

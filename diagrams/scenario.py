@@ -54,8 +54,8 @@ class CameraConfig:
     clip_near_m: float = 0.02
     clip_far_m: float = 6.0
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         require(16 <= self.width <= 4096, f"{p}width", f"must be in [16, 4096], got {self.width}")
         require(16 <= self.height <= 4096, f"{p}height", f"must be in [16, 4096], got {self.height}")
         require(
@@ -87,8 +87,8 @@ class PoseConfig:
     xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         _finite_vector(self.xyz_m, f"{p}xyz_m")
         _finite_vector(self.rpy_deg, f"{p}rpy_deg")
 
@@ -103,8 +103,8 @@ class InitialOffsetConfig:
     xyz_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rotvec_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         _finite_vector(self.xyz_mm, f"{p}xyz_mm")
         _finite_vector(self.rotvec_deg, f"{p}rotvec_deg")
         angle = float(np.linalg.norm(self.rotvec_deg))
@@ -125,8 +125,8 @@ class TargetConfig:
     model: str = "target.sdf"
     pose: PoseConfig = field(default_factory=lambda: PoseConfig((0.50, 0.45, -0.55), (0.0, 0.0, 180.0)))
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         found = Path(self.model).is_file()
         if not found:
             try:
@@ -156,8 +156,8 @@ class RobotConfig:
     tool_frame: str = "tool"
     ik_seed_deg: tuple[float, ...] = (114.0, -87.0, -108.0, -85.0, 88.0, 189.0)
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         found = Path(self.model).is_file()
         if not found:
             try:
@@ -191,8 +191,8 @@ class SimulationConfig:
     position_gain: float = 400.0  # InverseDynamicsController kp (1/s^2)
     velocity_gain: float = 40.0  # kd (1/s)
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         require(1e-5 <= self.time_step_s <= 0.01, f"{p}time_step_s", f"must be in [1e-5, 0.01], got {self.time_step_s}")
         require(self.position_gain > 0, f"{p}position_gain", f"must be positive, got {self.position_gain}")
         require(self.velocity_gain > 0, f"{p}velocity_gain", f"must be positive, got {self.velocity_gain}")
@@ -225,8 +225,8 @@ class Scenario:
     seed: int = 0
     visibility_margin_px: float = 3.0
 
-    def validate(self, path: str) -> None:
-        p = f"{path}." if path else ""
+    def __post_init__(self) -> None:
+        p = ""
         reach = self.robot.kinematics().reach_m
         offset = float(np.linalg.norm(self.initial_offset.xyz_mm)) / 1000.0
         require(
@@ -271,9 +271,7 @@ class Scenario:
 
     def with_changes(self, **changes) -> "Scenario":
         """A copy with some top-level fields replaced (validated again)."""
-        new = dataclasses.replace(self, **changes)
-        new.validate("")
-        return new
+        return dataclasses.replace(self, **changes)
 
 
 def scenario_from_mapping(data: dict, name: str = "custom") -> Scenario:

@@ -39,9 +39,9 @@ class FeatureAveragerConfig:
 
     def __post_init__(self) -> None:
         if int(self.max_frames) < 1:
-            raise ValueError(f"FeatureAveragerConfig.max_frames must be >= 1, got {self.max_frames!r}")
+            raise ValueError(f"max_frames: must be >= 1, got {self.max_frames!r}")
         if not (math.isfinite(self.still_rms_px) and self.still_rms_px > 0):
-            raise ValueError(f"FeatureAveragerConfig.still_rms_px must be positive, got {self.still_rms_px!r}")
+            raise ValueError(f"still_rms_px: must be positive, got {self.still_rms_px!r}")
 
 
 def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray:

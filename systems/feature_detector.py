@@ -74,19 +74,19 @@ class DetectorConfig:
     border_px: float = 1.0
     weight_radius_px: int = 2
 
-    def validate(self, path: str = "DetectorConfig") -> None:
+    def __post_init__(self) -> None:
         if not 0.0 < self.min_chroma < 0.8:
-            raise ValueError(f"{path}.min_chroma must be in (0, 0.8), got {self.min_chroma}")
+            raise ValueError(f"min_chroma: must be in (0, 0.8), got {self.min_chroma}")
         if not 0.0 <= self.min_saturation < 0.8:
-            raise ValueError(f"{path}.min_saturation must be in [0, 0.8), got {self.min_saturation}")
+            raise ValueError(f"min_saturation: must be in [0, 0.8), got {self.min_saturation}")
         if not 0.0 < self.hue_tolerance_deg < 90.0:
-            raise ValueError(f"{path}.hue_tolerance_deg must be in (0, 90), got {self.hue_tolerance_deg}")
+            raise ValueError(f"hue_tolerance_deg: must be in (0, 90), got {self.hue_tolerance_deg}")
         if self.min_area_px < 1:
-            raise ValueError(f"{path}.min_area_px must be >= 1, got {self.min_area_px}")
+            raise ValueError(f"min_area_px: must be >= 1, got {self.min_area_px}")
         if not 0.0 < self.max_area_fraction <= 1.0:
-            raise ValueError(f"{path}.max_area_fraction must be in (0, 1], got {self.max_area_fraction}")
+            raise ValueError(f"max_area_fraction: must be in (0, 1], got {self.max_area_fraction}")
         if not self.max_point_elongation >= 1.0:
-            raise ValueError(f"{path}.max_point_elongation must be >= 1, got {self.max_point_elongation}")
+            raise ValueError(f"max_point_elongation: must be >= 1, got {self.max_point_elongation}")
 
 
 @dataclass(frozen=True)
@@ -186,7 +186,6 @@ class FeatureExtractor:
         image_size: tuple[int, int],
         config: DetectorConfig = DetectorConfig(),
     ) -> None:
-        config.validate()
         self.config = config
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self._tol = np.radians(config.hue_tolerance_deg)

@@ -145,41 +145,41 @@ class JacobianEstimatorConfig:
 
     def __post_init__(self) -> None:
         if self.method not in ("broyden", "rls", "kalman", "model"):
-            raise ValueError(f"method must be 'broyden', 'rls', 'kalman' or 'model', got {self.method!r}")
+            raise ValueError(f"method: must be 'broyden', 'rls', 'kalman' or 'model', got {self.method!r}")
         if self.space not in ("tool", "joint"):
-            raise ValueError(f"space must be 'tool' or 'joint', got {self.space!r}")
+            raise ValueError(f"space: must be 'tool' or 'joint', got {self.space!r}")
         if not 0.0 < self.broyden_gain <= 1.0:
-            raise ValueError(f"broyden_gain must lie in (0, 1], got {self.broyden_gain}")
+            raise ValueError(f"broyden_gain: must lie in (0, 1], got {self.broyden_gain}")
         if not 0.0 < self.forgetting <= 1.0:
-            raise ValueError(f"forgetting must lie in (0, 1], got {self.forgetting}")
+            raise ValueError(f"forgetting: must lie in (0, 1], got {self.forgetting}")
         if not (self.process_noise >= 0.0 and math.isfinite(self.process_noise)):
-            raise ValueError(f"process_noise must be finite and >= 0, got {self.process_noise}")
+            raise ValueError(f"process_noise: must be finite and >= 0, got {self.process_noise}")
         if not (self.measurement_noise_px > 0.0 and math.isfinite(self.measurement_noise_px)):
-            raise ValueError(f"measurement_noise_px must be finite and positive, got {self.measurement_noise_px}")
+            raise ValueError(f"measurement_noise_px: must be finite and positive, got {self.measurement_noise_px}")
         for name in ("min_joint_step_rad", "min_twist_step"):
             value = getattr(self, name)
             if not (value >= 0.0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+                raise ValueError(f"{name}: must be finite and >= 0, got {value}")
         if not (self.initial_covariance > 0.0 and math.isfinite(self.initial_covariance)):
-            raise ValueError(f"initial_covariance must be finite and positive, got {self.initial_covariance}")
+            raise ValueError(f"initial_covariance: must be finite and positive, got {self.initial_covariance}")
         if not (self.max_covariance >= self.initial_covariance and math.isfinite(self.max_covariance)):
-            raise ValueError(f"max_covariance must be finite and >= initial_covariance, got {self.max_covariance}")
+            raise ValueError(f"max_covariance: must be finite and >= initial_covariance, got {self.max_covariance}")
         if not self.max_condition > 1.0:
-            raise ValueError(f"max_condition must exceed 1, got {self.max_condition}")
+            raise ValueError(f"max_condition: must exceed 1, got {self.max_condition}")
         for name in ("model_refit_period_s", "model_sample_step"):
             value = getattr(self, name)
             if not (value >= 0.0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+                raise ValueError(f"{name}: must be finite and >= 0, got {value}")
         for name in ("model_max_rms_px", "model_loss_scale_px"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be finite and positive, got {value}")
+                raise ValueError(f"{name}: must be finite and positive, got {value}")
         if not (isinstance(self.model_max_samples, int) and self.model_max_samples >= 20):
-            raise ValueError(f"model_max_samples must be an integer >= 20, got {self.model_max_samples!r}")
+            raise ValueError(f"model_max_samples: must be an integer >= 20, got {self.model_max_samples!r}")
         for name in ("model_iterations", "model_refit_iterations"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+                raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
 
     @property
     def min_step(self) -> float:
@@ -480,7 +480,7 @@ class JacobianEstimator(LeafSystem):
         if int(num_points) < 1:
             raise ValueError("num_points must be at least 1")
         if not (period_s > 0 and math.isfinite(period_s)):
-            raise ValueError(f"period_s must be positive and finite, got {period_s}")
+            raise ValueError(f"period_s: must be positive and finite, got {period_s}")
         self._kinematics = kinematics
         self._num_points = int(num_points)
         self._num_joints = int(kinematics.num_joints)
@@ -552,12 +552,12 @@ class JacobianEstimator(LeafSystem):
         R, m = 2 * self._num_points, self._num_inputs
         estimate = np.array(estimate, dtype=float)
         if estimate.shape != (R, m):
-            raise ValueError(f"estimate must be ({R}, {m}) for space={self._config.space!r}, got {estimate.shape}")
+            raise ValueError(f"estimate: must be ({R}, {m}) for space={self._config.space!r}, got {estimate.shape}")
         if not np.all(np.isfinite(estimate)):
             raise ValueError("estimate must be finite")
         P = self._config.initial_covariance * np.eye(m) if covariance is None else np.array(covariance, dtype=float)
         if P.shape != (m, m):
-            raise ValueError(f"covariance must be ({m}, {m}), got {P.shape}")
+            raise ValueError(f"covariance: must be ({m}, {m}), got {P.shape}")
         old = self._get_state(context)
         new = replace(old, estimate=estimate, P=P, row_init=np.ones(R, dtype=bool), initialized=True, updates=0)
         context.get_mutable_abstract_state(self._state_index).set_value(new)

@@ -237,21 +237,21 @@ class ServoControllerConfig:
 
     def __post_init__(self) -> None:
         if not (self.gain > 0.0 and math.isfinite(self.gain)):
-            raise ValueError(f"gain must be positive and finite, got {self.gain}")
+            raise ValueError(f"gain: must be positive and finite, got {self.gain}")
         if self.settle_gain is not None and not (self.settle_gain > 0.0 and math.isfinite(self.settle_gain)):
-            raise ValueError(f"settle_gain must be positive and finite, got {self.settle_gain}")
+            raise ValueError(f"settle_gain: must be positive and finite, got {self.settle_gain}")
         if not (self.sigma_threshold >= 0.0 and math.isfinite(self.sigma_threshold)):
-            raise ValueError(f"sigma_threshold must be finite and >= 0, got {self.sigma_threshold}")
+            raise ValueError(f"sigma_threshold: must be finite and >= 0, got {self.sigma_threshold}")
         if not (self.max_damping >= 0.0 and math.isfinite(self.max_damping)):
-            raise ValueError(f"max_damping must be finite and >= 0, got {self.max_damping}")
+            raise ValueError(f"max_damping: must be finite and >= 0, got {self.max_damping}")
         if not self.max_feature_speed_px_per_s > 0.0:
-            raise ValueError(f"max_feature_speed_px_per_s must be positive, got {self.max_feature_speed_px_per_s}")
+            raise ValueError(f"max_feature_speed_px_per_s: must be positive, got {self.max_feature_speed_px_per_s}")
         if int(self.min_valid_points) != self.min_valid_points or self.min_valid_points < 4:
-            raise ValueError(f"min_valid_points must be an integer >= 4, got {self.min_valid_points}")
+            raise ValueError(f"min_valid_points: must be an integer >= 4, got {self.min_valid_points}")
         if not (0.0 <= self.error_filter_s <= 5.0):
-            raise ValueError(f"error_filter_s must be in [0, 5] s, got {self.error_filter_s}")
+            raise ValueError(f"error_filter_s: must be in [0, 5] s, got {self.error_filter_s}")
         if not (0.0 <= self.null_space_gain <= 10.0):
-            raise ValueError(f"null_space_gain must be in [0, 10] 1/s, got {self.null_space_gain}")
+            raise ValueError(f"null_space_gain: must be in [0, 10] 1/s, got {self.null_space_gain}")
 
     @property
     def effective_settle_gain(self) -> float:
@@ -355,7 +355,7 @@ class ServoController(LeafSystem):
         self._config = config or ServoControllerConfig()
         v_limit = np.full(self._n, np.inf) if v_limit is None else np.asarray(v_limit, dtype=float).reshape(-1)
         if v_limit.shape != (self._n,) or not np.all(v_limit > 0):
-            raise ValueError(f"v_limit must hold {self._n} positive speeds, got {v_limit}")
+            raise ValueError(f"v_limit: must hold {self._n} positive speeds, got {v_limit}")
         self._v_limit = v_limit
         R = 2 * self._num_points
         self._features = self.DeclareAbstractInputPort(

@@ -94,7 +94,6 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
     def __init__(self, method: str, kinematics: RobotKinematics, config: SupervisorConfig, period_s: float) -> None:
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-        config.validate()
         self.method = method
         self.kinematics = kinematics
         self.config = config

@@ -109,10 +109,10 @@ class SupervisorConfig:
     hand_eye_model_max_rms_px: float = 3.0
     plan_hold_s: float = 0.5
 
-    def validate(self, path: str = "SupervisorConfig") -> None:
+    def __post_init__(self) -> None:
         def need(ok: bool, name: str, what: str) -> None:
             if not ok:
-                raise ValueError(f"{path}.{name}: {what}, got {getattr(self, name)!r}")
+                raise ValueError(f"{name}: {what}, got {getattr(self, name)!r}")
 
         need(self.time_limit_s > 0, "time_limit_s", "must be positive")
         need(0 < self.probe_step_deg <= 10, "probe_step_deg", "must be in (0, 10]")

@@ -74,13 +74,13 @@ class TrajectoryGeneratorConfig:
 
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
-            raise ValueError("max_image_speed_px_per_s must be positive")
+            raise ValueError(f"max_image_speed_px_per_s: must be positive, got {self.max_image_speed_px_per_s}")
         if not (self.min_duration_s > 0 and math.isfinite(self.min_duration_s)):
-            raise ValueError("min_duration_s must be positive and finite")
+            raise ValueError(f"min_duration_s: must be positive and finite, got {self.min_duration_s}")
         if self.time_scaling not in ("quintic", "cubic"):
-            raise ValueError(f"time_scaling must be 'quintic' or 'cubic', got {self.time_scaling!r}")
+            raise ValueError(f"time_scaling: must be 'quintic' or 'cubic', got {self.time_scaling!r}")
         if not 0 < self.max_rotation_deg < 180:
-            raise ValueError("max_rotation_deg must lie in (0, 180)")
+            raise ValueError(f"max_rotation_deg: must lie in (0, 180), got {self.max_rotation_deg}")
 
 
 def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:

@@ -28,6 +28,7 @@ from uvs.models.target_model import load_target_model
 
 # The paper's offsets as straight line (m) and geodesic (deg).
 PAPER_OFFSETS = {"case1": (0.2872, 61.64), "case2": (0.4153, 103.92)}
+PAPER_OFFSETS.update({f"{name}_iiwa7": value for name, value in list(PAPER_OFFSETS.items())})
 
 
 def pose(xyz, rot: Rotation) -> np.ndarray:

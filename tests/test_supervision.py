@@ -202,10 +202,10 @@ def test_settle_ends_done_only_after_holding_below_tolerance(world, poses):
 
 
 def test_config_errors_name_the_field():
-    with pytest.raises(ValueError, match="SupervisorConfig.probe_step_deg"):
-        SupervisorConfig(probe_step_deg=0.0).validate()
+    with pytest.raises(ValueError, match="^probe_step_deg: "):
+        SupervisorConfig(probe_step_deg=0.0)
     with pytest.raises(ValueError, match="settle_enter_px"):
-        SupervisorConfig(settle_enter_px=0.01, converged_rms_px=0.05).validate()
+        SupervisorConfig(settle_enter_px=0.01, converged_rms_px=0.05)
     with pytest.raises(ValueError, match="method must be one of"):
         SupervisorLogic("pbvs", None, SupervisorConfig(), DT)
 
