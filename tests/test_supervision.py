@@ -11,12 +11,17 @@ import pytest
 from kinematic_world import KinematicWorld
 from uvs.systems.camera_model import CameraModel
 from uvs.systems.features import ImageFeatures
+from pydrake.math import RigidTransform
+
+from uvs.systems.jacobian_estimator import JacobianEstimate
 from uvs.systems.phase import Phase
+from uvs.systems.robot_kinematics import RobotKinematics, twist_between
 from uvs.systems.supervision import (
     Motion,
     SupervisorConfig,
     SupervisorInputs,
     SupervisorLogic,
+    SupervisorState,
     motion_command,
     settle_test,
 )
@@ -371,3 +376,36 @@ def test_settle_test_does_not_ask_noisy_features_for_what_averaging_cannot_give(
     # nearly always; a real 1 px offset under the same noise never does.
     assert np.mean(passed) > 0.95
     assert not any(settle_test(_window(rng, bias_px=0.7, sigma=0.5), tol, 2e-3)[0] for _ in range(200))
+
+
+def test_calibration_rotations_keep_the_rig_edges_in_view_too() -> None:
+    # Rotating about the tool's x axis moves every point +100 px/rad in u (J = L J_F, L known).
+    # Marks alone allow the full +25 deg; a rig edge near the right border allows only ~2.9 deg
+    # that way, and a mark near the left border ~14.3 deg the other way: the plan must take the
+    # larger of the two that keep everything in view, and say it is smaller than configured.
+    kin = RobotKinematics()
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+    marks = np.array([[40.0, 240.0], [200.0, 100.0], [300.0, 200.0], [350.0, 300.0]])
+    edges = np.array([[[540.0, 240.0], [620.0, 240.0]]])  # midpoint u = 580, half length 40 px
+    features = ImageFeatures(points=marks, point_valid=np.ones(4, bool), segments=edges, segment_valid=np.ones(1, bool),
+                        segment_direction=np.zeros(1, int), image_size=(640, 480))
+    L = np.zeros((10, 6))
+    L[0::2, 0] = 100.0  # u of every servo point (4 marks + 1 edge midpoint), per rad about x
+    J = L @ kin.tool_jacobian(q0)
+    sv = np.linalg.svd(J, compute_uv=False)[:6]
+    jac = JacobianEstimate(J=J, row_valid=np.ones(10, bool), initialized=True, singular_values=sv,
+                           condition_number=float(sv[0] / max(sv[-1], 1e-12)), updates=0, space="tool",
+                           method="model")
+    config = SupervisorConfig(calibration_axes=((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)), calibration_angle_deg=25.0,
+                              keep_in_view_px=15.0)
+    logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
+    state = SupervisorState(phase=Phase.CALIBRATE, history=(("calibrate", 0.0),), step="next", q_start=q0,
+                            y_start=features, last_seen=marks.copy())
+    inputs = SupervisorInputs(t=1.0, features=features, desired=features, q=q0, v=np.zeros(6), jacobian=jac,
+                              error_rms_px=10.0)
+    new = logic.step(state, inputs)
+    assert new.step == "rotate", new.reason
+    achieved = twist_between(kin.tool_pose(q0), RigidTransform(new.motion.X_target))
+    angle_deg = float(np.degrees(np.linalg.norm(achieved[:3]))) * np.sign(achieved[0])
+    assert -15.0 < angle_deg < -13.0  # (40 - 15) px / 100 px/rad = 14.3 deg, on a 1 deg grid
+    assert "smaller than the configured 25 deg" in new.events[-1]
