@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 
 def integrate_velocity_command(
@@ -64,9 +65,16 @@ class JointVelocityIntegrator(LeafSystem):
         self._command = self.DeclareVectorInputPort("velocity_command", n)
         self._state = self.DeclareDiscreteState(n + 1)
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
+        # The velocity held over the period: computed once per command and tick, not at
+        # every evaluation of the output by the actuators' integrator.
+        self._held = self.DeclareCacheEntry(
+            "held_velocity",
+            ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(n)), calc=self._calc_held),
+            prerequisites_of_calc={self.discrete_state_ticket(self._state), self._command.ticket()},
+        )
         self.DeclareVectorOutputPort(
             "desired_state", 2 * n, self._calc,
-            {self.discrete_state_ticket(self._state), self.time_ticket(), self._command.ticket()},
+            {self.discrete_state_ticket(self._state), self.time_ticket(), self._held.ticket()},
         )
 
     @property
@@ -77,12 +85,17 @@ class JointVelocityIntegrator(LeafSystem):
         """Holds the arm at ``q`` from the context's time on (until the command moves it)."""
         context.SetDiscreteState(self._state, np.concatenate([np.asarray(q, dtype=float), [context.get_time()]]))
 
-    def _desired(self, context) -> tuple[np.ndarray, np.ndarray]:
-        x = context.get_discrete_state(self._state).get_value()
-        q_k, t_k = x[: self._n], x[-1]
+    def _calc_held(self, context, value) -> None:
+        q_k = context.get_discrete_state(self._state).get_value()[: self._n]
         v_held, _ = integrate_velocity_command(
             q_k, self._command.Eval(context), self._period, self._q_lower, self._q_upper, self._v_limit
         )
+        value.set_value(v_held)
+
+    def _desired(self, context) -> tuple[np.ndarray, np.ndarray]:
+        x = context.get_discrete_state(self._state).get_value()
+        q_k, t_k = x[: self._n], x[-1]
+        v_held = self._held.Eval(context)
         dt = min(max(0.0, context.get_time() - t_k), self._period)
         return np.clip(q_k + v_held * dt, self._q_lower, self._q_upper), v_held
 

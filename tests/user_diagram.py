@@ -30,7 +30,7 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
-from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains
+from pydrake.multibody.tree import FixedOffsetFrame, JointActuatorIndex, PdControllerGains
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.controllers import InverseDynamicsController
 from pydrake.systems.framework import Diagram, DiagramBuilder, EventStatus, LeafSystem
@@ -164,8 +164,9 @@ def build_user_world(
     tool = plant.GetFrameByName(arm.tool_frame, instance)
     camera_frame = plant.AddFrame(FixedOffsetFrame("user_camera", tool, X_FC))
     if actuation == "pd":
-        for i in plant.GetJointActuatorIndices(instance):
-            plant.get_joint_actuator(i).set_controller_gains(PdControllerGains(p=4000.0, d=200.0))
+        # (GetJointActuatorIndices() is empty before Finalize(): walk the actuators by index.)
+        for i in range(plant.num_actuators()):
+            plant.get_joint_actuator(JointActuatorIndex(i)).set_controller_gains(PdControllerGains(p=4000.0, d=200.0))
     plant.Finalize()
     n = plant.num_positions(instance)
 
