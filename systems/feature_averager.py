@@ -18,6 +18,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from .features import ImageFeatures, empty_features
+from uvs.systems.ports import TypedInputPort
 
 __all__ = ["FeatureAveragerConfig", "FeatureAverager", "align_segments", "average_still_frames"]
 
@@ -154,7 +155,7 @@ class FeatureAverager(LeafSystem):
             raise ValueError(f"period_s must be positive, got {period_s!r}")
         self._config = config or FeatureAveragerConfig()
         model = features_model or empty_features(0)
-        self._input = self.DeclareAbstractInputPort("features", AbstractValue.Make(model))
+        self._input = TypedInputPort(self, "features", model)
         self._state = self.DeclareAbstractState(AbstractValue.Make(()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._store)
         # The input is a prerequisite only for the pass-through before the first sample.

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from uvs.systems.features import ImageFeatures, empty_features
+from uvs.systems.ports import TypedInputPort
 
 
 def feature_vector(features: ImageFeatures) -> np.ndarray:
@@ -37,7 +37,7 @@ class FeatureVectorizer(LeafSystem):
         super().__init__()
         self._n = int(num_points)
         model = empty_features(self._n)
-        self._input = self.DeclareAbstractInputPort("features", AbstractValue.Make(model))
+        self._input = TypedInputPort(self, "features", model)
         self.DeclareVectorOutputPort("feature_vector", BasicVector(3 * self._n), self._calc)
 
     def _calc(self, context, output) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
+from uvs.systems.ports import TypedInputPort
 from .features import ImageFeatures, empty_features
 from .vision_geometry import (
     fit_homography,
@@ -207,9 +208,9 @@ class HomographyEstimator(LeafSystem):
         if min_segments_per_direction < 2:
             raise ValueError("min_segments_per_direction must be at least 2")
         self._min_segments = int(min_segments_per_direction)
-        model = AbstractValue.Make(empty_features(0))
-        self._current = self.DeclareAbstractInputPort("current_features", model)
-        self._desired = self.DeclareAbstractInputPort("desired_features", model)
+        model = empty_features(0)
+        self._current = TypedInputPort(self, "current_features", model)
+        self._desired = TypedInputPort(self, "desired_features", model)
         empty = _failed("not computed", 0, 0)
         self._estimate = self.DeclareCacheEntry(
             "homography estimate",

@@ -52,6 +52,7 @@ from .recursive_estimators import (
     solve_probe_sums,
 )
 from .robot_kinematics import TASK_DOF, RobotKinematics, twist_between
+from uvs.systems.ports import TypedInputPort
 
 __all__ = [
     "DEFAULT_MAX_CONDITION",
@@ -488,8 +489,7 @@ class JacobianEstimator(LeafSystem):
         self._period = float(period_s)
         self._num_inputs = 6 if self._config.space == "tool" else self._num_joints
 
-        self._features = self.DeclareAbstractInputPort(
-            "features", AbstractValue.Make(empty_features(self._num_points))
+        self._features = TypedInputPort(self, "features", empty_features(self._num_points)
         )
         self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * self._num_joints)
         self._phase = self.DeclareVectorInputPort("phase", 1)

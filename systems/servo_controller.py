@@ -25,6 +25,7 @@ from .features import ImageFeatures, empty_features
 from .jacobian_estimator import JacobianEstimate
 from .phase import Phase
 from .robot_kinematics import TASK_DOF, RobotKinematics
+from uvs.systems.ports import TypedInputPort
 
 __all__ = [
     "ServoController",
@@ -358,11 +359,9 @@ class ServoController(LeafSystem):
             raise ValueError(f"v_limit: must hold {self._n} positive speeds, got {v_limit}")
         self._v_limit = v_limit
         R = 2 * self._num_points
-        self._features = self.DeclareAbstractInputPort(
-            "features", AbstractValue.Make(empty_features(self._num_points))
+        self._features = TypedInputPort(self, "features", empty_features(self._num_points)
         )
-        self._jacobian = self.DeclareAbstractInputPort(
-            "jacobian", AbstractValue.Make(JacobianEstimate.uninitialized(self._num_points, self._n))
+        self._jacobian = TypedInputPort(self, "jacobian", JacobianEstimate.uninitialized(self._num_points, self._n)
         )
         self._reference = self.DeclareVectorInputPort("reference_features", R)
         self._reference_velocity = self.DeclareVectorInputPort("reference_velocity", R)

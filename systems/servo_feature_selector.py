@@ -6,6 +6,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from uvs.systems.features import ImageFeatures, empty_features, servo_features
+from uvs.systems.ports import TypedInputPort
 
 
 class ServoFeatureSelector(LeafSystem):
@@ -33,7 +34,7 @@ class ServoFeatureSelector(LeafSystem):
         super().__init__()
         model = empty_features(num_points, num_segments, image_size)
         self._num_points, self._num_segments = int(num_points), int(num_segments)
-        self._input = self.DeclareAbstractInputPort("features", AbstractValue.Make(model))
+        self._input = TypedInputPort(self, "features", model)
         self.DeclareAbstractOutputPort(
             "servo_features", lambda: AbstractValue.Make(servo_features(model)), self._calc,
             {self._input.ticket()},

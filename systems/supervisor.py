@@ -8,6 +8,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from uvs.systems.ports import TypedInputPort
 from uvs.systems.features import empty_features
 from uvs.systems.jacobian_estimator import JacobianEstimate
 from uvs.systems.robot_kinematics import RobotKinematics
@@ -78,17 +79,15 @@ class Supervisor(LeafSystem):
         n = kinematics.num_joints
         self._n = n
         self._num_points = num_points
-        self._features = self.DeclareAbstractInputPort("features", AbstractValue.Make(empty_features(num_points)))
-        self._desired = self.DeclareAbstractInputPort(
-            "desired_features", AbstractValue.Make(empty_features(num_points))
+        self._features = TypedInputPort(self, "features", empty_features(num_points))
+        self._desired = TypedInputPort(self, "desired_features", empty_features(num_points)
         )
         self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * n)
-        self._jacobian = self.DeclareAbstractInputPort(
-            "jacobian", AbstractValue.Make(JacobianEstimate.uninitialized(num_servo_points or num_points, n))
+        self._jacobian = TypedInputPort(self, "jacobian", JacobianEstimate.uninitialized(num_servo_points or num_points, n)
         )
         self._error = self.DeclareVectorInputPort("feature_error_rms_px", 1)
         self._plan_status = (
-            self.DeclareAbstractInputPort("plan_status", AbstractValue.Make(PlanStatus.none()))
+            TypedInputPort(self, "plan_status", PlanStatus.none())
             if method != "ibuvs" else None
         )
         self._refined = (

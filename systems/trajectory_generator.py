@@ -17,6 +17,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from .features import ImageFeatures, empty_features
 from .vision_geometry import DEFAULT_MAX_ROTATION_DEG, ImageTrajectoryPlan, make_trajectory_plan, max_image_speed
+from uvs.systems.ports import TypedInputPort
 
 __all__ = [
     "PlanStatus",
@@ -235,13 +236,12 @@ class TrajectoryGenerator(LeafSystem):
         self._frame = frame
         self._config = config or TrajectoryGeneratorConfig()
         nan33 = np.full((3, 3), np.nan)
-        self._H = self.DeclareAbstractInputPort("homography", AbstractValue.Make(nan33))
-        self._H_inf = self.DeclareAbstractInputPort("infinite_homography", AbstractValue.Make(nan33.copy()))
-        self._desired = self.DeclareAbstractInputPort("desired_features", AbstractValue.Make(empty_features(0)))
-        self._hand_eye = self.DeclareAbstractInputPort(
-            "hand_eye_term", AbstractValue.Make(np.zeros((self._n_plane, 3)))
+        self._H = TypedInputPort(self, "homography", nan33)
+        self._H_inf = TypedInputPort(self, "infinite_homography", nan33.copy())
+        self._desired = TypedInputPort(self, "desired_features", empty_features(0))
+        self._hand_eye = TypedInputPort(self, "hand_eye_term", np.zeros((self._n_plane, 3))
         )
-        self._current = self.DeclareAbstractInputPort("current_features", AbstractValue.Make(empty_features(0)))
+        self._current = TypedInputPort(self, "current_features", empty_features(0))
         self._request = self.DeclareVectorInputPort("plan_request", 1)
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(_GeneratorState()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)

@@ -149,3 +149,16 @@ def test_a_wrong_type_on_a_port_is_refused_naming_the_port() -> None:
     context = supervisor.CreateDefaultContext()
     with pytest.raises((RuntimeError, TypeError, ValueError), match="jacobian"):
         supervisor.GetInputPort("jacobian").FixValue(context, AbstractValue.Make(RigidTransform()))
+
+
+def test_a_python_value_of_the_wrong_type_is_refused_naming_the_port_and_the_type() -> None:
+    # Drake sees every Python object as one C++ type; the servo's ports check the Python type.
+    from uvs.systems import ServoController
+
+    controller = ServoController(6, 4, period_s=0.05)
+    context = controller.CreateDefaultContext()
+    controller.GetInputPort("features").FixValue(context, AbstractValue.Make({"points": [[1.0, 2.0]]}))
+    controller.GetInputPort("reference_features").FixValue(context, np.zeros(8))
+    with pytest.raises(TypeError, match=r"input port 'features' expects a uvs\.systems\.features\.ImageFeatures, got a "
+                                        r"builtins\.dict"):
+        controller.GetOutputPort("feature_error_rms_px").Eval(context)
