@@ -177,8 +177,10 @@ def rendered_run(name: str, method: str):
     # The 0.5 mm holds for Case I and II; the other mount is about independence
     # from K and X_FC, and its weakest direction ends 0.37-0.40 mm off (measured): 1 mm there.
     [("case1", "ibuvs-c", "camera", 0.5e-3), ("case2", "ibuvs-r", "ee", 0.5e-3),
-     (str(OTHER), "ibuvs-r", "ee", 1.0e-3)],
-    ids=["case1-ibuvs-c", "case2-ibuvs-r", "other-ibuvs-r"],
+     (str(OTHER), "ibuvs-r", "ee", 1.0e-3),
+     # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm).
+     ("case1_iiwa7", "ibuvs-c", "camera", 0.5e-3), ("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
+    ids=["case1-ibuvs-c", "case2-ibuvs-r", "other-ibuvs-r", "case1_iiwa7-ibuvs-c", "case2_iiwa7-ibuvs-r"],
 )
 def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_error_m) -> None:
     _, result = rendered_run(name, method)
@@ -190,6 +192,27 @@ def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method
     assert r["refine_cycles"] >= 1
     if method == "ibuvs-r":
         assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
+
+
+def test_the_7dof_arm_takes_the_shortest_tool_path_and_keeps_its_joints_centred() -> None:
+    scenario, result = ideal_run("case2_iiwa7", "ibuvs-r")
+    r = result.report
+    assert r["num_joints"] == 7
+    assert r["converged"], r["failure"] or r.get("note")
+    assert r["ee_path_ratio"] <= 1.02 and r["ee_rotation_ratio"] <= 1.02
+    # The null space (one self-motion) is used for centring, never left to drift: at the
+    # taught tool pose the joints end nearer the middle of their ranges than the IK
+    # solution there (the configuration nearest the seed, not centred).
+    kin = scenario.robot.kinematics()
+    mid, half = (kin.q_upper + kin.q_lower) / 2, (kin.q_upper - kin.q_lower) / 2
+
+    def off_centre(q: np.ndarray) -> float:
+        return float(np.sum((np.min(half) / half * (q - mid)) ** 2))  # the cost the centring lowers
+
+    q = result.log.q
+    q_ik = result.loop.simulation.desired_positions()
+    assert off_centre(q[-1]) < off_centre(q_ik), (off_centre(q[-1]), off_centre(q_ik))
+    assert np.all(np.abs(q - mid) < half), np.degrees(np.max(np.abs(q - mid) / half, axis=0))
 
 
 @pytest.mark.slow
