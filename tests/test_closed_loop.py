@@ -1,8 +1,9 @@
 """The closed loop: IBUVS, IBUVS-C and IBUVS-R in the full Diagram, measured against ground truth.
 
 Fast tests use the IdealFeatureCamera stand-in (exact projections, no rendering) so the
-servo systems themselves are checked in seconds; the tests marked ``slow`` run the
-product: the rendered eye-in-hand camera and the FeatureDetector.
+servo systems themselves are checked in seconds, one case per method; the tests marked
+``slow`` run the other cases and the product: the rendered eye-in-hand camera and the
+FeatureDetector.
 """
 
 from __future__ import annotations
@@ -56,8 +57,12 @@ def ideal_run(name: str, method: str, **servo_changes):
     return scenario, run_servo_task(scenario, method, camera="ideal")
 
 
-@pytest.mark.parametrize("method", ["ibuvs", "ibuvs-c", "ibuvs-r"])
-@pytest.mark.parametrize("scenario", ["case2", str(OTHER)])
+@pytest.mark.parametrize(
+    "scenario, method",
+    [("case2", "ibuvs-r"), (str(OTHER), "ibuvs"),
+     pytest.param("case2", "ibuvs", marks=pytest.mark.slow), pytest.param("case2", "ibuvs-c", marks=pytest.mark.slow),
+     pytest.param("case2_iiwa7", "ibuvs-r", marks=pytest.mark.slow)],
+)
 def test_servo_side_is_wired_to_images_and_joint_states_only(method: str, scenario: str) -> None:
     loop = build_servo_loop(load_scenario(scenario), method)
     sim_name = loop.simulation.diagram.get_name()
@@ -78,8 +83,13 @@ def test_servo_side_is_wired_to_images_and_joint_states_only(method: str, scenar
     assert loop.taught_features.point_valid.all() and loop.taught_features.segment_valid.all()
 
 
-@pytest.mark.parametrize("name", ["case1", "case2"])
-@pytest.mark.parametrize("method, frame", [("ibuvs-c", "camera"), ("ibuvs-r", "ee")])
+# The fast suite runs one case per method; the others run with the slow tests.
+@pytest.mark.parametrize(
+    "name, method, frame",
+    [("case1", "ibuvs-c", "camera"), ("case2", "ibuvs-r", "ee"),
+     pytest.param("case2", "ibuvs-c", "camera", marks=pytest.mark.slow),
+     pytest.param("case1", "ibuvs-r", "ee", marks=pytest.mark.slow)],
+)
 def test_planned_methods_take_the_shortest_path_with_ideal_features(name: str, method: str, frame: str) -> None:
     _, result = ideal_run(name, method)
     r = result.report
@@ -94,6 +104,7 @@ def test_planned_methods_take_the_shortest_path_with_ideal_features(name: str, m
         assert r["geodesic_deg"] == pytest.approx(r["scenario_geodesic_deg"], abs=0.05)
 
 
+@pytest.mark.slow  # the default source ("auto" -> model) runs in the fast planned-method test
 @pytest.mark.parametrize("source", ["model", "homography"])
 def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(source: str) -> None:
     """The paper's calibration homographies (eq. 17-18) and the camera model agree on exact features."""
@@ -104,6 +115,7 @@ def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(s
     assert r["ee_path_ratio"] <= 1.02 and r["ee_rotation_ratio"] <= 1.02
 
 
+@pytest.mark.slow
 def test_noisy_features_still_bring_the_arm_near_the_taught_pose() -> None:
     """0.5 px of noise on every feature: the task finishes (no false failure) within a few mm.
 
@@ -132,7 +144,7 @@ def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
     assert np.all(result.final_command() == 0.0)  # stopped: zero command from then on
 
 
-@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+@pytest.mark.parametrize("method", [pytest.param("ibuvs-c", marks=pytest.mark.slow), "ibuvs-r"])
 def test_another_camera_and_mount_work_with_no_code_change(method: str) -> None:
     scenario, result = ideal_run(str(OTHER), method)
     r = result.report

@@ -64,7 +64,7 @@ def test_the_status_reports_phase_done_and_failure() -> None:
     assert (status.phase, status.done, status.failure) == ("teach", False, None)
 
 
-@pytest.mark.parametrize("actuation", ["idc", "pd"])
+@pytest.mark.parametrize("actuation", ["idc", pytest.param("pd", marks=pytest.mark.slow)])
 def test_user_diagram_with_own_detector_reaches_the_taught_pose(actuation: str) -> None:
     world = build_user_world(UR10E, actuation, "features")
     diagram, servo = servo_loop(world, "ibuvs-r")

@@ -320,6 +320,7 @@ def test_hand_eye_accepts_unscaled_h_with_its_h_inf() -> None:
 # median 7.4 px / p95 31.3 px, tool median 12.7 px / p95 46.2 px, none refused.
 
 
+@pytest.mark.slow
 def test_noise_statistics_stay_within_their_regression_bounds() -> None:
     r = syn.run_noise_trials(num_trials=200, sigma=0.5)
     summary = r.summary()
