@@ -26,7 +26,7 @@ from pydrake.common.eigen_geometry import AngleAxis
 
 from uvs.diagrams.config_io import ConfigError, from_mapping, require, to_mapping
 from uvs.systems.servo_config import ServoConfig
-from uvs.models import model_path
+from uvs.models import model_path, resolve_model_file
 from uvs.systems.robot_kinematics import RobotKinematics
 
 BUILT_IN_SCENARIOS = ("case1", "case2", "case1_iiwa7", "case2_iiwa7")
@@ -55,22 +55,21 @@ class CameraConfig:
     clip_far_m: float = 6.0
 
     def __post_init__(self) -> None:
-        p = ""
-        require(16 <= self.width <= 4096, f"{p}width", f"must be in [16, 4096], got {self.width}")
-        require(16 <= self.height <= 4096, f"{p}height", f"must be in [16, 4096], got {self.height}")
+        require(16 <= self.width <= 4096, "width", f"must be in [16, 4096], got {self.width}")
+        require(16 <= self.height <= 4096, "height", f"must be in [16, 4096], got {self.height}")
         require(
-            all(f > 0 for f in self.focal_px), f"{p}focal_px", f"must be positive, got {list(self.focal_px)}"
+            all(f > 0 for f in self.focal_px), "focal_px", f"must be positive, got {list(self.focal_px)}"
         )
         cx, cy = self.principal_px
         require(
             0 < cx < self.width and 0 < cy < self.height,
-            f"{p}principal_px",
+            "principal_px",
             f"must lie inside the {self.width}x{self.height} image, got {list(self.principal_px)}",
         )
-        require(1 <= self.supersampling <= 4, f"{p}supersampling", f"must be 1..4, got {self.supersampling}")
+        require(1 <= self.supersampling <= 4, "supersampling", f"must be 1..4, got {self.supersampling}")
         require(
             0 < self.clip_near_m < self.clip_far_m,
-            f"{p}clip_near_m",
+            "clip_near_m",
             f"need 0 < clip_near_m < clip_far_m, got {self.clip_near_m}, {self.clip_far_m}",
         )
 
@@ -88,9 +87,8 @@ class PoseConfig:
     rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        p = ""
-        _finite_vector(self.xyz_m, f"{p}xyz_m")
-        _finite_vector(self.rpy_deg, f"{p}rpy_deg")
+        _finite_vector(self.xyz_m, "xyz_m")
+        _finite_vector(self.rpy_deg, "rpy_deg")
 
     def rigid_transform(self) -> RigidTransform:
         return RigidTransform(RollPitchYaw(np.radians(self.rpy_deg)), np.array(self.xyz_m))
@@ -104,11 +102,10 @@ class InitialOffsetConfig:
     rotvec_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        p = ""
-        _finite_vector(self.xyz_mm, f"{p}xyz_mm")
-        _finite_vector(self.rotvec_deg, f"{p}rotvec_deg")
+        _finite_vector(self.xyz_mm, "xyz_mm")
+        _finite_vector(self.rotvec_deg, "rotvec_deg")
         angle = float(np.linalg.norm(self.rotvec_deg))
-        require(angle < 180.0, f"{p}rotvec_deg", f"rotation angle must be below 180 deg, got {angle:.2f}")
+        require(angle < 180.0, "rotvec_deg", f"rotation angle must be below 180 deg, got {angle:.2f}")
 
     def rigid_transform(self) -> RigidTransform:
         """X_F1F0."""
@@ -126,15 +123,10 @@ class TargetConfig:
     pose: PoseConfig = field(default_factory=lambda: PoseConfig((0.50, 0.45, -0.55), (0.0, 0.0, 180.0)))
 
     def __post_init__(self) -> None:
-        p = ""
-        found = Path(self.model).is_file()
-        if not found:
-            try:
-                model_path(self.model)
-                found = True
-            except FileNotFoundError:
-                pass
-        require(found, f"{p}model", f"no such target model file {self.model!r}")
+        try:
+            resolve_model_file(self.model)
+        except FileNotFoundError:
+            raise ConfigError(f"model: no such target model file {self.model!r}") from None
 
 
 @dataclass(frozen=True)
@@ -157,23 +149,18 @@ class RobotConfig:
     ik_seed_deg: tuple[float, ...] = (114.0, -87.0, -108.0, -85.0, 88.0, 189.0)
 
     def __post_init__(self) -> None:
-        p = ""
-        found = Path(self.model).is_file()
-        if not found:
-            try:
-                model_path(self.model)
-                found = True
-            except FileNotFoundError:
-                pass
-        require(found, f"{p}model", f"no such robot model file {self.model!r}")
-        _finite_vector(self.ik_seed_deg, f"{p}ik_seed_deg")
+        try:
+            resolve_model_file(self.model)
+        except FileNotFoundError:
+            raise ConfigError(f"model: no such robot model file {self.model!r}") from None
+        _finite_vector(self.ik_seed_deg, "ik_seed_deg")
         try:
             kinematics = self.kinematics()
         except ValueError as err:
-            raise ConfigError(f"{p}model: {err}") from err
+            raise ConfigError(f"model: {err}") from err
         require(
             len(self.ik_seed_deg) == kinematics.num_joints,
-            f"{p}ik_seed_deg",
+            "ik_seed_deg",
             f"needs one angle per joint of {Path(self.model).name} ({kinematics.num_joints}), "
             f"got {len(self.ik_seed_deg)}",
         )
@@ -192,10 +179,9 @@ class SimulationConfig:
     velocity_gain: float = 40.0  # kd (1/s)
 
     def __post_init__(self) -> None:
-        p = ""
-        require(1e-5 <= self.time_step_s <= 0.01, f"{p}time_step_s", f"must be in [1e-5, 0.01], got {self.time_step_s}")
-        require(self.position_gain > 0, f"{p}position_gain", f"must be positive, got {self.position_gain}")
-        require(self.velocity_gain > 0, f"{p}velocity_gain", f"must be positive, got {self.velocity_gain}")
+        require(1e-5 <= self.time_step_s <= 0.01, "time_step_s", f"must be in [1e-5, 0.01], got {self.time_step_s}")
+        require(self.position_gain > 0, "position_gain", f"must be positive, got {self.position_gain}")
+        require(self.velocity_gain > 0, "velocity_gain", f"must be positive, got {self.velocity_gain}")
 
 
 @dataclass(frozen=True)
@@ -226,24 +212,23 @@ class Scenario:
     visibility_margin_px: float = 3.0
 
     def __post_init__(self) -> None:
-        p = ""
         reach = self.robot.kinematics().reach_m
         offset = float(np.linalg.norm(self.initial_offset.xyz_mm)) / 1000.0
         require(
             offset <= 2.0 * reach,
-            f"{p}initial_offset.xyz_mm",
+            "initial_offset.xyz_mm",
             f"offset of {offset * 1000:.0f} mm is longer than the arm can move the tool (twice its reach, "
             f"{2000 * reach:.0f} mm for {Path(self.robot.model).name}), got {list(self.initial_offset.xyz_mm)}",
         )
         require(
             0.0 <= self.feature_noise_px <= 10.0,
-            f"{p}feature_noise_px",
+            "feature_noise_px",
             f"must be in [0, 10] px, got {self.feature_noise_px}",
         )
-        require(0 <= self.seed < 2**32, f"{p}seed", f"must be in [0, 2^32), got {self.seed}")
+        require(0 <= self.seed < 2**32, "seed", f"must be in [0, 2^32), got {self.seed}")
         require(
             0.0 <= self.visibility_margin_px < min(self.camera.width, self.camera.height) / 4,
-            f"{p}visibility_margin_px",
+            "visibility_margin_px",
             f"must be in [0, {min(self.camera.width, self.camera.height) / 4:g}), got {self.visibility_margin_px}",
         )
 

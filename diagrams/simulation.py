@@ -14,7 +14,6 @@ Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import (
@@ -39,7 +38,7 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from uvs.diagrams.arm_kinematics import solve_frame_ik
 from uvs.diagrams.scenario import Scenario
-from uvs.models import model_path
+from uvs.models import resolve_model_file
 from uvs.models.target_model import TargetModel, load_target_model
 from uvs.diagrams.frame_pose_sensor import FramePoseSensor
 from uvs.diagrams.image_binning import ImageBinning
@@ -62,8 +61,7 @@ def _soft_lights() -> list[LightParameter]:
 
 def _add_arm(plant: MultibodyPlant, scenario: Scenario) -> ModelInstanceIndex:
     robot = scenario.robot
-    path = Path(robot.model) if Path(robot.model).is_file() else model_path(robot.model)
-    (arm,) = Parser(plant).AddModels(str(path))
+    (arm,) = Parser(plant).AddModels(str(resolve_model_file(robot.model)))
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(robot.base_frame, arm))
     return arm
 

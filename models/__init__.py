@@ -16,3 +16,18 @@ def model_path(name: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"uvs.models has no file {name!r} (looked at {path})")
     return path
+
+
+def resolve_model_file(name_or_path: str | Path) -> Path:
+    """A path to a model file: an existing path as it is, else a file shipped in ``uvs.models``.
+
+    Raises:
+        FileNotFoundError: naming the file when it is neither.
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    try:
+        return model_path(str(name_or_path))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no such model file {str(name_or_path)!r} (not a path, not shipped in uvs.models)") from None

@@ -11,13 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from uvs.models import model_path
+from uvs.models import resolve_model_file
 from uvs.systems.features import MarkAppearance
-
-
-def _resolve(path: str | Path) -> Path:
-    path = Path(path)
-    return path if path.is_file() else model_path(str(path))
 
 
 def load_target_appearance(path: str | Path = "target.sdf") -> tuple[MarkAppearance, ...]:
@@ -34,7 +29,7 @@ def load_target_appearance(path: str | Path = "target.sdf") -> tuple[MarkAppeara
         ValueError: naming the visual whose colour is not four numbers, or when the
             plane marks are not numbered 0..N-1.
     """
-    path = _resolve(path)
+    path = resolve_model_file(path)
     points: list[tuple[int, tuple[float, ...]]] = []
     edges: list[tuple[int, int, tuple[float, ...]]] = []
     for visual in ET.parse(path).getroot().iter("visual"):

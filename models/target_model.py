@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uvs.models import model_path
+from uvs.models import resolve_model_file
 from uvs.models.target_appearance import load_target_appearance
 from uvs.systems.features import MarkAppearance
 
@@ -94,9 +94,7 @@ def load_target_model(path: str | Path = "target.sdf") -> TargetModel:
     Raises:
         ValueError: naming the visual that does not follow the naming/geometry rules.
     """
-    path = Path(path)
-    if not path.is_file():
-        path = model_path(str(path))
+    path = resolve_model_file(path)
     root = ET.parse(path).getroot()
     planes: list[PlaneMark] = []
     edges: list[EdgeMark] = []

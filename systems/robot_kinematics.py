@@ -11,7 +11,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FrameIndex, JacobianWrtVariable
 
-from uvs.models import model_path
+from uvs.models import resolve_model_file
 
 #: Degrees of freedom of a rigid body's pose: the most an image of it can constrain.
 TASK_DOF = 6
@@ -37,7 +37,7 @@ def _frame(plant: MultibodyPlant, name: str, what: str, source: str):
 
 
 def _load_plant(model: str | Path, base_frame: str) -> MultibodyPlant:
-    path = Path(model) if Path(model).is_file() else model_path(str(model))
+    path = resolve_model_file(model)
     plant = MultibodyPlant(0.0)
     Parser(plant).AddModels(str(path))
     base = _frame(plant, base_frame, "base_frame", f"the model {path.name}")
