@@ -52,12 +52,17 @@ def taught_dither_offsets(num_joints: int, config: ServoConfig | None = None) ->
     return [dither_offsets(tau, amplitude, num_joints)[0] for tau in dither_phases(cfg.refine_samples)]
 
 
-def _as_sequence(value) -> list:
+def _as_sequence(value, what: str | None = None) -> list:
+    """One value or a sequence of them, as a list; ``what`` names an argument that may not be empty."""
     if value is None:
-        return []
-    if isinstance(value, (list, tuple)):
-        return list(value)
-    return [value]
+        out = []
+    elif isinstance(value, (list, tuple)):
+        out = list(value)
+    else:
+        out = [value]
+    if what is not None and not out:
+        raise ValueError(f"{what}: expected an image (or features) or a non-empty sequence of them, got none")
+    return out
 
 
 def _check_image(image, what: str, size: tuple[int, int] | None) -> np.ndarray:
@@ -187,7 +192,7 @@ class UncalibratedServo(Diagram):
         builder = DiagramBuilder()
         from_image = taught_image is not None
         if from_image:
-            images = _as_sequence(taught_image)
+            images = _as_sequence(taught_image, "taught_image")
             first = images[0]
             if not isinstance(first, ImageRgba8U):
                 raise TypeError(f"taught_image: expected a pydrake ImageRgba8U, got {type(first).__name__}")
@@ -209,7 +214,7 @@ class UncalibratedServo(Diagram):
             features = detector.GetOutputPort("features")
             servo = detector.GetOutputPort("servo_features")
         else:
-            given = _as_sequence(taught_features)
+            given = _as_sequence(taught_features, "taught_features")
             for i, f in enumerate(given):
                 if not isinstance(f, ImageFeatures):
                     raise TypeError(f"taught_features[{i}]: expected ImageFeatures, got {type(f).__name__}")

@@ -54,6 +54,10 @@ def test_bad_arguments_are_refused_naming_them() -> None:
         UncalibratedServo("ibuvs", taught_features=taught, config={"rate_hz": 10})
     with pytest.raises(TypeError, match="taught_image"):
         UncalibratedServo("ibuvs", taught_image=np.zeros((480, 640, 4), np.uint8))
+    with pytest.raises(ValueError, match="taught_features: expected .* non-empty"):
+        UncalibratedServo("ibuvs", taught_features=[])
+    with pytest.raises(TypeError, match=r"taught_features\[0\]"):
+        UncalibratedServo("ibuvs", taught_features=[{"points": []}])
 
 
 def test_the_status_reports_phase_done_and_failure() -> None:
