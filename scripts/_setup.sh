@@ -7,9 +7,22 @@ UVS_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 UVS_VENV="${UVS_VENV:-$UVS_ROOT/.venv}"
 
 uvs_pick_python() {
-    # drake needs CPython 3.11 or newer; take the first such interpreter.
+    # drake needs CPython 3.11 or newer. UVS_PYTHON, when set, is used or refused (never
+    # silently replaced by another interpreter); otherwise take the first one found.
     local candidate
-    for candidate in "${UVS_PYTHON:-}" python3 python3.12 python3.11 python3.13; do
+    if [ -n "${UVS_PYTHON:-}" ]; then
+        if ! "$UVS_PYTHON" -c 'import sys' >/dev/null 2>&1; then
+            echo "uvs: UVS_PYTHON=$UVS_PYTHON does not run (not found, or a shim of an inactive version)" >&2
+            return 1
+        fi
+        if ! "$UVS_PYTHON" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)'; then
+            echo "uvs: UVS_PYTHON=$UVS_PYTHON is Python $("$UVS_PYTHON" -c 'import platform; print(platform.python_version())'); drake needs 3.11 or newer" >&2
+            return 1
+        fi
+        echo "$UVS_PYTHON"
+        return 0
+    fi
+    for candidate in python3 python3.12 python3.11 python3.13; do
         [ -n "$candidate" ] || continue
         command -v "$candidate" >/dev/null 2>&1 || continue
         if "$candidate" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' 2>/dev/null; then

@@ -1,6 +1,9 @@
 """The package imports as installed, with one `uvs` namespace."""
 
 import importlib
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -59,3 +62,29 @@ def test_the_root_package_exports_what_a_script_needs() -> None:
     from uvs.systems import UncalibratedServo
 
     assert uvs.UncalibratedServo is UncalibratedServo
+
+
+def _pick_python(tmp_path: Path, uvs_python: str) -> subprocess.CompletedProcess:
+    script = f'source "{REPO / "scripts" / "_setup.sh"}"; uvs_pick_python'
+    return subprocess.run(["bash", "-c", script], capture_output=True, text=True,
+                          env={**os.environ, "UVS_PYTHON": uvs_python}, cwd=tmp_path)
+
+
+def test_a_uvs_python_that_does_not_run_is_refused_naming_it(tmp_path: Path) -> None:
+    result = _pick_python(tmp_path, "python3.99-not-here")
+    assert result.returncode != 0 and result.stdout == ""
+    assert "UVS_PYTHON=python3.99-not-here does not run" in result.stderr
+
+
+def test_a_uvs_python_older_than_3_11_is_refused_naming_it(tmp_path: Path) -> None:
+    old = tmp_path / "python3.9"
+    old.write_text('#!/bin/sh\ncase "$2" in *version_info*) exit 1;; *platform*) echo 3.9.18;; esac\nexit 0\n')
+    old.chmod(0o755)
+    result = _pick_python(tmp_path, str(old))
+    assert result.returncode != 0 and result.stdout == ""
+    assert f"UVS_PYTHON={old} is Python 3.9.18; drake needs 3.11 or newer" in result.stderr
+
+
+def test_a_good_uvs_python_is_used(tmp_path: Path) -> None:
+    result = _pick_python(tmp_path, sys.executable)
+    assert result.returncode == 0 and result.stdout.strip() == sys.executable
