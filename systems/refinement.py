@@ -5,6 +5,13 @@ joint dither (``uvs.systems.dither``) is sampled over whole cycles; the features
 averaged over a cycle, compared with the taught reference averaged over the same
 dither, average the detector's pixel quantization away; each cycle corrects the
 dither's centre by J+ of the averaged error, until it is below tolerance.
+
+With one taught image (no frames recorded around the taught pose) the reference
+carries the detector's quantization at the taught pose itself, and a dither would
+compare the two different averages (measured: 0.8 mm off in Case I). Then REFINE
+holds still instead (amplitude 0): the detector is deterministic, the error of the
+frames averaged at rest is exactly zero at the taught pose, and the same J+ steps
+drive it there.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ class RefinePhase:
         cfg = self.config
         t = inp.t
         period = cfg.refine_samples * self.period_s
-        amplitude = np.radians(cfg.refine_amplitude_deg)
+        amplitude = np.radians(cfg.refine_amplitude_deg) if self.dithered_reference else 0.0
         if state.step == "":
             # One cycle to enter the orbit, then sample the next ones.
             motion = Motion(kind="dither", q_ref=np.array(inp.q, dtype=float), t0=t, duration=period,

@@ -89,15 +89,20 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         kinematics: the robot's own kinematic model.
         config: thresholds and timing.
         period_s: the control period (for step-count based checks).
+        dithered_reference: the REFINE reference is the taught image averaged over
+            the dither (True), or one taught image (False: REFINE holds still, see
+            :class:`~uvs.systems.refinement.RefinePhase`).
     """
 
-    def __init__(self, method: str, kinematics: RobotKinematics, config: SupervisorConfig, period_s: float) -> None:
+    def __init__(self, method: str, kinematics: RobotKinematics, config: SupervisorConfig, period_s: float,
+                 dithered_reference: bool = True) -> None:
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         self.method = method
         self.kinematics = kinematics
         self.config = config
         self.period_s = float(period_s)
+        self.dithered_reference = bool(dithered_reference)
 
     # ---- helpers -------------------------------------------------------
 

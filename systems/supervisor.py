@@ -60,7 +60,10 @@ class Supervisor(LeafSystem):
         period_s: the control period.
         num_servo_points: points of the servo features (marks + rig midpoints), the
             size of the optional ``refined_reference`` input (the taught servo
-            features averaged over the dither; needed for the REFINE phase).
+            features averaged over the dither, or the taught servo features
+            themselves; needed for the REFINE phase).
+        dithered_reference: whether ``refined_reference`` was averaged over the
+            dither (else REFINE holds still; see SupervisorLogic).
     """
 
     def __init__(
@@ -71,9 +74,10 @@ class Supervisor(LeafSystem):
         config: SupervisorConfig = SupervisorConfig(),
         period_s: float = 0.05,
         num_servo_points: int | None = None,
+        dithered_reference: bool = True,
     ) -> None:
         super().__init__()
-        self._logic = SupervisorLogic(method, kinematics, config, period_s)
+        self._logic = SupervisorLogic(method, kinematics, config, period_s, dithered_reference)
         self._kinematics = kinematics
         self._config = config
         n = kinematics.num_joints

@@ -267,7 +267,9 @@ class UncalibratedServo(Diagram):
             ServoController(n, num_servo, config.controller, kinematics.v_limit, period, kinematics=kinematics),
         )
         supervisor = builder.AddNamedSystem(
-            "supervisor", Supervisor(method, kinematics, num_points, config.supervisor, period, num_servo)
+            "supervisor",
+            Supervisor(method, kinematics, num_points, config.supervisor, period, num_servo,
+                       dithered_reference=bool(dither)),
         )
         hold = builder.AddNamedSystem("command_hold", ZeroOrderHold(period, n))
 

@@ -241,13 +241,16 @@ def test_dither_offsets_average_to_zero_and_move_every_joint() -> None:
         dither_phases(4)
 
 
-def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses):
-    """From a pose 1.5 mm / 0.1 deg off the goal, dithered refinement with quantized features
-    (rounded to 1/8 px, so a single image cannot resolve the offset) ends at rest, close."""
+@pytest.mark.parametrize("dithered", [True, False], ids=["dithered-reference", "one-taught-image"])
+def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, dithered: bool):
+    """From a pose 1.5 mm / 0.1 deg off the goal, refinement with quantized features (rounded
+    to 1/8 px) ends at rest, close: dithered against a reference averaged over the same dither,
+    or, with one taught image, holding still (the error of the frames at rest is zero at the
+    taught pose; quantization leaves a dead zone of 1/16 px around it)."""
     from uvs.systems.dither import dither_offsets, dither_phases
 
     config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
-    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT, dithered_reference=dithered)
 
     def quantized(q):
         f = world.features(q)
@@ -259,7 +262,8 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses):
         return servo_features(quantized(q)).points.reshape(-1)
 
     a = np.radians(config.refine_amplitude_deg)
-    ref = np.mean([servo_vector(poses[1] + dither_offsets(tau, a, 6)[0]) for tau in dither_phases(16)], axis=0)
+    ref = (np.mean([servo_vector(poses[1] + dither_offsets(tau, a, 6)[0]) for tau in dither_phases(16)], axis=0)
+           if dithered else servo_vector(poses[1]))
     kin = world.kinematics
     offset = np.linalg.solve(kin.tool_jacobian(poses[1]), [0.0015, -0.001, 0.0, 0.001, 0.0008, -0.001])
     q = poses[1] + offset
@@ -271,8 +275,11 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses):
         (servo_features(world.features(poses[1] + e)).points - servo_features(world.features(poses[1] - e)).points)
         .reshape(-1) / 2e-6 for e in np.eye(6) * 1e-6
     ]))
+    dither_amplitudes = set()
     for _ in range(2000):
         qdot = motion_command(state.motion, q, t, kin, config)
+        if state.motion.kind == "dither":
+            dither_amplitudes.add(state.motion.amplitude)
         inp = SupervisorInputs(t=t, features=quantized(q), desired=quantized(poses[1]), q=q, v=qdot,
                                jacobian=jac, error_rms_px=0.1, refined_reference=ref)
         state = logic.step(state, inp)
@@ -285,9 +292,12 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses):
     from uvs.diagrams.metrics import pose_errors
 
     err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
-    assert err_m < 0.3e-3 and err_deg < 0.02, (err_m, err_deg, state.events)
+    # Quantized to 1/8 px, one image leaves a dead zone: 0.33 mm measured, the issue's 0.5 mm bound.
+    assert err_m < (0.3e-3 if dithered else 0.5e-3) and err_deg < 0.02, (err_m, err_deg, state.events)
     # It ends at rest on its last centre, not somewhere on the dither orbit.
     assert np.max(np.abs(motion_command(state.motion, q, t, kin, config))) == 0.0
+    # Dithered against a dithered reference; with one taught image it holds still (no dither).
+    assert dither_amplitudes == ({np.radians(config.refine_amplitude_deg)} if dithered else {0.0})
 
 
 @dataclass(frozen=True)
