@@ -83,7 +83,9 @@ def solve_frame_ik(
             f"{np.degrees(err_rad):.4f} deg off)"
         )
     # Wrap joints by whole turns into their limits where that is possible.
-    turns = np.round((np.clip(q_free, lower, upper) - q_free) / (2 * np.pi))
+    with np.errstate(invalid="ignore"):
+        turns = np.where(q_free > upper, np.floor((upper - q_free) / (2 * np.pi)),
+                         np.where(q_free < lower, np.ceil((lower - q_free) / (2 * np.pi)), 0.0))
     q_wrapped = q_free + 2 * np.pi * np.where(np.isfinite(turns), turns, 0.0)
     if within(q_wrapped) and ok(True, q_wrapped):
         return q_wrapped

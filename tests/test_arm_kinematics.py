@@ -64,3 +64,22 @@ def test_a_pose_out_of_reach_says_so() -> None:
     far = RigidTransform(X.rotation(), X.translation() + np.array([3.0, 0.0, 0.0]))
     with pytest.raises(UnreachablePoseError, match="out of the arm's reach"):
         solve_frame_ik(plant, tool, far, Q)
+
+
+@pytest.mark.parametrize("angle_deg", [170.0, 179.0])
+def test_a_start_turned_nearly_half_a_turn_about_the_tool_axis_is_reached(angle_deg: float) -> None:
+    # Case I's taught pose has wrist_3 at 185 deg: +179 deg more is 364 deg, past the +360 deg
+    # limit, and 4 deg a whole turn away. It used to be refused ("IK failed: 0.000 mm").
+    from uvs.diagrams.scenario import InitialOffsetConfig, load_scenario
+    from uvs.diagrams.simulation import build_simulation
+
+    scenario = load_scenario("case1").with_changes(
+        initial_offset=InitialOffsetConfig((0.0, 0.0, 0.0), (0.0, 0.0, angle_deg)))
+    sim = build_simulation(scenario)
+    q = sim.start_positions()
+    lower, upper = sim.plant.GetPositionLowerLimits(), sim.plant.GetPositionUpperLimits()
+    assert np.all(q >= lower) and np.all(q <= upper)
+    context = sim.plant.CreateDefaultContext()
+    sim.plant.SetPositions(context, q)
+    err_m, err_rad = pose_error(scenario.X_WF_start(), sim.tool_frame.CalcPoseInWorld(context))
+    assert err_m < 1e-9 and err_rad < 1e-9
