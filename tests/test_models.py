@@ -15,7 +15,7 @@ import itertools
 
 import numpy as np
 import pytest
-from pydrake.geometry import Cylinder, Role, SceneGraph
+from pydrake.geometry import Cylinder, Role
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
