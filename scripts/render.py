@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
         ),
     )
     parser.add_argument("--scenario", required=True, action="append",
-                        help="built-in name (case1, case2) or YAML file; repeat for several")
+                        help="built-in name (case1, case2, case1_iiwa7, case2_iiwa7) or YAML file; repeat for several")
     parser.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
     parser.set_defaults(func=run)
 

@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
             "it stopped."
         ),
     )
-    parser.add_argument("--scenario", required=True, help="built-in name (case1, case2) or a YAML file")
+    parser.add_argument("--scenario", required=True, help="built-in name (case1, case2 on the 6-DOF arm; case1_iiwa7, case2_iiwa7 on the 7-DOF arm) or a YAML file")
     parser.add_argument("--method", required=True, choices=METHODS)
     parser.add_argument("--json", type=Path, help="write the report here (default: <out>/report.json with --out)")
     parser.add_argument("--out", type=Path, help="folder for figures, time series and the Meshcat replay")
