@@ -50,7 +50,7 @@ def bench_render(scenario: Scenario, factor: int, frames: int, warmup: int = 3) 
     render, total, detect, valid = [], [], [], []
     for k in range(warmup + frames):
         # A tiny different pose each frame, so no cached image is reused.
-        sim.set_arm_positions(context, q_desired + 2e-3 * np.sin(k + np.arange(6)))
+        sim.set_arm_positions(context, q_desired + 2e-3 * np.sin(k + np.arange(len(q_desired))))
         t0 = time.perf_counter()
         sim.sensor.color_image_output_port().Eval(sensor_context)
         t1 = time.perf_counter()
@@ -184,7 +184,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     scenario = load_scenario(args.scenario)
     cam = scenario.camera
-    command = np.full(6, args.command)
+    command = np.full(scenario.robot.kinematics().num_joints, args.command)
 
     renders = [bench_render(scenario, s, args.frames) for s in args.supersampling]
     loops = [bench_bare_loop(scenario, command, args.seconds)]
