@@ -22,6 +22,8 @@ import numpy as np
 
 from uvs.systems.features import servo_features
 from uvs.systems.phase import Phase
+from uvs.systems.robot_kinematics import TASK_DOF
+from uvs.systems.servo_controller import damped_pseudoinverse
 from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState
 
 
@@ -68,7 +70,10 @@ class RefinePhase:
         rms = float(np.sqrt(np.sum(e**2) / max(rows.sum() / 2, 1)))
         cycle = state.refine_cycle + 1
         state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px")
-        dq = -cfg.refine_gain * np.linalg.lstsq(J[rows], e[rows], rcond=None)[0] if rows.sum() >= 8 else 0.0 * Q[0]
+        # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
+        # estimated J is noise, and inverting it would move the tool.
+        dq = (-cfg.refine_gain * damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF) @ e[rows]
+              if rows.sum() >= 8 else 0.0 * Q[0])
         centre = m.q_ref + dq
         if rms < cfg.refine_tolerance_px or cycle >= cfg.refine_cycles:
             return replace(state, step="return", step_started=t, refine_cycle=cycle, refine_error_px=rms,

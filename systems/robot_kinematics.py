@@ -115,10 +115,24 @@ class RobotKinematics:
         self.num_joints = plant.num_positions()
         if self.num_joints < TASK_DOF:
             raise ValueError(f"robot_model: the arm has {self.num_joints} joints; the servo needs at least {TASK_DOF}")
+        if base_frame == tool_frame:
+            raise ValueError(f"tool_frame {tool_frame!r}: must differ from the base_frame")
+        if isinstance(model, MultibodyPlant) and self._base.body().index() not in {
+            b.index() for b in plant.GetBodiesWeldedTo(plant.world_body())
+        }:
+            raise ValueError(f"base_frame {base_frame!r}: not fixed to the world in the plant")
         self.q_lower = plant.GetPositionLowerLimits()
         self.q_upper = plant.GetPositionUpperLimits()
         self.v_limit = plant.GetVelocityUpperLimits()
         self.reach_m = _chain_length_m(plant, self._context, self._base, self._tool)
+        # The tool must be moved in all 6 directions by the joints between it and the base.
+        q_mid = np.where(np.isfinite(self.q_lower + self.q_upper), (self.q_lower + self.q_upper) / 2.0, 0.0) + 0.1
+        rank = int(np.linalg.matrix_rank(self.tool_jacobian(q_mid), tol=1e-6))
+        if rank < TASK_DOF:
+            raise ValueError(
+                f"tool_frame {tool_frame!r}: the joints between base_frame {base_frame!r} and it move it in "
+                f"{rank} of 6 directions; the servo needs an arm that can place it freely"
+            )
 
     @property
     def redundancy(self) -> int:

@@ -223,8 +223,8 @@ class ServoControllerConfig:
             noise the planned frame's path drops from 1.24-1.34 to 1.08-1.11 x its
             straight line (Case II, ideal camera).
         null_space_gain: redundant arms (n > 6): gain (1/s) of the joint-centring
-            motion added in the tool Jacobian's null space in TRACK and SETTLE (it
-            moves no feature); 0 leaves the null space alone.
+            motion added in the tool Jacobian's null space in TRACK (it moves no
+            feature; SETTLE waits for the joints to rest); 0 leaves the null space alone.
     """
 
     gain: float = 1.0
@@ -305,7 +305,7 @@ class ServoController(LeafSystem):
     ẏ*(t) (2N each; an unconnected velocity reads as zero), ``phase`` (1) and
     ``override_velocity`` (n, the Supervisor's own motion command) and
     ``joint_state`` ([q; v], 2n; read only for a redundant arm, whose
-    ``kinematics`` is given: in TRACK and SETTLE the joint-centring motion of
+    ``kinematics`` is given: in TRACK the joint-centring motion of
     :meth:`RobotKinematics.null_space_velocity` is added, which moves no feature).
 
     ``joint_velocity_command`` (n), direct feedthrough, by phase:
@@ -456,7 +456,8 @@ class ServoController(LeafSystem):
             max_damping=c.max_damping,
             max_feature_speed_px_per_s=c.max_feature_speed_px_per_s,
         )
-        if self._null_space is not None and c.null_space_gain > 0.0:
+        # TRACK only: SETTLE waits for every joint to come to rest.
+        if self._null_space is not None and c.null_space_gain > 0.0 and phase is Phase.TRACK:
             q = np.asarray(self._joint_state.Eval(context), dtype=float)[: self._n]
             if np.all(np.isfinite(q)):
                 qdot = qdot + self._null_space.null_space_velocity(q, c.null_space_gain)

@@ -73,12 +73,41 @@ def _check_image(image, what: str, size: tuple[int, int] | None) -> np.ndarray:
     return np.array(image.data, copy=True)
 
 
-def _average(frames: list[ImageFeatures]) -> ImageFeatures:
+def _average(frames: list[ImageFeatures], what: str) -> ImageFeatures:
     """Frames taken at rest, averaged (all of them: the caller says they stood still)."""
+    first = frames[0]
+    for i, f in enumerate(frames[1:], start=1):
+        if (f.num_points, f.num_segments) != (first.num_points, first.num_segments):
+            raise ValueError(f"{what}[{i}]: {f.num_points} points and {f.num_segments} segments, "
+                             f"frame 0 has {first.num_points} and {first.num_segments}")
     if len(frames) == 1:
         return frames[0]
     config = FeatureAveragerConfig(max_frames=len(frames), still_rms_px=1e9)
     return average_still_frames(frames[0], tuple(frames[1:]), config)[0]
+
+
+def _image_size(value) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"image_size: expected (width, height) in pixels, got {value!r}") from None
+    if width < 1 or height < 1:
+        raise ValueError(f"image_size: expected positive (width, height), got {value!r}")
+    return width, height
+
+
+def _check_taught(taught: ImageFeatures, method: str, what: str) -> None:
+    """What the task will need from the taught image, checked now rather than in TEACH."""
+    missing = [i for i in range(taught.num_points) if not taught.point_valid[i]]
+    if taught.num_points < 4 or missing:
+        raise ValueError(f"{what}: every plane mark must be seen (at least 4); "
+                         f"{taught.num_points} marks, missing {', '.join(f'P{i}' for i in missing) or 'none'}")
+    if method in FRAME_OF_METHOD:
+        directions = taught.segment_direction[taught.segment_valid]
+        seen = sum(1 for d in np.unique(directions) if np.sum(directions == d) >= 2)
+        if seen < 4:
+            raise ValueError(f"{what}: {method} plans with the infinite homography, which needs the rig's edges: "
+                             f"at least 4 directions seen with 2 parallel edges each, got {seen}")
 
 
 class UncalibratedServo(Diagram):
@@ -196,7 +225,7 @@ class UncalibratedServo(Diagram):
             first = images[0]
             if not isinstance(first, ImageRgba8U):
                 raise TypeError(f"taught_image: expected a pydrake ImageRgba8U, got {type(first).__name__}")
-            size = tuple(image_size) if image_size is not None else (first.width(), first.height())
+            size = _image_size(image_size) if image_size is not None else (first.width(), first.height())
             if target_appearance is None:
                 # Imported here: uvs.models reads its marks into uvs.systems' types.
                 from uvs.models.target_appearance import load_target_appearance
@@ -208,7 +237,7 @@ class UncalibratedServo(Diagram):
             def frames_of(values, what: str) -> list[ImageFeatures]:
                 return [extractor.detect(_check_image(v, f"{what}[{i}]", size)) for i, v in enumerate(values)]
 
-            taught = _average(frames_of(images, "taught_image"))
+            taught = _average(frames_of(images, "taught_image"), "taught_image")
             detector = builder.AddNamedSystem("feature_detector", FeatureDetector(appearance, size, config.detector))
             builder.ExportInput(detector.get_input_port(), "color_image")
             features = detector.GetOutputPort("features")
@@ -218,8 +247,11 @@ class UncalibratedServo(Diagram):
             for i, f in enumerate(given):
                 if not isinstance(f, ImageFeatures):
                     raise TypeError(f"taught_features[{i}]: expected ImageFeatures, got {type(f).__name__}")
-            taught = _average(given)
-            size = tuple(image_size) if image_size is not None else taught.image_size
+            taught = _average(given, "taught_features")
+            size = _image_size(image_size) if image_size is not None else taught.image_size
+            if size != taught.image_size:
+                raise ValueError(f"image_size: {size}, the taught features come from a {taught.image_size} image "
+                                 "(set ImageFeatures.image_size in your detector)")
 
             def frames_of(values, what: str) -> list[ImageFeatures]:
                 out = list(values)
@@ -234,6 +266,7 @@ class UncalibratedServo(Diagram):
             builder.ExportInput(selector.get_input_port(), "features")
             features = None  # the exported input, connected below with ConnectInput
             servo = selector.get_output_port()
+        _check_taught(taught, method, "taught_image" if from_image else "taught_features")
         self._taught = taught
         taught_servo = servo_features(taught)
         num_points, num_servo = taught.num_points, taught_servo.num_points

@@ -58,6 +58,24 @@ def test_bad_arguments_are_refused_naming_them() -> None:
         UncalibratedServo("ibuvs", taught_features=[])
     with pytest.raises(TypeError, match=r"taught_features\[0\]"):
         UncalibratedServo("ibuvs", taught_features=[{"points": []}])
+    # What the task needs from the taught image is checked when the block is built.
+    three = ImageFeatures(points=np.zeros((3, 2)), point_valid=np.ones(3, bool))
+    with pytest.raises(ValueError, match="taught_features: every plane mark must be seen"):
+        UncalibratedServo("ibuvs", taught_features=three)
+    with pytest.raises(ValueError, match="ibuvs-c plans with the infinite homography.* got 0"):
+        UncalibratedServo("ibuvs-c", taught_features=taught)  # points only, no rig edges
+    with pytest.raises(ValueError, match="image_size: .*set ImageFeatures.image_size"):
+        UncalibratedServo("ibuvs", taught_features=taught, image_size=(1280, 720))
+    with pytest.raises(ValueError, match="image_size: expected"):
+        UncalibratedServo("ibuvs", taught_features=taught, image_size=640)
+    with pytest.raises(ValueError, match=r"taught_features\[1\]: 4 points"):
+        UncalibratedServo("ibuvs", taught_features=[taught, ImageFeatures(points=np.zeros((4, 2)),
+                                                                          point_valid=np.ones(4, bool))])
+    # The frames must make a 6-DOF chain from the base to the tool.
+    with pytest.raises(ValueError, match="tool_frame 'tool': must differ"):
+        UncalibratedServo("ibuvs", base_frame="tool", tool_frame="tool", taught_features=taught)
+    with pytest.raises(ValueError, match="tool_frame 'upper_arm_link': .* in 2 of 6 directions"):
+        UncalibratedServo("ibuvs", tool_frame="upper_arm_link", taught_features=taught)
 
 
 def test_the_status_reports_phase_done_and_failure() -> None:
