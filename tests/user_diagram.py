@@ -40,7 +40,7 @@ from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor
 from uvs.diagrams.arm_kinematics import solve_frame_ik
 from uvs.models import model_path
 from uvs.models.target_model import load_target_model
-from uvs.systems import ImageFeatures, ServoConfig, UncalibratedServo
+from uvs.systems import ImageFeatures, ServoConfig, UncalibratedServo, taught_dither_offsets
 
 WIDTH, HEIGHT = 640, 480
 
@@ -211,10 +211,10 @@ def build_user_world(
     return UserWorld(diagram, plant, tool, integrator, q_taught, q_start, X_WF_taught)
 
 
-def taught_view(world: UserWorld):
-    """What the user's camera gives with the arm at the taught pose (a copy)."""
+def taught_view(world: UserWorld, offset: np.ndarray | None = None):
+    """What the user's camera gives with the arm at the taught pose (plus a joint offset; a copy)."""
     context = world.diagram.CreateDefaultContext()
-    world.place_arm(context, world.q_taught)
+    world.place_arm(context, world.q_taught if offset is None else world.q_taught + offset)
     if world.diagram.HasOutputPort("color_image"):
         image = world.diagram.GetOutputPort("color_image").Eval(context)
         kept = ImageRgba8U(image.width(), image.height())
@@ -223,14 +223,20 @@ def taught_view(world: UserWorld):
     return world.diagram.GetOutputPort("features").Eval(context)
 
 
-def servo_loop(world: UserWorld, method: str, arm: Arm = UR10E, config: ServoConfig | None = None):
-    """The user's world and the servo block, connected: (diagram, servo)."""
+def servo_loop(world: UserWorld, method: str, arm: Arm = UR10E, config: ServoConfig | None = None,
+               dither: bool = False):
+    """The user's world and the servo block, connected: (diagram, servo).
+
+    ``dither``: also record the optional frames around the taught pose for REFINE.
+    """
     taught = taught_view(world)
+    frames = ([taught_view(world, offset) for offset in taught_dither_offsets(len(world.q_taught), config)]
+              if dither else None)
     rendered = world.diagram.HasOutputPort("color_image")
     builder = DiagramBuilder()
     w = builder.AddSystem(world.diagram)
     servo = builder.AddSystem(UncalibratedServo(
-        method, arm.model, arm.base_frame, arm.tool_frame, config=config,
+        method, arm.model, arm.base_frame, arm.tool_frame, config=config, taught_dither_frames=frames,
         **(dict(taught_image=taught) if rendered else dict(taught_features=taught)),
     ))
     image = "color_image" if rendered else "features"
