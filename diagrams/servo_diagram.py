@@ -62,22 +62,6 @@ class ServoLoop:
         return self.subsystem("servo_controller")
 
     @property
-    def jacobian_estimator(self):
-        return self.subsystem("jacobian_estimator")
-
-    @property
-    def generator(self):
-        return self.subsystem("trajectory_generator")
-
-    @property
-    def homography_estimator(self):
-        return self.subsystem("homography_estimator")
-
-    @property
-    def detector(self):
-        return self.subsystem("feature_detector") or self.camera
-
-    @property
     def taught_features(self) -> ImageFeatures:
         return self.servo.taught_features
 
