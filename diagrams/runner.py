@@ -166,6 +166,7 @@ def run_servo_task(
     progress: Callable[[str], None] | None = None,
     progress_every_s: float = 1.0,
     camera: str = "rendered",
+    arm: str = "dynamic",
 ) -> RunResult:
     """Builds the closed loop, runs it until the Supervisor stops it, and measures it.
 
@@ -181,9 +182,10 @@ def run_servo_task(
         progress: called with a one-line status now and then (e.g. print).
         progress_every_s: simulated seconds between progress lines.
         camera: "rendered" or "ideal" (the exact-projection stand-in, see build_servo_loop).
+        arm: "dynamic" or "kinematic" (the perfect-tracking stand-in, ideal camera only).
     """
     wall0 = time.perf_counter()
-    loop = build_servo_loop(scenario, method, config, meshcat=meshcat, camera=camera)
+    loop = build_servo_loop(scenario, method, config, meshcat=meshcat, camera=camera, arm=arm)
     context = loop.diagram.CreateDefaultContext()
     loop.simulation.set_arm_positions(context, loop.simulation.start_positions())
     supervisor_context = loop.supervisor.GetMyContextFromRoot(context)
@@ -243,6 +245,7 @@ def run_servo_task(
         "failure": None,
         "phase": status.phase,
         "camera": camera,
+        "arm": arm,
         "robot": scenario.robot.model,
         "num_joints": loop.simulation.num_joints,
     }

@@ -82,7 +82,9 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
     frames (no noise) cost one.
     """
     sim_context = simulation.diagram.CreateDefaultContext()
-    image_port = simulation.diagram.GetOutputPort("color_image")
+    # The arm held still (the kinematic arm's pose is its integrated command).
+    simulation.diagram.GetInputPort("joint_velocity_command").FixValue(sim_context, np.zeros(simulation.num_joints))
+    image_port = simulation.diagram.GetOutputPort("color_image") if simulation.sensor is not None else None
     if camera_system is None:
         def image_at(q: np.ndarray):
             simulation.set_arm_positions(sim_context, q)
@@ -124,7 +126,12 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
 
 
 def build_servo_loop(
-    scenario: Scenario, method: str, config: ServoConfig | None = None, meshcat=None, camera: str = "rendered"
+    scenario: Scenario,
+    method: str,
+    config: ServoConfig | None = None,
+    meshcat=None,
+    camera: str = "rendered",
+    arm: str = "dynamic",
 ) -> ServoLoop:
     """The full closed loop for one scenario and method ("ibuvs", "ibuvs-c", "ibuvs-r").
 
@@ -132,14 +139,20 @@ def build_servo_loop(
         camera: "rendered" (RenderEngineVtk image + FeatureDetector, the product) or
             "ideal" (IdealFeatureCamera: exact projections with the scenario's noise, a
             labelled stand-in for fast studies; the servo systems are the same).
+        arm: "dynamic" (MultibodyPlant + InverseDynamicsController, the product) or
+            "kinematic" (the integrated command is the joint state: the fast
+            stand-in, with ``camera="ideal"`` only). Together, ``camera="ideal",
+            arm="kinematic"`` is the fast mode of studies.
     """
     if camera not in ("rendered", "ideal"):
         raise ValueError(f"camera must be 'rendered' or 'ideal', got {camera!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if arm == "kinematic" and camera != "ideal":
+        raise ValueError("arm: the kinematic stand-in renders nothing; use it with camera 'ideal'")
     config = config or scenario.servo
     period = config.period_s
-    simulation = build_simulation(scenario, meshcat=meshcat, control_period_s=period)
+    simulation = build_simulation(scenario, meshcat=meshcat, control_period_s=period, arm=arm)
     builder = DiagramBuilder()
     sim = builder.AddSystem(simulation.diagram)
     size = (scenario.camera.width, scenario.camera.height)

@@ -1,14 +1,25 @@
-"""The simulated world: a 6-DOF arm with an eye-in-hand camera looking at the target.
+"""The simulated world: an arm with an eye-in-hand camera looking at the target.
 
 Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
 
-  input  ``joint_velocity_command`` (6)  sampled every control period, integrated
+  input  ``joint_velocity_command`` (n)  held between control ticks, integrated
                                           into the desired state of an
                                           InverseDynamicsController
   output ``color_image``   (ImageRgba8U)  what the camera sees (sensor resolution)
-  output ``joint_state``   (12)           [q, v] of the arm
+  output ``joint_state``   (2n)           [q, v] of the arm
   output ``X_WF``, ``X_WC`` (RigidTransform) true tool and camera poses, for metrics
                                           and tests only: the servo must not read them
+
+Two arms stand behind those ports (``arm=``):
+
+- ``"dynamic"`` (the product): a MultibodyPlant stepped at ``simulation.time_step_s``,
+  torque-driven by an InverseDynamicsController tracking the integrated command,
+  rendered by RenderEngineVtk.
+- ``"kinematic"`` (a labelled stand-in for fast studies): the integrated command *is*
+  the joint state (perfect tracking, joint position and speed limits still applied),
+  the frames' poses are the plant's forward kinematics, and there is no scene and no
+  ``color_image`` (use it with the ideal feature camera). The Diagram has discrete
+  state only, so the Simulator steps from control tick to control tick.
 """
 
 from __future__ import annotations
@@ -43,6 +54,9 @@ from uvs.models.target_model import TargetModel, load_target_model
 from uvs.diagrams.frame_pose_sensor import FramePoseSensor
 from uvs.diagrams.image_binning import ImageBinning
 from uvs.diagrams.joint_velocity_integrator import JointVelocityIntegrator
+from uvs.diagrams.kinematic_frame_poses import KinematicFramePoses
+
+ARM_MODELS = ("dynamic", "kinematic")
 
 RENDERER_NAME = "uvs_vtk"
 CAMERA_FRAME = "camera"
@@ -96,14 +110,15 @@ class ArmCameraSimulation:
 
     diagram: Diagram
     plant: MultibodyPlant
-    scene_graph: SceneGraph
+    scene_graph: SceneGraph | None  # None for the kinematic arm
     arm: ModelInstanceIndex
     tool_frame: Frame
     camera_frame: Frame
     integrator: JointVelocityIntegrator
-    sensor: RgbdSensor
+    sensor: RgbdSensor | None  # None for the kinematic arm (no scene)
     scenario: Scenario
     target: TargetModel
+    arm_model: str = "dynamic"  # "dynamic" | "kinematic", see the module's docstring
     _ik_cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -147,9 +162,10 @@ class ArmCameraSimulation:
         Args:
             root_context: the root context of this Diagram or of one containing it.
         """
-        plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
-        self.plant.SetPositions(plant_context, self.arm, q)
-        self.plant.SetVelocities(plant_context, self.arm, np.zeros(self.num_joints))
+        if self.arm_model == "dynamic":
+            plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
+            self.plant.SetPositions(plant_context, self.arm, q)
+            self.plant.SetVelocities(plant_context, self.arm, np.zeros(self.num_joints))
         self.integrator.set_position(self.integrator.GetMyMutableContextFromRoot(root_context), q)
 
 
@@ -158,16 +174,25 @@ def build_simulation(
     target: TargetModel | None = None,
     meshcat=None,
     control_period_s: float = 0.05,
+    arm: str = "dynamic",
 ) -> ArmCameraSimulation:
     """Builds the arm + camera + target simulation Diagram for a scenario.
 
     Args:
         scenario: the task (camera, mount, target placement, plant settings).
         target: the target model (read from ``scenario.target.model`` if None).
-        meshcat: a Meshcat instance to visualise into, or None.
+        meshcat: a Meshcat instance to visualise into, or None (dynamic arm only).
         control_period_s: period at which the velocity command is sampled.
+        arm: "dynamic" (the product) or "kinematic" (the fast stand-in, no
+            ``color_image``); see the module's docstring.
     """
+    if arm not in ARM_MODELS:
+        raise ValueError(f"arm: must be one of {', '.join(ARM_MODELS)}, got {arm!r}")
     target = target or load_target_model(scenario.target.model)
+    if arm == "kinematic":
+        if meshcat is not None:
+            raise ValueError("arm: the kinematic stand-in has no scene to show in Meshcat (use 'dynamic')")
+        return _build_kinematic_simulation(scenario, target, control_period_s)
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(time_step=scenario.simulation.time_step_s), builder
@@ -264,4 +289,37 @@ def build_simulation(
         sensor=sensor,
         scenario=scenario,
         target=target,
+    )
+
+
+def _build_kinematic_simulation(
+    scenario: Scenario, target: TargetModel, control_period_s: float
+) -> ArmCameraSimulation:
+    """The kinematic stand-in: integrator -> joint state -> forward kinematics."""
+    plant = MultibodyPlant(0.0)
+    arm = _add_arm(plant, scenario)
+    tool_body_frame = plant.GetFrameByName(scenario.robot.tool_frame, arm)
+    camera_frame = plant.AddFrame(FixedOffsetFrame(CAMERA_FRAME, tool_body_frame, scenario.X_FC()))
+    plant.Finalize()
+    builder = DiagramBuilder()
+    integrator = builder.AddSystem(
+        JointVelocityIntegrator(
+            plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits(), plant.GetVelocityUpperLimits(),
+            control_period_s,
+        )
+    )
+    integrator.set_name("joint_velocity_integrator")
+    poses = builder.AddSystem(KinematicFramePoses(plant, arm, {"F": tool_body_frame, "C": camera_frame}))
+    poses.set_name("ground_truth_poses (kinematic)")
+    builder.Connect(integrator.get_output_port(), poses.get_input_port())
+    builder.ExportInput(integrator.get_input_port(), "joint_velocity_command")
+    builder.ExportOutput(integrator.get_output_port(), "joint_state")
+    builder.ExportOutput(poses.GetOutputPort("X_WF"), "X_WF")
+    builder.ExportOutput(poses.GetOutputPort("X_WC"), "X_WC")
+    diagram = builder.Build()
+    diagram.set_name("kinematic_arm_simulation (stand-in)")
+    return ArmCameraSimulation(
+        diagram=diagram, plant=plant, scene_graph=None, arm=arm, tool_frame=tool_body_frame,
+        camera_frame=camera_frame, integrator=integrator, sensor=None, scenario=scenario, target=target,
+        arm_model="kinematic",
     )

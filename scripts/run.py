@@ -39,6 +39,12 @@ def add_parser(subparsers) -> None:
         help="rendered: RenderEngineVtk image + feature detector (the product, default); ideal: exact "
              "projections plus the scenario's noise, a labelled stand-in for quick studies (~10x faster)",
     )
+    parser.add_argument(
+        "--arm", choices=("dynamic", "kinematic"), default="dynamic",
+        help="dynamic: MultibodyPlant + inverse-dynamics control (the product, default); kinematic: the "
+             "integrated command is the joint state, a labelled stand-in for fast studies (needs --camera "
+             "ideal; no Meshcat replay). --camera ideal --arm kinematic is the fast mode of 'uvs sweep'",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.set_defaults(func=run)
 
@@ -91,14 +97,17 @@ def summary_line(report: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.arm == "kinematic" and args.camera != "ideal":
+        raise ValueError("--arm kinematic renders nothing: use it with --camera ideal")
     scenario = load_scenario(args.scenario)
     meshcat = None
-    if args.out is not None and not args.no_replay:
+    if args.out is not None and not args.no_replay and args.arm == "dynamic":
         from pydrake.geometry import Meshcat
 
         meshcat = Meshcat()
     progress = None if args.quiet else (lambda line: print(line, flush=True))
-    result = run_servo_task(scenario, args.method, meshcat=meshcat, progress=progress, camera=args.camera)
+    result = run_servo_task(scenario, args.method, meshcat=meshcat, progress=progress, camera=args.camera,
+                            arm=args.arm)
     save_run(result, scenario, args.out, args.json, meshcat)
     print(summary_line(result.report))
     return 0 if result.report["converged"] else 1
