@@ -29,6 +29,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from uvs.systems.immutable import Immutable
+
 from .vision_geometry import estimate_homography
 
 __all__ = [
@@ -58,6 +60,16 @@ def _skew(v: np.ndarray) -> np.ndarray:
     out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
     out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
     return out
+
+
+def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """J_r(phi): exp([phi + dphi]x) = exp([phi]x) exp([J_r(phi) dphi]x) to first order."""
+    phi = np.asarray(phi, dtype=float)
+    theta = float(np.linalg.norm(phi))
+    W = _skew(phi)
+    if theta < 1e-6:
+        return np.eye(3) - 0.5 * W + W @ W / 6.0
+    return np.eye(3) - (1.0 - math.cos(theta)) / theta**2 * W + (theta - math.sin(theta)) / theta**3 * (W @ W)
 
 
 def _invert(X: np.ndarray) -> np.ndarray:
@@ -113,7 +125,7 @@ def point_tool_jacobian(
 
 
 @dataclass(frozen=True)
-class CameraModel:
+class CameraModel(Immutable):
     """Estimated intrinsics, hand-eye transform and point positions.
 
     Attributes:
@@ -172,7 +184,7 @@ class CameraModel:
 
 
 @dataclass(frozen=True)
-class ModelSamples:
+class ModelSamples(Immutable):
     """Tool poses and the pixels seen there.
 
     Attributes:
@@ -423,35 +435,65 @@ class _Problem:
         """d residuals / d parameters in blocks: (S, P, 2, 11) for the shared
         parameters and (S, P, 2, 3) for each point's own (u, v, rho).
 
-        Central differences, grouped: a point's residuals depend only on its
-        own (u, v, rho), so one perturbation of every point's u gives all the
-        u columns at once (17 paired evaluations instead of 11 + 3P).
+        Analytic (a point's residuals depend only on its own (u, v, rho), so the
+        point block is (S, P, 2, 3), not (S, P, 2, 3P)). With the ray
+        m = K^-1 [u, v, 1], the point q = m / rho in the reference camera frame,
+        B_s = R_FC^T A_s R_FC (A_s, b_s: the rotation and translation of T_s), the
+        point in camera s is c = B_s q + R_FC^T (A_s p_FC + b_s - p_FC) and the
+        pixel pi(K c). The rotation is R_FC = R0 exp([d]), so a change dd
+        turns R_FC by w = J_r(d) dd (SO(3)'s right Jacobian) and moves c by
+        ([c]x - B_s [q]x) w. Zero where a point was not seen, like the residuals.
         """
         P = self.P
-        steps = 1e-6 * np.maximum(np.abs(x), 1.0)
-        steps[5:11] = 1e-7
-        steps[11 + 2 * P:] = 1e-6 * np.maximum(np.abs(x[11 + 2 * P:]), 1e-3)
-        S = self.uv.shape[0]
-        Jg = np.zeros((S, P, 2, 11))
-        Jp = np.zeros((S, P, 2, 3))
-        for j in range(11):
-            e = np.zeros_like(x)
-            e[j] = steps[j]
-            Jg[..., j] = (self.residuals(x + e) - self.residuals(x - e)) / (2.0 * steps[j])
-        for g in range(3):
-            sl = slice(11 + g * P, 11 + (g + 1) * P)
-            e = np.zeros_like(x)
-            e[sl] = steps[sl]
-            Jp[..., g] = (self.residuals(x + e) - self.residuals(x - e)) / (2.0 * steps[sl])[None, :, None]
-        return Jg, Jp
+        k, R, p, u, v, rho = self.unpack(x)
+        K = intrinsic_matrix(k)
+        Kinv = np.linalg.inv(K)
+        m = np.stack([u, v, np.ones_like(u)], axis=1) @ Kinv.T  # (P, 3), m_z = 1
+        q = m / rho[:, None]
+        A = self.T[:, :3, :3]
+        B = R.T @ A @ R  # (S, 3, 3)
+        o = (A @ p + self.T[:, :3, 3] - p) @ R  # (S, 3): R^T (A p + b - p)
+        c = q @ np.swapaxes(B, 1, 2) + o[:, None, :]  # (S, P, 3)
+        w = c @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iz = 1.0 / w[..., 2]
+            D = np.zeros(c.shape[:2] + (2, 3))  # d pixel / d w
+            D[..., 0, 0] = D[..., 1, 1] = iz
+            D[..., 0, 2] = -w[..., 0] * iz**2
+            D[..., 1, 2] = -w[..., 1] * iz**2
+        E = D @ K  # d pixel / d c
+        EB = E @ B[:, None]  # d pixel / d q, (S, P, 2, 3)
+        S = c.shape[0]
+        Jg = np.empty((S, P, 2, 11))
+        # Intrinsics through the projection w = K c ...
+        Jg[..., 0] = D[..., 0] * c[..., None, 0]
+        Jg[..., 1] = D[..., 1] * c[..., None, 1]
+        Jg[..., 2] = D[..., 0] * c[..., None, 2]
+        Jg[..., 3] = D[..., 1] * c[..., None, 2]
+        Jg[..., 4] = D[..., 0] * c[..., None, 1]
+        # ... and through the ray: dq = -K^-1 (dK m) / rho, for (fx, fy, cx, cy, skew).
+        col0, col1 = Kinv[:, 0], Kinv[:, 1]
+        scale = np.stack([m[:, 0], m[:, 1], np.ones(P), np.ones(P), m[:, 1]], axis=1) / rho[:, None]  # (P, 5)
+        dq = -np.where(np.array([True, False, True, False, True])[None, None, :], col0[None, :, None],
+                       col1[None, :, None]) * scale[:, None, :]  # (P, 3, 5)
+        Jg[..., :5] += EB @ dq[None]
+        # Rotation: e^T [c]x = (e x c)^T for each row e of E (and of EB with q).
+        Jr = _so3_right_jacobian(x[5:8])
+        Jg[..., 5:8] = (np.cross(E, c[:, :, None, :]) - np.cross(EB, q[None, :, None, :])) @ Jr
+        Jg[..., 8:11] = E @ (R.T @ A - R.T)[:, None]
+        dq_point = np.stack([np.broadcast_to(col0, (P, 3)), np.broadcast_to(col1, (P, 3)), -q], axis=2)
+        Jp = EB @ (dq_point / rho[:, None, None])[None]  # (S, P, 2, 3)
+        mask = self.mask[..., None]
+        return np.where(mask, Jg, 0.0), np.where(mask, Jp, 0.0)
 
     def normal_equations(
         self, Jg: np.ndarray, Jp: np.ndarray, r: np.ndarray, w: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """(J^T W J, J^T W r) of the weighted problem, assembled from the blocks.
 
-        The point blocks are block diagonal, so the products are small
-        contractions (no large matrix product: OpenBLAS threads on a busy
+        The point blocks are block diagonal, so the products are small: the
+        shared block is one (11 x 2SP) (2SP x 11) product, the point blocks are
+        batched per point (no large matrix product: OpenBLAS threads on a busy
         machine made those 5-10x slower than the whole fit should take).
         """
         P = self.P
@@ -459,9 +501,10 @@ class _Problem:
         Wg = Jg * w[:, :, None, None]
         Wp = Jp * w[:, :, None, None]
         A = np.zeros((n, n))
-        A[:11, :11] = np.einsum("spak,spal->kl", Wg, Jg)
-        gp = np.einsum("spak,spal->kpl", Wg, Jp)  # (11, P, 3)
-        pp = np.einsum("spak,spal->pkl", Wp, Jp)  # (P, 3, 3)
+        A[:11, :11] = Wg.reshape(-1, 11).T @ Jg.reshape(-1, 11)
+        Jp_points = Jp.transpose(1, 0, 2, 3).reshape(P, -1, 3)  # (P, 2S, 3)
+        gp = (Wg.transpose(1, 3, 0, 2).reshape(P, 11, -1) @ Jp_points).transpose(1, 0, 2)  # (11, P, 3)
+        pp = Wp.transpose(1, 3, 0, 2).reshape(P, 3, -1) @ Jp_points  # (P, 3, 3)
         idx = 11 + np.arange(3)[:, None] * P + np.arange(P)[None, :]  # (3, P): column of (component, point)
         A[:11, idx.T.reshape(-1)] = gp.reshape(11, 3 * P)
         A[idx.T.reshape(-1), :11] = gp.reshape(11, 3 * P).T
@@ -469,7 +512,7 @@ class _Problem:
             for d in range(3):
                 A[idx[c], idx[d]] = pp[:, c, d]
         g = np.zeros(n)
-        g[:11] = np.einsum("spak,spa->k", Wg, r)
+        g[:11] = Wg.reshape(-1, 11).T @ r.reshape(-1)
         g[idx.T.reshape(-1)] = np.einsum("spak,spa->pk", Wp, r).reshape(-1)
         return A, g
 

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from uvs.systems.immutable import Immutable
+
 
 @dataclass(frozen=True)
 class MarkAppearance:
@@ -25,7 +27,7 @@ class MarkAppearance:
 
 
 @dataclass(frozen=True)
-class ImageFeatures:
+class ImageFeatures(Immutable):
     """Features detected in one image, in a fixed identity order.
 
     Identity is the index: row i of ``points`` is always plane mark i, and

@@ -36,6 +36,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
+from .immutable import Immutable
 from .camera_model import CameraModel, ModelSamples, fit_camera_model, initial_camera_model
 from .features import ImageFeatures, empty_features
 from .phase import Phase
@@ -66,6 +67,7 @@ __all__ = [
     "broyden_update",
     "add_model_sample",
     "condition_covariance",
+    "refit_wanted",
     "kalman_update",
     "rls_update",
     "solve_probe_sums",
@@ -113,6 +115,13 @@ class JacobianEstimatorConfig:
         model_refit_period_s: method "model": refit (warm-started) at most
             this often while the arm moves after the probe; 0 fits only at
             the end of the probe.
+        model_refit_growth: a refit is due when the sample set has grown by
+            this fraction since the last fit (more data sharpens the model:
+            the fits thin out as the set grows) ...
+        model_refit_tolerance_px: ... or when the model reprojects the
+            samples added since with an RMS above max(this, 1.5 x the last
+            fit's RMS): a model that still explains what the camera sees is
+            kept as it is (with exact features a refit then changes nothing).
         model_max_rms_px: a fit with a larger reprojection RMS is poor: J
             falls back to the batch + Broyden estimate.
         model_loss_scale_px: scale of the fit's robust (soft-L1) loss.
@@ -137,6 +146,8 @@ class JacobianEstimatorConfig:
     max_covariance: float = DEFAULT_MAX_COVARIANCE
     max_condition: float = DEFAULT_MAX_CONDITION
     model_refit_period_s: float = 0.5
+    model_refit_growth: float = 0.5
+    model_refit_tolerance_px: float = 0.1
     model_max_rms_px: float = 1.5
     model_loss_scale_px: float = 0.5
     model_sample_step: float = 1e-3
@@ -171,7 +182,7 @@ class JacobianEstimatorConfig:
             value = getattr(self, name)
             if not (value >= 0.0 and math.isfinite(value)):
                 raise ValueError(f"{name}: must be finite and >= 0, got {value}")
-        for name in ("model_max_rms_px", "model_loss_scale_px"):
+        for name in ("model_max_rms_px", "model_loss_scale_px", "model_refit_growth", "model_refit_tolerance_px"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
                 raise ValueError(f"{name}: must be finite and positive, got {value}")
@@ -265,7 +276,7 @@ class JacobianEstimate:
 
 
 @dataclass(frozen=True)
-class _EstimatorState:
+class _EstimatorState(Immutable):
     """Everything the estimator remembers, kept in the Context (abstract state).
 
     Attributes:
@@ -299,7 +310,7 @@ class _EstimatorState:
 
 
 @dataclass(frozen=True)
-class _ModelState:
+class _ModelState(Immutable):
     """The camera model's part of the estimator state (method "model").
 
     Attributes:
@@ -311,6 +322,7 @@ class _ModelState:
         rms_px, observations, condition, fit_samples: the latest fit's quality.
         fits: fits so far.
         last_fit_time: s, when the latest fit ran (-inf: never).
+        last_check_time: s, when :func:`refit_wanted` was last asked.
         new_samples: samples added since it.
         q0: joint positions of the first sample (the probe's start).
     """
@@ -326,6 +338,7 @@ class _ModelState:
     fit_samples: int = 0
     fits: int = 0
     last_fit_time: float = -math.inf
+    last_check_time: float = -math.inf
     new_samples: int = 0
     q0: np.ndarray | None = None
 
@@ -382,6 +395,44 @@ def add_model_sample(
         keep_mask[drop] = False
         X, P, V, perm = X[keep_mask], P[keep_mask], V[keep_mask], perm[keep_mask]
     return ModelSamples(X, P, V), perm, True
+
+
+def refit_wanted(
+    model: CameraModel,
+    samples: ModelSamples,
+    new_samples: int,
+    fit_samples: int,
+    fit_rms_px: float,
+    *,
+    growth: float,
+    tolerance_px: float,
+) -> bool:
+    """Whether a camera model should be refitted to a grown sample set.
+
+    Yes when the set has grown by ``growth`` (a fraction) since the fit
+    (``fit_samples`` samples then, ``new_samples`` added since), or when the
+    model reprojects the newest ``new_samples`` samples with an RMS above
+    max(``tolerance_px``, 1.5 ``fit_rms_px``): the scene is static, so a model
+    that still explains what the camera sees needs no refit.
+    """
+    if new_samples <= 0:
+        return False
+    if samples.num_samples >= (1.0 + growth) * max(fit_samples, 1):
+        return True
+    if not math.isfinite(fit_rms_px):
+        return True
+    first = max(samples.num_samples - new_samples, 0)
+    X_WC = samples.X_WF[first:] @ model.X_FC
+    R, p = X_WC[:, :3, :3], X_WC[:, :3, 3]
+    p_C = (model.p_W[None] - p[:, None, :]) @ R  # (k, N, 3): R_WC^T (p_W - p_WC) per sample
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvw = p_C @ model.K.T
+        predicted = uvw[..., :2] / uvw[..., 2:3]
+    seen = samples.valid[first:] & model.point_ok[None] & (p_C[..., 2] > 0)
+    errors = np.sum((predicted - samples.uv[first:]) ** 2, axis=2)[seen]
+    if errors.size == 0 or not np.all(np.isfinite(errors)):
+        return True
+    return bool(math.sqrt(float(np.mean(errors))) > max(tolerance_px, 1.5 * fit_rms_px))
 
 
 def _feature_vector(features: ImageFeatures, num_points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -446,9 +497,12 @@ class JacobianEstimator(LeafSystem):
     - first update after a PROBE phase: a camera model is initialised from
       the probe's batch Jacobian (:func:`initial_camera_model`) and fitted to
       the probe's samples (:func:`fit_camera_model`);
-    - afterwards, at most every ``model_refit_period_s`` and only when new
-      samples came in: a warm-started refit over all samples kept (the
-      calibration rotations and the servo motion sharpen it).
+    - afterwards, at most every ``model_refit_period_s``, when new samples
+      came in and either the set has grown by ``model_refit_growth`` since
+      the last fit or the model no longer reprojects the new samples within
+      ``model_refit_tolerance_px`` (:func:`refit_wanted`): a warm-started
+      refit over all samples kept (the calibration rotations and the servo
+      motion sharpen it).
 
     J comes from the model whenever the latest fit is good, from the
     recursive estimate otherwise (``source`` and ``model_status`` say which
@@ -704,11 +758,14 @@ class JacobianEstimator(LeafSystem):
             and ms.new_samples > 0
             and active
             and phase not in _FROZEN_PHASES + (Phase.PROBE,)
-            and t - ms.last_fit_time >= c.model_refit_period_s - 1e-9
+            and t - max(ms.last_fit_time, ms.last_check_time) >= c.model_refit_period_s - 1e-9
         )
-        if due:
+        if not due:
+            return ms
+        if refit_wanted(ms.model, ms.samples, ms.new_samples, ms.fit_samples, ms.rms_px,
+                        growth=c.model_refit_growth, tolerance_px=c.model_refit_tolerance_px):
             return self._fit(ms, ms.model, t, c.model_refit_iterations)
-        return ms
+        return replace(ms, last_check_time=t)
 
     def _fit(self, ms: _ModelState, initial: CameraModel, t: float, iterations: int) -> _ModelState:
         c = self._config

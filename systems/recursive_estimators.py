@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uvs.systems.immutable import Immutable
+
 __all__ = [
     "DEFAULT_MAX_CONDITION",
     "DEFAULT_MAX_COVARIANCE",
@@ -58,7 +60,7 @@ def _as_pairs(
 
 
 @dataclass(frozen=True)
-class ProbeSums:
+class ProbeSums(Immutable):
     """Per-row sufficient statistics of the probe's least-squares problem.
 
     For feature row r the fit is J[r] = argmin sum_k (dy[k, r] - J[r] du[k])^2

@@ -21,6 +21,8 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from uvs.systems.immutable import Immutable
+
 from .features import ImageFeatures, empty_features
 from .jacobian_estimator import JacobianEstimate
 from .phase import Phase
@@ -275,7 +277,7 @@ def filter_error(previous: np.ndarray | None, error: np.ndarray, alpha: float) -
 
 
 @dataclass(frozen=True)
-class _FilterState:
+class _FilterState(Immutable):
     """The low-pass feature error of the last control period and the phase it belongs to."""
 
     phase: int = -1

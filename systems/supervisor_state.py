@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 from pydrake.math import RigidTransform
 
+from uvs.systems.immutable import Immutable
+
 from uvs.systems.features import ImageFeatures
 from uvs.systems.phase import Phase
 
@@ -141,7 +143,7 @@ class SupervisorConfig:
 
 
 @dataclass(frozen=True)
-class Motion:
+class Motion(Immutable):
     """A motion the Supervisor commands itself (probe, calibration, return).
 
     kind: "hold" (zero velocity), "probe" (joint ``joint`` goes out by
@@ -162,7 +164,7 @@ class Motion:
 
 
 @dataclass(frozen=True)
-class SupervisorState:
+class SupervisorState(Immutable):
     """Everything the Supervisor remembers (kept in the Context)."""
 
     phase: Phase = Phase.TEACH

@@ -15,6 +15,8 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from uvs.systems.immutable import Immutable
+
 from .features import ImageFeatures, empty_features
 from .vision_geometry import DEFAULT_MAX_ROTATION_DEG, ImageTrajectoryPlan, make_trajectory_plan, max_image_speed
 from uvs.systems.ports import TypedInputPort
@@ -136,7 +138,7 @@ class PlanStatus:
 
 
 @dataclass(frozen=True)
-class _GeneratorState:
+class _GeneratorState(Immutable):
     """The frozen plan, kept in the Context's abstract state."""
 
     last_request: float = 0.0

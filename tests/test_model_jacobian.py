@@ -34,6 +34,7 @@ from uvs.systems.jacobian_estimator import (
     JacobianEstimatorConfig,
     add_model_sample,
     batch_jacobian,
+    refit_wanted,
 )
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import RobotKinematics, twist_between
@@ -214,6 +215,39 @@ def test_point_tool_jacobian_marks_points_behind_the_camera():
     assert np.all(np.isfinite(L[:2])) and np.all(np.isnan(L[2:]))
 
 
+def test_fit_jacobian_is_the_derivative_of_the_reprojection_residuals(world):
+    """The fit's analytic blocks equal central differences of its residuals, away
+    from the initial guess (a turned mount, a skew, points unseen in some samples)."""
+    from uvs.systems.camera_model import _Problem
+
+    samples = observe(world, probe_path(), 0.0)
+    valid = samples.valid.copy()
+    valid[3, 1] = valid[5, 4] = False
+    samples = ModelSamples(samples.X_WF, samples.uv, valid)
+    points = np.ones(samples.num_points, dtype=bool)
+    problem = _Problem(samples, points, Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix())
+    rng = np.random.default_rng(7)
+    P = problem.P
+    x = np.concatenate([
+        [310.0, 295.0, 322.0, 238.0, 1.5], [0.3, -0.2, 0.4], [0.01, -0.02, 0.05],
+        rng.uniform(200, 440, P), rng.uniform(150, 330, P), rng.uniform(1.5, 3.0, P),
+    ])
+    Jg, Jp = problem.jacobian(x)
+    h = 1e-6 * np.maximum(np.abs(x), 1e-2)
+    numeric = np.zeros(problem.residuals(x).shape + (x.size,))
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e[j] = h[j]
+        numeric[..., j] = (problem.residuals(x + e) - problem.residuals(x - e)) / (2 * h[j])
+    np.testing.assert_allclose(Jg, numeric[..., :11], rtol=1e-5, atol=1e-4)
+    for g in range(3):
+        own = numeric[..., 11 + g * P: 11 + (g + 1) * P]  # (S, P, 2, P): d r_i / d param_j
+        np.testing.assert_allclose(Jp[..., g], np.einsum("spap->spa", own), rtol=1e-5, atol=1e-4)
+        off_diagonal = own * (1 - np.eye(P))[None, :, None, :]
+        assert np.abs(off_diagonal).max() == 0.0
+    assert np.all(Jg[3, 1] == 0.0) and np.all(Jp[5, 4] == 0.0)
+
+
 # --------------------------------------------------------------------------
 # Initialisation and fit, pure
 
@@ -356,6 +390,26 @@ def test_too_few_points_fail_with_a_reason(world):
     assert model is None and "3 points" in reason
 
 
+def test_refit_is_wanted_when_the_set_grew_or_the_model_no_longer_explains_it(world):
+    """No refit while the model reprojects the new samples within tolerance; one
+    when the set has grown by half, or when the camera moved on its mount (the
+    model is wrong, however few the new samples)."""
+    samples = observe(world, probe_path(), 0.0)
+    L, ok = probe_jacobian(world.kin, samples)
+    initial, _ = initial_camera_model(L, samples.uv[0], ok, samples.X_WF[0], syn.IMAGE_SIZE)
+    fit = fit_camera_model(samples, initial)
+    assert fit.ok
+    S = samples.num_samples
+    kw = dict(growth=0.5, tolerance_px=0.1)
+    assert not refit_wanted(fit.model, samples, 5, S - 5, fit.rms_px, **kw)
+    assert not refit_wanted(fit.model, samples, 0, S, fit.rms_px, **kw)
+    assert refit_wanted(fit.model, samples, S // 3 + 1, S - S // 3 - 1, fit.rms_px, **kw)  # grew by half
+    moved = np.array(fit.model.X_FC)
+    moved[:3, 3] += [0.01, 0.0, 0.0]  # 1 cm off: pixels move by several px
+    wrong = CameraModel(fit.model.intrinsics, moved, fit.model.p_W, fit.model.point_ok)
+    assert refit_wanted(wrong, samples, 5, S - 5, fit.rms_px, **kw)
+
+
 def test_add_model_sample_skips_small_steps_and_thins_keeping_the_probe():
     N = 2
     empty = ModelSamples(np.zeros((0, 4, 4)), np.zeros((0, N, 2)), np.zeros((0, N), bool))
@@ -479,7 +533,8 @@ def test_estimator_model_method_in_a_loop(world, space):
     simulator.AdvanceTo(PROBE_END + 2.4)  # the sweep done
     late = estimate(simulator, est)
     q = scripted_q(simulator.get_context().get_time())
-    assert late.source == "model" and late.model_fits >= 4 and late.model_samples > after.model_samples
+    # Refits as the set grows by half (40+ -> 60+ -> 90+ samples), not every period.
+    assert late.source == "model" and 2 <= late.model_fits <= 6 and late.model_samples > after.model_samples
     J_true = world.J(q)
     assert rel(late.J, J_true) < 0.01, rel(late.J, J_true)
     np.testing.assert_allclose(late.singular_values[-2:], np.linalg.svd(J_true, compute_uv=False)[-2:], rtol=0.03)
