@@ -17,11 +17,12 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    from uvs import bench, demo, render, run
+    from uvs import bench, demo, render, run, sweep
 
     render.add_parser(subparsers)
     run.add_parser(subparsers)
     demo.add_parser(subparsers)
+    sweep.add_parser(subparsers)
     bench.add_parser(subparsers)
     return parser
 

@@ -1,0 +1,180 @@
+"""uvs sweep on a real dask.distributed cluster: a scheduler and workers started as
+separate processes on 127.0.0.1 (no mock), the rows against direct runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from uvs.diagrams.config_io import ConfigError
+from uvs.diagrams.runner import run_servo_task
+from uvs.diagrams.scenario import scenario_from_mapping
+from uvs.diagrams.sweep import WORKER_DIED, failure_reason, read_results, run_sweep, summarize
+from uvs.diagrams.sweep_spec import spec_from_mapping, study_cases
+
+SPEC = {
+    "name": "t",
+    "methods": ["ibuvs-c"],
+    "base": "case1",
+    "samples": 2,
+    "seed": 5,
+    "admissible_only": False,
+    "vary": {
+        "start_rotation": {"axis": "optical", "angle_deg": {"uniform": [-60, 60]}, "tilt_deg": {"uniform": [0, 10]}},
+        "start_translation": {"length_m": {"uniform": [0.05, 0.15]}},
+        "camera": {"focal_px": {"uniform": [260, 320]}},
+    },
+}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Cluster:
+    """`dask scheduler` and `dask worker` processes, as a user starts them."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.port = _free_port()
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self.env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="1", OPENBLAS_NUM_THREADS="1")
+        self.tmp = tmp
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
+             str(self.port), "--no-dashboard"],
+            env=self.env, stdout=subprocess.DEVNULL, stderr=(tmp / "scheduler.log").open("w"),
+        )
+        self.workers: list[subprocess.Popen] = []
+
+    def start_worker(self) -> subprocess.Popen:
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", self.address, "--nthreads", "1", "--nworkers", "1",
+             "--no-dashboard", "--no-nanny", "--host", "127.0.0.1"],
+            env=self.env, stdout=subprocess.DEVNULL, stderr=(self.tmp / f"worker{len(self.workers)}.log").open("w"),
+        )
+        self.workers.append(worker)
+        return worker
+
+    def wait_for_workers(self, n: int, timeout_s: float = 60.0) -> None:
+        from dask.distributed import Client
+
+        with Client(self.address, timeout="30s") as client:
+            client.wait_for_workers(n, timeout=timeout_s)
+
+    def close(self) -> None:
+        for p in [*self.workers, self.scheduler]:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in [*self.workers, self.scheduler]:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    c = Cluster(tmp_path)
+    c.start_worker()
+    try:
+        c.wait_for_workers(1)
+        yield c
+    finally:
+        c.close()
+
+
+def test_a_sweep_through_a_real_scheduler_and_worker_matches_direct_runs(cluster, tmp_path):
+    """Each row is what the same run gives in this process (ground truth from the
+    simulator); results.csv is complete and loadable; --resume runs nothing again;
+    an --out that holds results is refused before any run."""
+    spec = spec_from_mapping(SPEC)
+    out = tmp_path / "out"
+    seen: list[tuple[int, int]] = []
+    outcome = run_sweep(spec, out, scheduler=cluster.address, on_row=lambda row, done, total: seen.append((done, total)))
+    assert outcome.interrupted is None and seen[-1] == (2, 2)
+    rows = {r["scenario"]: r for r in read_results(out / "results.csv")}
+    assert set(rows) == {"t_0000", "t_0001"}
+    cases, _ = study_cases(spec)
+    for case in cases:
+        direct = run_servo_task(scenario_from_mapping(case.scenario, name=case.name), "ibuvs-c", camera="ideal",
+                                arm="kinematic").report
+        row = rows[case.name]
+        assert row["status"] == ("converged" if direct["converged"] else "failed")
+        assert row["camera"] == "ideal" and row["arm"] == "kinematic" and int(row["worker"]) != os.getpid()
+        for key in ("ee_path_ratio", "camera_path_ratio", "final_translation_error_m", "sim_time_s"):
+            assert row[key] == pytest.approx(direct[key], rel=1e-9), key
+        assert row["start_rotation_deg"] > 0 and 0.05 <= row["start_translation_m"] <= 0.15
+        assert 260 <= row["vary.focal_px"] <= 320
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["methods"]["ibuvs-c"]["runs"] == 2
+    assert "| ibuvs-c | 2 |" in (out / "summary.md").read_text()
+    with (out / "results.csv").open() as fh:
+        header = next(csv.reader(fh))
+    assert header[:4] == ["scenario", "method", "status", "failure"]
+
+    again = run_sweep(spec, out, scheduler=cluster.address, resume=True)
+    assert len(again.rows) == 2 and again.meta["runs_done"] == 2
+    with pytest.raises(ConfigError, match="--out .* holds a results.csv already"):
+        run_sweep(spec, out, scheduler=cluster.address)
+    with pytest.raises(ConfigError, match="another study"):
+        run_sweep(spec_from_mapping(dict(SPEC, seed=6)), out, scheduler=cluster.address, resume=True)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_loses_only_its_run(cluster, tmp_path):
+    """Killed once, the run is retried on a new worker and converges; killed twice,
+    it is a failed row 'worker died' and the sweep goes on to the end."""
+    spec = spec_from_mapping(dict(SPEC, samples=1))
+    from dask.distributed import Client
+
+    def sweep_with_kills(kills: int, out: Path) -> list[dict]:
+        result: dict = {}
+        thread = threading.Thread(target=lambda: result.update(o=run_sweep(spec, out, scheduler=cluster.address)))
+        with Client(cluster.address, timeout="30s") as client:
+            thread.start()
+            for _ in range(kills):
+                deadline = time.monotonic() + 60
+                while not any(client.processing().values()):
+                    assert time.monotonic() < deadline, "no task started"
+                    time.sleep(0.05)
+                time.sleep(0.3)  # inside the run
+                victim = next(w for w in cluster.workers if w.poll() is None)
+                victim.kill()
+                victim.wait()
+                cluster.start_worker()
+                client.wait_for_workers(1, timeout=60)
+            thread.join(timeout=180)
+        assert not thread.is_alive()
+        return result["o"].rows
+
+    rows = sweep_with_kills(1, tmp_path / "once")
+    assert [r["status"] for r in rows] == ["converged"]
+    rows = sweep_with_kills(2, tmp_path / "twice")
+    assert [(r["status"], r["failure"]) for r in rows] == [("failed", WORKER_DIED)]
+
+
+def test_failures_group_by_cause_and_the_summary_counts_them():
+    rows = [
+        {"method": "ibuvs", "status": "failed", "failure": "Jacobian singular (condition number 1.18e+05 > 10000)"},
+        {"method": "ibuvs", "status": "failed", "failure": "Jacobian singular (condition number 2.5e+04 > 10000)"},
+        {"method": "ibuvs", "status": "converged", "ee_path_ratio": 2.0, "ee_rotation_ratio": 1.0,
+         "camera_path_ratio": 1.5, "camera_rotation_ratio": 1.0, "final_translation_error_m": 1e-4, "wall_time_s": 1.0},
+        {"method": "ibuvs", "status": "refused", "failure": "scenario: features out of view"},
+    ]
+    s = summarize(rows, ["ibuvs"])["ibuvs"]
+    assert (s["runs"], s["converged"], s["failed"], s["refused"]) == (4, 1, 2, 1)
+    assert s["failed_by_reason"] == {"Jacobian singular": 2}
+    assert s["convergence_rate"] == pytest.approx(1 / 3)
+    assert failure_reason("feature left the image: P3 at t=3.2 s") == "feature left the image: P# at t=# s"

@@ -1,0 +1,136 @@
+"""The sweep SPEC: validation naming the field, and the draws it describes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from uvs.diagrams.config_io import ConfigError
+from uvs.diagrams.scenario import load_scenario, scenario_from_mapping
+from uvs.diagrams.sweep_spec import load_spec, spec_from_mapping, study_cases
+from uvs.diagrams.views import check_views
+
+DRAWN = {
+    "methods": ["ibuvs", "ibuvs-r"],
+    "base": "case1",
+    "samples": 6,
+    "seed": 11,
+    "vary": {
+        "start_rotation": {"axis": "optical", "angle_deg": {"uniform": [-170, 170]}, "tilt_deg": {"uniform": [0, 25]}},
+        "start_translation": {"length_m": {"uniform": [0.0, 0.3]}},
+        "camera": {"focal_px": {"uniform": [240, 340]}, "aspect": {"uniform": [0.97, 1.03]},
+                   "principal_offset_px": {"uniform": [-15, 15]}},
+        "hand_eye": {"offset_m": {"uniform": [-0.03, 0.03]}, "rotation_deg": {"uniform": [-10, 10]}},
+    },
+}
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"methods": ["ibuvs", "pbvs"]}, "methods[1]"),
+        ({"methods": []}, "methods"),
+        ({"samples": 0}, "samples"),
+        ({"samples": "many"}, "samples"),
+        ({"seed": -1}, "seed"),
+        ({"admissible_only": "yes"}, "admissible_only"),
+        ({"colour": "red"}, "colour"),
+        ({"base": "no_such_scenario"}, "base"),
+        ({"vary": {"start_rotation": {"angle_deg": {"uniform": [10, 5]}}}}, "vary.start_rotation.angle_deg.uniform"),
+        ({"vary": {"start_rotation": {"angle": 3}}}, "vary.start_rotation.angle"),
+        ({"vary": {"start_rotation": {"axis": "sideways"}}}, "vary.start_rotation.axis"),
+        ({"vary": {"camera": {"focal_px": {"gamma": [1, 2]}}}}, "vary.camera.focal_px"),
+        ({"vary": {"camera": {"focal_px": {"uniform": [-10, 300]}}}}, "vary.camera.focal_px"),
+        ({"vary": {"camera": {"focal_px": [300, "wide"]}}}, "vary.camera.focal_px[1]"),
+        ({"vary": {"feature_noise_px": {"uniform": [-1, 1]}}}, "vary.feature_noise_px"),
+        ({"vary": {"lighting": 3}}, "vary.lighting"),
+        ({"vary": {"start_translation": {"length_m": {"normal": [0.1, -1]}}}}, "vary.start_translation.length_m.normal"),
+        ({"scenarios": ["case1"]}, "base"),
+    ],
+)
+def test_bad_specs_are_refused_naming_the_field(change, field):
+    data = dict(DRAWN, **change)
+    with pytest.raises(ConfigError) as err:
+        spec_from_mapping(data)
+    assert str(err.value).startswith(field), str(err.value)
+
+
+def test_a_spec_file_that_is_a_folder_or_missing_or_not_yaml_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="is a folder"):
+        load_spec(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        load_spec(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("methods: [ibuvs\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_spec(bad)
+
+
+def test_draws_follow_the_description_and_are_admissible():
+    """Each drawn start: rotation angle within the range about the drawn camera's
+    optical axis (up to the tilt), translation within 0.3 m, f within [240, 340];
+    every case admissible (its views hold every mark); the same seed, the same
+    study; another seed, another one."""
+    spec = spec_from_mapping(DRAWN)
+    cases, redraws = study_cases(spec)
+    assert len(cases) == 6 and redraws >= 0
+    for case in cases:
+        scenario = scenario_from_mapping(case.scenario, name=case.name)
+        check_views(scenario)  # raises if a mark is missed
+        assert case.refused is None
+        p = case.params
+        assert 240 <= p["focal_px"] <= 340 and 0 <= p["rotation_tilt_deg"] <= 25
+        fx, fy = scenario.camera.focal_px
+        assert fx == pytest.approx(p["focal_px"], abs=1e-3) and fy / fx == pytest.approx(p["aspect"], abs=1e-4)
+        R = Rotation.from_rotvec(np.radians(scenario.initial_offset.rotvec_deg))
+        axis = scenario.X_FC().rotation().matrix()[:, 2]
+        turned = R.inv() * Rotation.from_rotvec(np.radians(p["rotation_angle_deg"]) * axis)
+        assert np.degrees(turned.magnitude()) == pytest.approx(p["rotation_tilt_deg"], abs=1e-3)
+        assert np.linalg.norm(scenario.initial_offset.xyz_mm) / 1000 == pytest.approx(p["translation_length_m"], abs=1e-5)
+        assert np.linalg.norm(scenario.initial_offset.xyz_mm) <= 300.0 + 1e-6
+    again, _ = study_cases(spec)
+    assert [c.scenario for c in again] == [c.scenario for c in cases]
+    other, _ = study_cases(spec_from_mapping(dict(DRAWN, seed=12)))
+    assert [c.scenario for c in other] != [c.scenario for c in cases]
+
+
+def test_a_grid_runs_every_draw_at_each_value_on_the_same_start():
+    spec = spec_from_mapping(dict(DRAWN, samples=2, vary=dict(DRAWN["vary"], feature_noise_px=[0.0, 0.5])))
+    cases, _ = study_cases(spec)
+    assert [c.name for c in cases] == ["sweep_0000_g0", "sweep_0000_g1", "sweep_0001_g0", "sweep_0001_g1"]
+    for a, b in (cases[0:2], cases[2:4]):
+        assert a.scenario["feature_noise_px"] == 0.0 and b.scenario["feature_noise_px"] == 0.5
+        assert a.scenario["initial_offset"] == b.scenario["initial_offset"]
+        assert a.scenario["camera"] == b.scenario["camera"] and a.scenario["seed"] == b.scenario["seed"]
+
+
+def test_without_admissible_only_an_inadmissible_draw_is_a_refused_case():
+    # Tilting the camera 40-80 deg about a random axis turns the target out of view often.
+    data = dict(DRAWN, samples=12, admissible_only=False,
+                vary={"start_rotation": {"axis": "random", "angle_deg": {"uniform": [40, 80]}}})
+    cases, redraws = study_cases(spec_from_mapping(data))
+    assert redraws == 0 and len(cases) == 12
+    refused = [c for c in cases if c.refused]
+    assert refused and all("out of view" in c.refused for c in refused)
+    with pytest.raises(ConfigError, match="not admissible after 3 redraws"):
+        study_cases(spec_from_mapping(dict(data, admissible_only=True, max_redraws=3,
+                                           vary={"start_translation": {"length_m": 1.5, "direction": [1, 0, 0]}})))
+
+
+def test_listed_scenarios_resolve_relative_to_the_spec_with_globs(tmp_path):
+    starts = tmp_path / "starts"
+    starts.mkdir()
+    for i, angle in enumerate((10.0, 20.0)):
+        (starts / f"s{i}.yaml").write_text(yaml.safe_dump({"initial_offset": {"rotvec_deg": [0.0, 0.0, angle]}}))
+    spec_file = tmp_path / "study.yaml"
+    spec_file.write_text(yaml.safe_dump({"methods": ["ibuvs-c"], "scenarios": ["starts/*.yaml", "case2"]}))
+    spec = load_spec(spec_file)
+    assert spec.name == "study" and len(spec.scenarios) == 3
+    cases, _ = study_cases(spec)
+    assert [c.scenario["initial_offset"]["rotvec_deg"][2] for c in cases[:2]] == [10.0, 20.0]
+    assert cases[2].scenario["initial_offset"] == load_scenario("case2").to_mapping()["initial_offset"]
+    spec_file.write_text(yaml.safe_dump({"scenarios": ["missing/*.yaml"]}))
+    with pytest.raises(ConfigError, match=r"scenarios\[0\]: 'missing/\*.yaml' matches no file"):
+        load_spec(spec_file)
