@@ -18,6 +18,7 @@ import dataclasses
 import json
 import statistics
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -153,6 +154,126 @@ def bench_full_loop(scenario: Scenario, method: str, seconds: float) -> dict:
     }
 
 
+class SystemSampler:
+    """Samples the main thread's stack every ``interval_s`` and counts, per servo
+    system, the samples whose innermost system frame is one of that system's
+    methods (the cost of a system, exclusive of the systems it evaluates).
+
+    A statistical profiler (like py-spy, in process): Drake's C++ between the
+    Python callbacks counts as "simulator (C++), loggers, other".
+    """
+
+    def __init__(self, systems: dict, interval_s: float = 0.0005) -> None:
+        self._by_id: dict[int, str] = {}
+        self.label(systems)
+        self.interval_s = interval_s
+        self.counts: dict[str, int] = {}
+        self.samples = 0
+        self._stop = threading.Event()
+        self._main = threading.main_thread().ident
+
+    def label(self, systems: dict) -> None:
+        """Counts the samples inside these {name: system} under their names."""
+        self._by_id.update({id(system): name for name, system in systems.items()})
+
+    def _who(self, frame) -> str:
+        while frame is not None:
+            owner = frame.f_locals.get("self") if frame.f_code.co_argcount else None
+            if owner is not None and id(owner) in self._by_id:
+                return self._by_id[id(owner)]
+            frame = frame.f_back
+        return "simulator (C++), loggers, other"
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            frame = sys._current_frames().get(self._main)
+            if frame is not None:
+                who = self._who(frame)
+                self.counts[who] = self.counts.get(who, 0) + 1
+                self.samples += 1
+            time.sleep(self.interval_s)
+
+    def __enter__(self) -> "SystemSampler":
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.interval_s)
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        sys.setswitchinterval(self._switch)
+
+    def shares(self) -> dict[str, float]:
+        return {k: v / max(self.samples, 1) for k, v in sorted(self.counts.items(), key=lambda kv: -kv[1])}
+
+
+def bench_servo_ticks(scenario: Scenario, method: str, seconds: float | None) -> dict:
+    """The servo systems' own cost per control tick, in fast mode (ideal camera,
+    kinematic arm: the world around the servo costs little).
+
+    Each tick's wall time is measured (the Simulator advanced tick by tick); the
+    world's own mean cost per tick (everything but the servo's systems: the
+    station, the ideal camera, loggers, the Simulator's C++),
+    taken from :class:`SystemSampler`'s split, is subtracted from each tick.
+    """
+    from uvs.diagrams.servo_diagram import build_servo_loop
+
+    def run_task(sampler: SystemSampler | None):
+        loop = build_servo_loop(scenario, method, camera="ideal", arm="kinematic")
+        period = loop.config.period_s
+        simulator = Simulator(loop.diagram)
+        context = simulator.get_mutable_context()
+        loop.simulation.set_arm_positions(context, loop.simulation.start_positions())
+        simulator.Initialize()
+        supervisor_context = loop.supervisor.GetMyContextFromRoot(context)
+        status = loop.supervisor.get_status(supervisor_context)
+        systems = {s.get_name(): s for s in loop.servo.GetSystems()}
+        if sampler is not None:
+            sampler.label(systems)
+            sampler.label({f"(world) {s.get_name()}": s for s in loop.simulation.diagram.GetSystems()})
+            sampler.label({f"(loop) {s.get_name()}": s for s in loop.diagram.GetSystems() if s is not loop.servo
+                           and s is not loop.simulation.diagram})
+            if loop.camera is not None:
+                sampler.label({f"(world) {loop.camera.get_name()}": loop.camera})
+        ticks: list[float] = []
+        limit = seconds if seconds is not None else loop.config.supervisor.time_limit_s
+        k = 0
+        while not status.stopped and k * period < limit:
+            k += 1
+            t0 = time.perf_counter()
+            simulator.AdvanceTo(k * period)
+            ticks.append(time.perf_counter() - t0)
+            status = loop.supervisor.get_status(supervisor_context)
+        return ticks, status, systems
+
+    # Timed without the sampler (its GIL switching slows every tick), split with it.
+    ticks, status, systems = run_task(None)
+    with SystemSampler({}) as sampler:
+        sampled_ticks, _, _ = run_task(sampler)
+    shares = sampler.shares()
+    mean_tick_ms = 1000.0 * statistics.fmean(ticks)
+    servo_share = sum(v for k, v in shares.items() if k in systems)
+    sampled_ms = 1000.0 * statistics.fmean(sampled_ticks)
+    world_ms = (1.0 - servo_share) * mean_tick_ms  # the station and the Simulator: nearly the same every tick
+    servo_ms = [max(1000.0 * t - world_ms, 0.0) for t in ticks]
+    return {
+        "method": method,
+        "ticks": len(ticks),
+        "phase_at_end": status.phase,
+        "tick_ms_median": 1000.0 * statistics.median(ticks),
+        "world_ms_median": world_ms,
+        "servo_ms_median": statistics.median(servo_ms),
+        "servo_ms_p95": float(np.quantile(servo_ms, 0.95)),
+        "servo_ms_max": max(servo_ms),
+        # Shares of the sampled run, scaled to the unsampled run's mean tick.
+        "per_system_ms_mean": {name: share * mean_tick_ms for name, share in shares.items()},
+        "sampled_tick_ms_mean": sampled_ms,
+        "samples": sampler.samples,
+    }
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m uvs.bench_simulation",
@@ -173,6 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--full-loop", metavar="METHOD", default="ibuvs-c",
                         help="also time the whole servo loop of this method on the scenario from its start pose "
                              "(ibuvs, ibuvs-c, ibuvs-r; 'none' to skip; default ibuvs-c)")
+    parser.add_argument("--servo-ticks", metavar="METHOD", default="ibuvs-r",
+                        help="also time the servo systems' own cost per control tick over a whole task in fast "
+                             "mode (ideal camera, kinematic arm), per system ('none' to skip; default ibuvs-r)")
     parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     return parser
 
@@ -217,8 +341,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         if s in frame_cost:
             predicted = 1.0 / (1.0 / bare + args.rate_hz * frame_cost[s])
             print(f"  (supersampling {s}: predicted from the per-frame medians, RTF {predicted:.2f})")
+    ticks = None
+    if args.servo_ticks != "none":
+        ticks = bench_servo_ticks(scenario, args.servo_ticks, None)
+        print(f"\nservo systems' own cost per control tick ({ticks['method']}, whole task in fast mode: "
+              f"{ticks['ticks']} ticks, ended in {ticks['phase_at_end']}):")
+        print(f"  tick median {ticks['tick_ms_median']:.2f} ms = servo median {ticks['servo_ms_median']:.2f} ms "
+              f"(p95 {ticks['servo_ms_p95']:.2f}, max {ticks['servo_ms_max']:.1f}) + world {ticks['world_ms_median']:.2f} ms")
+        print(f"  {'system':>44} {'ms per tick (mean)':>19}")
+        for name, ms in ticks["per_system_ms_mean"].items():
+            print(f"  {name:>44} {ms:19.3f}")
+        print(f"  ({ticks['samples']} stack samples)")
     if args.json:
-        args.json.write_text(json.dumps({"scenario": scenario.name, "render": renders, "loops": loops}, indent=2))
+        args.json.write_text(json.dumps({"scenario": scenario.name, "render": renders, "loops": loops,
+                                         "servo_ticks": ticks}, indent=2))
     return 0
 
 
