@@ -125,6 +125,20 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
     return features_at
 
 
+def ideal_camera_for(scenario: Scenario, simulation: ArmCameraSimulation) -> IdealFeatureCamera:
+    """The station's ideal camera (exact projections + the scenario's noise), to connect to ``X_WC``."""
+    X_WT = scenario.X_WT()
+    target = simulation.target
+    segments_W = X_WT.multiply(target.edge_endpoints_T().reshape(-1, 3).T).T
+    camera_system = IdealFeatureCamera(
+        scenario.camera.intrinsics(), X_WT.multiply(target.plane_points_T().T).T, segments_W,
+        target.segment_directions(), (scenario.camera.width, scenario.camera.height), scenario.feature_noise_px,
+        scenario.seed,
+    )
+    camera_system.set_name("ideal_feature_camera (stand-in)")
+    return camera_system
+
+
 def build_servo_loop(
     scenario: Scenario,
     method: str,
@@ -158,14 +172,7 @@ def build_servo_loop(
     size = (scenario.camera.width, scenario.camera.height)
     camera_system = None
     if camera == "ideal":
-        X_WT = scenario.X_WT()
-        target = simulation.target
-        segments_W = X_WT.multiply(target.edge_endpoints_T().reshape(-1, 3).T).T
-        camera_system = IdealFeatureCamera(
-            scenario.camera.intrinsics(), X_WT.multiply(target.plane_points_T().T).T, segments_W,
-            target.segment_directions(), size, scenario.feature_noise_px, scenario.seed,
-        )
-        camera_system.set_name("ideal_feature_camera (stand-in)")
+        camera_system = ideal_camera_for(scenario, simulation)
     elif scenario.feature_noise_px > 0:
         # Simulated detector noise belongs to the simulator side: the station detects
         # (the same detector as the block's) and adds the noise in front of the block.

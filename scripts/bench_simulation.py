@@ -209,14 +209,42 @@ class SystemSampler:
         return {k: v / max(self.samples, 1) for k, v in sorted(self.counts.items(), key=lambda kv: -kv[1])}
 
 
+def _world_ticks(scenario: Scenario, num_ticks: int) -> list[float]:
+    """Wall time per control tick of the fast-mode world alone (kinematic station, ideal
+    camera evaluated every tick) under a constant command: what the servo does not cost."""
+    from uvs.diagrams.servo_diagram import ideal_camera_for
+
+    world = build_simulation(scenario, arm="kinematic", control_period_s=scenario.servo.period_s)
+    builder = DiagramBuilder()
+    sim = builder.AddSystem(world.diagram)
+    camera = builder.AddSystem(ideal_camera_for(scenario, world))
+    builder.Connect(sim.GetOutputPort("X_WC"), camera.GetInputPort("X_WC"))
+    period = scenario.servo.period_s
+    sampler = builder.AddSystem(_FrameSampler(camera.GetOutputPort("features").Allocate(), period))
+    builder.Connect(camera.GetOutputPort("features"), sampler.get_input_port(0))
+    builder.ExportInput(sim.GetInputPort("joint_velocity_command"), "joint_velocity_command")
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    world.set_arm_positions(context, world.start_positions())
+    diagram.GetInputPort("joint_velocity_command").FixValue(context, np.full(world.num_joints, 0.01))
+    simulator.Initialize()
+    ticks = []
+    for k in range(1, num_ticks + 1):
+        t0 = time.perf_counter()
+        simulator.AdvanceTo(k * period)
+        ticks.append(time.perf_counter() - t0)
+    return ticks
+
+
 def bench_servo_ticks(scenario: Scenario, method: str, seconds: float | None) -> dict:
     """The servo systems' own cost per control tick, in fast mode (ideal camera,
     kinematic arm: the world around the servo costs little).
 
     Each tick's wall time is measured (the Simulator advanced tick by tick); the
-    world's own mean cost per tick (everything but the servo's systems: the
-    station, the ideal camera, loggers, the Simulator's C++),
-    taken from :class:`SystemSampler`'s split, is subtracted from each tick.
+    world's own median cost per tick (the same station and ideal camera under a
+    constant command, :func:`_world_ticks`) is subtracted from each tick. The split
+    of the servo's cost over its systems comes from :class:`SystemSampler`.
     """
     from uvs.diagrams.servo_diagram import build_servo_loop
 
@@ -252,11 +280,11 @@ def bench_servo_ticks(scenario: Scenario, method: str, seconds: float | None) ->
     ticks, status, systems = run_task(None)
     with SystemSampler({}) as sampler:
         sampled_ticks, _, _ = run_task(sampler)
+    world_ms = 1000.0 * statistics.median(_world_ticks(scenario, min(len(ticks), 200)))
     shares = sampler.shares()
     mean_tick_ms = 1000.0 * statistics.fmean(ticks)
     servo_share = sum(v for k, v in shares.items() if k in systems)
     sampled_ms = 1000.0 * statistics.fmean(sampled_ticks)
-    world_ms = (1.0 - servo_share) * mean_tick_ms  # the station and the Simulator: nearly the same every tick
     servo_ms = [max(1000.0 * t - world_ms, 0.0) for t in ticks]
     return {
         "method": method,
@@ -267,8 +295,9 @@ def bench_servo_ticks(scenario: Scenario, method: str, seconds: float | None) ->
         "servo_ms_median": statistics.median(servo_ms),
         "servo_ms_p95": float(np.quantile(servo_ms, 0.95)),
         "servo_ms_max": max(servo_ms),
-        # Shares of the sampled run, scaled to the unsampled run's mean tick.
-        "per_system_ms_mean": {name: share * mean_tick_ms for name, share in shares.items()},
+        # The servo systems' shares of the sampled run, scaled to the unsampled run's mean servo cost.
+        "per_system_ms_mean": {name: share / max(servo_share, 1e-12) * statistics.fmean(servo_ms)
+                               for name, share in shares.items() if name in systems},
         "sampled_tick_ms_mean": sampled_ms,
         "samples": sampler.samples,
     }
@@ -348,7 +377,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{ticks['ticks']} ticks, ended in {ticks['phase_at_end']}):")
         print(f"  tick median {ticks['tick_ms_median']:.2f} ms = servo median {ticks['servo_ms_median']:.2f} ms "
               f"(p95 {ticks['servo_ms_p95']:.2f}, max {ticks['servo_ms_max']:.1f}) + world {ticks['world_ms_median']:.2f} ms")
-        print(f"  {'system':>44} {'ms per tick (mean)':>19}")
+        print(f"  {'servo system':>44} {'ms per tick (mean)':>19}")
         for name, ms in ticks["per_system_ms_mean"].items():
             print(f"  {name:>44} {ms:19.3f}")
         print(f"  ({ticks['samples']} stack samples)")

@@ -51,10 +51,12 @@ def with_servo(scenario, **changes):
 
 
 def ideal_run(name: str, method: str, **servo_changes):
+    """Fast mode: the ideal camera and the kinematic arm around the same servo systems
+    (the rendered tests below run the product and check that both agree)."""
     scenario = load_scenario(name)
     # Exact features have no detection floor: settle to 0.01 px (the default 0.05 px suits rendering).
     scenario = with_servo(scenario, supervisor__converged_rms_px=0.01, **servo_changes)
-    return scenario, run_servo_task(scenario, method, camera="ideal")
+    return scenario, run_servo_task(scenario, method, camera="ideal", arm="kinematic")
 
 
 @pytest.mark.parametrize(
@@ -124,7 +126,7 @@ def test_noisy_features_still_bring_the_arm_near_the_taught_pose() -> None:
     frames a cycle). Not "converged": that needs 0.5 mm.
     """
     scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=0.5)
-    r = run_servo_task(scenario, "ibuvs-c", camera="ideal").report
+    r = run_servo_task(scenario, "ibuvs-c", camera="ideal", arm="kinematic").report
     assert r["failure"] is None and r["phase"] == "done"
     assert r["final_translation_error_m"] <= 6e-3 and r["final_rotation_error_deg"] <= 0.3
     assert r["camera_path_ratio"] <= 1.2 and r["camera_rotation_ratio"] <= 1.05
@@ -184,15 +186,45 @@ def rendered_run(name: str, method: str):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", ["case1", "case2"])
+@pytest.mark.parametrize("method", ["ibuvs", "ibuvs-c", "ibuvs-r"])
+def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
+    """The product (rendered camera, detector, MultibodyPlant arm) on Case I and II, and
+    the fast mode of studies (ideal camera, kinematic arm) on the same task: the same
+    outcome, and path ratios within 0.01 of each other (measured: within 0.007). The
+    planned methods reach the taught pose (0.5 mm, 0.05 deg) along the straight line
+    (2 %); classical IBUVS fails Case II, stopping safely and saying why."""
+    scenario, rendered = rendered_run(name, method)
+    fast = run_servo_task(scenario, method, camera="ideal", arm="kinematic").report
+    r = rendered.report
+    assert r["converged"] == fast["converged"], (r["failure"], fast["failure"])
+    if r["converged"]:
+        for key in ("ee_path_ratio", "camera_path_ratio", "ee_rotation_ratio", "camera_rotation_ratio"):
+            assert r[key] == pytest.approx(fast[key], abs=0.01), key
+    if method == "ibuvs":
+        if name == "case2":
+            assert not r["converged"] and r["failure"]
+            assert np.all(rendered.final_command() == 0.0)
+        return
+    frame = "camera" if method == "ibuvs-c" else "ee"
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert r[f"{frame}_path_ratio"] <= RENDERED_MAX_PATH_RATIO
+    assert r[f"{frame}_rotation_ratio"] <= RENDERED_MAX_ROTATION_RATIO
+    assert r["refine_cycles"] >= 1
+    if method == "ibuvs-r":
+        assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name, method, frame, max_error_m",
-    # The issue's 0.5 mm holds for Case I and II; the other mount is about independence
-    # from K and X_FC, and its weakest direction ends 0.37-0.40 mm off (measured): 1 mm there.
-    [("case1", "ibuvs-c", "camera", 0.5e-3), ("case2", "ibuvs-r", "ee", 0.5e-3),
-     (str(OTHER), "ibuvs-r", "ee", 1.0e-3),
+    # The other mount is about independence from K and X_FC, and its weakest direction
+    # ends 0.37-0.40 mm off (measured): 1 mm there.
+    [(str(OTHER), "ibuvs-r", "ee", 1.0e-3),
      # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm).
      ("case1_iiwa7", "ibuvs-c", "camera", 0.5e-3), ("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
-    ids=["case1-ibuvs-c", "case2-ibuvs-r", "other-ibuvs-r", "case1_iiwa7-ibuvs-c", "case2_iiwa7-ibuvs-r"],
+    ids=["other-ibuvs-r", "case1_iiwa7-ibuvs-c", "case2_iiwa7-ibuvs-r"],
 )
 def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_error_m) -> None:
     _, result = rendered_run(name, method)
@@ -225,11 +257,3 @@ def test_the_7dof_arm_takes_the_shortest_tool_path_and_keeps_its_joints_centred(
     q_ik = result.loop.simulation.desired_positions()
     assert off_centre(q[-1]) < off_centre(q_ik), (off_centre(q[-1]), off_centre(q_ik))
     assert np.all(np.abs(q - mid) < half), np.degrees(np.max(np.abs(q - mid) / half, axis=0))
-
-
-@pytest.mark.slow
-def test_rendered_classical_ibuvs_fails_case2_safely_and_says_why() -> None:
-    _, result = rendered_run("case2", "ibuvs")
-    r = result.report
-    assert not r["converged"] and r["failure"]
-    assert np.all(result.final_command() == 0.0)
