@@ -23,6 +23,7 @@ import os
 import re
 import statistics
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,18 +41,27 @@ METRIC_COLUMNS = (
     "final_translation_error_m", "final_rotation_error_deg", "ee_path_length_m", "straight_line_m",
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
     "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "sim_time_s", "wall_time_s",
-    "build_time_s", "worker",
+    "build_time_s", "worker", "after_run_error",
 )
 STATUSES = ("converged", "failed", "refused")
 RATIO_KEYS = ("ee_path_ratio", "ee_rotation_ratio", "camera_path_ratio", "camera_rotation_ratio")
 WORKER_DIED = "worker died"
 
 
-def run_case(case: SweepCase, method: str, camera: str, arm: str) -> dict:
+def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Callable | None = None) -> dict:
     """Runs one (scenario, method) and returns its row (never raises for a bad run).
 
     This is what a dask worker executes; it imports the simulator lazily so that
     the function pickles by reference.
+
+    Args:
+        after_run: called in the worker as ``after_run(result, scenario, meshcat)``
+            with the finished run (a RunResult), e.g. to save its figures; it must
+            pickle (a module-level function or class instance). When it has a true
+            ``wants_meshcat`` attribute, the run is recorded into a Meshcat of the
+            worker's (dynamic arm only; otherwise ``meshcat`` is None). What it
+            returns (a dict) is added to the row; an error in it is the row's
+            ``after_run_error``, the run's row is kept.
     """
     row = _row_head(case, method, camera, arm)
     if case.refused is not None:
@@ -62,7 +72,13 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str) -> dict:
         from uvs.diagrams.scenario import scenario_from_mapping
 
         scenario = scenario_from_mapping(case.scenario, name=case.name)
-        report = run_servo_task(scenario, method, camera=camera, arm=arm).report
+        meshcat = None
+        if after_run is not None and getattr(after_run, "wants_meshcat", False) and arm == "dynamic":
+            from pydrake.geometry import Meshcat
+
+            meshcat = Meshcat()
+        result = run_servo_task(scenario, method, camera=camera, arm=arm, meshcat=meshcat)
+        report = result.report
     except ConfigError as err:  # e.g. the start pose is out of the arm's reach
         return dict(row, status="refused", failure=str(err), wall_time_s=time.perf_counter() - wall0)
     except Exception as err:  # noqa: BLE001 - a run that raises is a failed row, never a dead sweep
@@ -72,6 +88,11 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str) -> dict:
     row["failure"] = report.get("failure")
     row["note"] = report.get("note")
     row["worker"] = os.getpid()
+    if after_run is not None:
+        try:
+            row.update(after_run(result, scenario, meshcat) or {})
+        except Exception as err:  # noqa: BLE001 - saving must not cost the measured row
+            row["after_run_error"] = f"{type(err).__name__}: {err}"
     return row
 
 
@@ -289,7 +310,10 @@ def _client(workers: int, scheduler: str | None):
     if scheduler:
         return Client(scheduler, timeout="20s"), None
     # A worker that dies mid-run: its run is retried once, then KilledWorker.
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1, "distributed.worker.daemon": False}):
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1, "distributed.worker.daemon": False}), \
+            warnings.catch_warnings():
+        # The scheduler's HTTP endpoint takes another port when 8787 is busy: not our concern.
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
         cluster = LocalCluster(
             n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
             silence_logs=40, host="127.0.0.1",
@@ -307,6 +331,7 @@ def run_sweep(
     arm: str | None = None,
     resume: bool = False,
     on_row: Callable[[dict, int, int], None] | None = None,
+    after_run: Callable | None = None,
 ) -> SweepOutcome:
     """Runs the study and writes results.csv, summary.json, summary.md and the figures.
 
@@ -319,6 +344,7 @@ def run_sweep(
         arm: "kinematic" or "dynamic" (default: kinematic with the ideal camera, dynamic rendered).
         resume: skip the (scenario, method) pairs results.csv already holds.
         on_row: called as ``on_row(row, done, total)`` for every finished run.
+        after_run: run in the worker after each run (see :func:`run_case`).
 
     Returns:
         The outcome; ``interrupted`` says why it stopped early (Ctrl-C), the files
@@ -367,7 +393,7 @@ def run_sweep(
 
     try:
         for case, method in [p for p in pending if p[0].refused is not None]:
-            record(run_case(case, method, camera, arm))
+            record(run_case(case, method, camera, arm, after_run))
         runnable = [p for p in pending if p[0].refused is None]
         if runnable:
             from dask.distributed import as_completed
@@ -376,7 +402,7 @@ def run_sweep(
             client, cluster = _client(workers, scheduler)
             futures = {}
             for case, method in runnable:
-                fut = client.submit(run_case, case, method, camera, arm, pure=False,
+                fut = client.submit(run_case, case, method, camera, arm, after_run, pure=False,
                                     key=f"uvs-{case.name}-{method}-{time.monotonic_ns()}")
                 futures[fut] = (case, method)
             for fut in as_completed(futures):

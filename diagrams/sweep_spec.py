@@ -441,12 +441,16 @@ def study_cases(spec: SweepSpec) -> tuple[list[SweepCase], int]:
 
     cases: list[SweepCase] = []
     if spec.scenarios:
+        loaded = []
         for i, entry in enumerate(spec.scenarios):
             try:
-                scenario = load_scenario(entry, check_views=False)
+                loaded.append(load_scenario(entry, check_views=False))
             except (ConfigError, FileNotFoundError, OSError) as err:
                 raise ConfigError(f"scenarios[{i}] ({entry}): {err}") from err
-            name = f"{i:04d}_{scenario.name}"
+        names = [s.name for s in loaded]
+        for i, (entry, scenario) in enumerate(zip(spec.scenarios, loaded)):
+            # A scenario keeps its own name unless two share it.
+            name = scenario.name if names.count(scenario.name) == 1 else f"{i:04d}_{scenario.name}"
             cases.append(SweepCase(name, scenario.with_changes(name=name).to_mapping(), {"file": entry},
                                    _refusal(scenario, check_views)))
         return cases, 0

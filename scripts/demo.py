@@ -4,35 +4,39 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from uvs.diagrams.runner import run_servo_task
-from uvs.diagrams.scenario import load_scenario
 from uvs.systems.supervision import METHODS
 
-SCENARIOS = ("case1", "case2", "case1_iiwa7", "case2_iiwa7")
+SCENARIOS = ("case1", "case2")
 
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo",
-        help="the main job: Case I and Case II on both arms with ibuvs, ibuvs-c and ibuvs-r, compared",
+        help="the main job: Case I and Case II with ibuvs, ibuvs-c and ibuvs-r, compared",
         description=(
-            "Runs the paper's Case I and Case II, on the 6-DOF UR10e-class arm and on the 7-DOF "
-            "iiwa-class arm (case1_iiwa7, case2_iiwa7), with classical IBUVS, IBUVS-C (shortest camera "
-            "path) and IBUVS-R (shortest tool path), all with the rendered camera, and prints a "
-            "comparison table like the paper's: distance and rotation traveled by the camera and "
-            "the tool, against the straight line and the geodesic, whether it converged, and the "
-            "final errors. Each run's report, figures and replay go to <out>/<scenario>_<method>/; "
-            "the table to <out>/summary.md and <out>/summary.json."
+            "Runs the paper's Case I and Case II on the 6-DOF UR10e-class arm with classical IBUVS, "
+            "IBUVS-C (shortest camera path) and IBUVS-R (shortest tool path), all with the rendered "
+            "camera, the six runs in parallel (the machinery of 'uvs sweep': a LocalCluster of --workers "
+            "processes), and prints a comparison table like the paper's: distance and rotation "
+            "traveled by the camera and the tool, against the straight line and the geodesic, whether "
+            "it converged, and the final errors. Each run's report, figures and replay go to "
+            "<out>/<scenario>_<method>/; the table to <out>/summary.md and <out>/summary.json; the "
+            "sweep's own files to <out>/sweep/. Add the 7-DOF arm with --scenarios case1 case2 "
+            "case1_iiwa7 case2_iiwa7."
         ),
     )
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
-    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="scenarios to run (default: case1 case2 case1_iiwa7 case2_iiwa7)")
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS),
+                        help="scenarios to run (default: case1 case2; the 7-DOF arm: case1_iiwa7 case2_iiwa7)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS, help="methods to run (default: all)")
     parser.add_argument("--no-replay", action="store_true", help="skip the Meshcat replays")
-    parser.add_argument("--quiet", action="store_true", help="no per-second progress lines")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--workers", type=int, default=None, help="runs in parallel (default: the cores)")
     parser.add_argument("--camera", choices=("rendered", "ideal"), default="rendered",
                         help="rendered (the product, default) or ideal (exact projections, a quick stand-in)")
     parser.set_defaults(func=run)
@@ -64,31 +68,66 @@ def comparison_table(reports: list[dict]) -> str:
     return head + "\n".join(rows) + "\n"
 
 
+@dataclass(frozen=True)
+class SaveDemoRun:
+    """Saves a finished run's report, figures, time series and replay (in the worker)."""
+
+    out: str
+    replay: bool
+
+    @property
+    def wants_meshcat(self) -> bool:
+        return self.replay
+
+    def __call__(self, result, scenario, meshcat) -> dict:
+        from uvs.run import save_run
+
+        folder = Path(self.out) / f"{scenario.name}_{result.report['method']}"
+        save_run(result, scenario, folder, None, meshcat)
+        return {"run_folder": str(folder)}
+
+
 def run(args: argparse.Namespace) -> int:
-    from uvs.run import save_run, summary_line
+    from uvs.diagrams.sweep import run_sweep
+    from uvs.diagrams.sweep_spec import spec_from_mapping
+    from uvs.sweep import ProgressLine
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    reports = []
     t0 = time.perf_counter()
+    spec = spec_from_mapping({"name": "demo", "methods": list(args.methods), "scenarios": list(args.scenarios)})
+    args.out.mkdir(parents=True, exist_ok=True)
+    sweep_dir = args.out / "sweep"
+    if sweep_dir.exists():
+        shutil.rmtree(sweep_dir)  # the demo runs the whole job again
     for name in args.scenarios:
-        scenario = load_scenario(name)
         for method in args.methods:
-            out = args.out / f"{scenario.name}_{method}"
-            meshcat = None
-            if not args.no_replay:
-                from pydrake.geometry import Meshcat
-
-                meshcat = Meshcat()
-            print(f"== {scenario.name} / {method} ({time.perf_counter() - t0:.0f} s so far)", flush=True)
-            progress = None if args.quiet else (lambda line: print("   " + line, flush=True))
-            result = run_servo_task(scenario, method, meshcat=meshcat, progress=progress, camera=args.camera)
-            save_run(result, scenario, out, None, meshcat)
-            print(summary_line(result.report), flush=True)
-            reports.append(result.report)
-            (args.out / "summary.json").write_text(json.dumps(reports, indent=2))
+            (args.out / f"{name}_{method}" / "report.json").unlink(missing_ok=True)
+    arm = "kinematic" if args.camera == "ideal" else "dynamic"
+    runs = len(args.scenarios) * len(args.methods)
+    print(f"uvs demo: {runs} runs ({', '.join(args.scenarios)} x {', '.join(args.methods)}), camera {args.camera}, "
+          f"in parallel", flush=True)
+    outcome = run_sweep(
+        spec, sweep_dir, workers=args.workers, camera=args.camera, arm=arm,
+        on_row=None if args.quiet else ProgressLine(every_s=10.0),
+        after_run=SaveDemoRun(str(args.out), replay=not args.no_replay),
+    )
+    reports = []
+    for name in args.scenarios:
+        for method in args.methods:
+            row = next((r for r in outcome.rows if r["method"] == method and r.get("vary.file") == name), None)
+            report_path = args.out / f"{name}_{method}" / "report.json"
+            if row is not None and row.get("status") != "refused" and report_path.exists():
+                reports.append(json.loads(report_path.read_text()))
+            else:
+                reason = (row or {}).get("failure") or outcome.interrupted
+                reports.append({"scenario": name, "method": method, "converged": False,
+                                "failure": f"no report: {reason or 'not run'}"})
+    (args.out / "summary.json").write_text(json.dumps(reports, indent=2))
     table = comparison_table(reports)
     (args.out / "summary.md").write_text(table)
     print()
     print(table)
     print(f"reports and figures in {args.out}/ ({time.perf_counter() - t0:.0f} s)")
+    if outcome.interrupted:
+        print(f"uvs demo: {outcome.interrupted}; the finished runs are kept in {args.out}/")
+        return 130
     return 0

@@ -178,3 +178,22 @@ def test_failures_group_by_cause_and_the_summary_counts_them():
     assert s["failed_by_reason"] == {"Jacobian singular": 2}
     assert s["convergence_rate"] == pytest.approx(1 / 3)
     assert failure_reason("feature left the image: P3 at t=3.2 s") == "feature left the image: P# at t=# s"
+
+
+def test_the_demo_runs_its_tasks_in_parallel_and_saves_each_run(tmp_path):
+    """uvs demo through the sweep machinery (fast mode here; scripts/demo renders): every
+    run's report and figures in its folder, the comparison table from those reports."""
+    from uvs.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--camera", "ideal", "--scenarios", "case1", "--methods", "ibuvs", "ibuvs-c",
+                 "--workers", "2", "--quiet", "--out", str(out)]) == 0
+    reports = json.loads((out / "summary.json").read_text())
+    assert [(r["scenario"], r["method"], r["converged"]) for r in reports] == [
+        ("case1", "ibuvs", True), ("case1", "ibuvs-c", True)]
+    for method in ("ibuvs", "ibuvs-c"):
+        folder = out / f"case1_{method}"
+        assert json.loads((folder / "report.json").read_text())["method"] == method
+        assert (folder / "errors.png").stat().st_size > 10_000
+    assert reports[1]["camera_path_ratio"] <= 1.02 < reports[0]["camera_path_ratio"]
+    assert "| case1 | ur10e.urdf | ibuvs-c | yes |" in (out / "summary.md").read_text()
