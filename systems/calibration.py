@@ -3,8 +3,12 @@
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
 ``_event``, ``_fail``, ``_enter`` and ``_arrived``). For each configured tool axis
 the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
-edge in view (predicted from the estimated Jacobian) is made, the homographies of
-image 0 -> image r are kept, and the arm returns. The hand-eye term x then comes
+edge in view (predicted from the estimated Jacobian) and every joint inside its
+limits (the rotation's joint path, from the arm's kinematics) is made, about another
+tool axis when the configured one cannot turn ``min_calibration_angle_deg``; the
+homographies of image 0 -> image r are kept, and the arm returns. When no axis can
+turn that far safely and the hand-eye term may come from the camera model, the
+remaining rotations are skipped (an event says so). The hand-eye term x then comes
 from the fitted camera model's taught pose, or from the rotations' homographies
 (eq. 17-18, least squares over >= 2 axes).
 """
@@ -25,6 +29,16 @@ from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorSta
 from uvs.systems.vision_geometry import solve_hand_eye_term
 
 
+#: Calibration rotations keep every joint this far inside its limits (rad, ~2 deg).
+JOINT_LIMIT_MARGIN_RAD = math.radians(2.0)
+
+#: Tool axes tried when a configured calibration axis cannot turn far enough.
+_CANDIDATE_AXES = tuple(
+    np.array(a, dtype=float) / np.linalg.norm(a)
+    for a in ((0, 0, 1), (1, 0, 0), (0, 1, 0), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1))
+)
+
+
 class CalibrationPhase:
     """The CALIBRATE phase of the Supervisor's state machine."""
 
@@ -32,34 +46,90 @@ class CalibrationPhase:
         """(signed angle, predicted margin): the largest calibration rotation about ``axis``, up
         to the configured one, that keeps in view every plane mark and every rig edge seen
         at the start (an edge by its midpoint, with half its image length added to the
-        margin), predicted linearly from the estimated Jacobian of the servo points."""
+        margin), predicted linearly from the estimated Jacobian of the servo points, and
+        keeps every joint ``JOINT_LIMIT_MARGIN_RAD`` inside its limits (the joint path of
+        the pure rotation integrated with the arm's own kinematics)."""
         cfg = self.config
         start = state.y_start
         servo = servo_features(start)
         half = np.concatenate([np.zeros(start.num_points),
                                np.linalg.norm(start.segments[:, 1] - start.segments[:, 0], axis=1) / 2.0])
         J = np.asarray(inp.jacobian.J)
-        qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, np.concatenate([axis, np.zeros(3)]))
+        twist = np.concatenate([axis, np.zeros(3)])
+        qdot = self.kinematics.joint_velocity_for_tool_twist(state.q_start, twist)
         dy = (J @ qdot).reshape(-1, 2)[: servo.num_points]  # px per rad
         # A Jacobian of the plane marks alone predicts the marks alone.
         y0, valid, half = servo.points[: len(dy)], servo.point_valid[: len(dy)], half[: len(dy)]
         keep = valid & np.all(np.isfinite(dy), axis=1) & np.isfinite(half)
         y0, dy, half = y0[keep], dy[keep], half[keep]
+        k = self.kinematics
+        lower, upper = k.q_lower + JOINT_LIMIT_MARGIN_RAD, k.q_upper - JOINT_LIMIT_MARGIN_RAD
 
         def margin(angle: float) -> float:
             return float(np.min(_border_margin(y0 + angle * dy, inp.features.image_size) - half))
 
         best = (0.0, -math.inf)
+        angles = np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))
+        floor = self._view_floor(state)
         for sign in (1.0, -1.0):
             reach = 0.0
-            for angle in np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))[1:]:
-                if margin(sign * angle) < cfg.keep_in_view_px:
+            q = np.array(state.q_start, dtype=float)
+            for previous, angle in zip(angles[:-1], angles[1:]):
+                if margin(sign * angle) < floor:
+                    break
+                q = q + k.joint_velocity_for_tool_twist(q, sign * twist) * (angle - previous)
+                if np.any(q < lower) or np.any(q > upper):
                     break
                 reach = angle
             m = margin(sign * reach)
             if reach > abs(best[0]) + 1e-9 or (reach == abs(best[0]) and m > best[1]):
                 best = (sign * reach, m)
         return best
+
+    def _view_floor(self, state: SupervisorState) -> float:
+        """How close to the border a feature may come while rotating: ``keep_in_view_px``,
+        or 2 px less than the start view's own margin when that is already smaller
+        (a start near the border may still turn its features inwards)."""
+        start = state.y_start
+        ends = start.segments[start.segment_valid].reshape(-1, 2)
+        start_margin = float(np.min(_border_margin(np.vstack([start.points[start.point_valid], ends]),
+                                                   start.image_size)))
+        return max(min(self.config.keep_in_view_px, start_margin - 2.0), 1.0)
+
+    def _calibration_axis(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[np.ndarray, float, str]:
+        """(axis, signed angle, why) of the next calibration rotation.
+
+        The configured axis when its largest safe rotation (view and joint limits,
+        :meth:`_rotation_plan`) reaches ``min_calibration_angle_deg``; otherwise the
+        candidate tool axis (x, y, z and their diagonals) with the largest safe
+        rotation among those at least 30 deg away from the axes already used (any
+        two distinct axes serve the hand-eye term), said in ``why``.
+        """
+        cfg = self.config
+        axes = np.array(cfg.calibration_axes, dtype=float).reshape(-1, 3)
+        axis = axes[state.index] / np.linalg.norm(axes[state.index])
+        used = [np.asarray(a, dtype=float) for a in state.calibration_axes_used]
+
+        def distinct(candidate: np.ndarray) -> bool:
+            return all(abs(float(candidate @ u)) <= math.cos(math.radians(30.0)) for u in used)
+
+        minimum = np.radians(cfg.min_calibration_angle_deg)
+        angle = self._rotation_plan(state, inp, axis)[0] if distinct(axis) else 0.0
+        if abs(angle) >= minimum - 1e-9:
+            return axis, angle, ""
+        best = (axis, angle)
+        for candidate in _CANDIDATE_AXES:
+            if not distinct(candidate):
+                continue
+            a, _ = self._rotation_plan(state, inp, candidate)
+            if abs(a) > abs(best[1]) + 1e-9:
+                best = (candidate, a)
+        if best[0] is axis:
+            return axis, angle, ""
+        why = ("it is the axis of an earlier rotation" if not distinct(axis) else
+               f"there at most {np.degrees(abs(angle)):.1f} deg keep every feature in view and every joint inside "
+               "its limits")
+        return best[0], best[1], f" instead of {np.round(axis, 3).tolist()} ({why})"
 
     def _calibrate(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         cfg = self.config
@@ -72,8 +142,16 @@ class CalibrationPhase:
         if state.step == "next":
             if state.index >= len(axes):
                 return self._finish_calibration(state, inp)
-            axis = axes[state.index] / np.linalg.norm(axes[state.index])
-            angle, _ = self._rotation_plan(state, inp, axis)
+            axis, angle, instead = self._calibration_axis(state, inp)
+            if (abs(angle) < np.radians(cfg.min_calibration_angle_deg) - 1e-9 and cfg.hand_eye_source != "homography"
+                    and getattr(inp.jacobian, "model", None) is not None):
+                # No rotation is safe here; the camera model (fitted to the probe and the
+                # rotations made so far) gives the hand-eye term without it.
+                state = self._event(
+                    state, t, f"calibration rotation {state.index} skipped: no tool axis turns "
+                              f"{cfg.min_calibration_angle_deg:g} deg keeping every feature in view and every joint "
+                              f"inside its limits; the hand-eye term comes from the camera model")
+                return self._finish_calibration(state, inp)
             if abs(angle) < np.radians(cfg.min_calibration_angle_deg):
                 # Even the prediction says the features would leave: try at least the minimum.
                 angle = np.radians(cfg.min_calibration_angle_deg)
@@ -83,17 +161,24 @@ class CalibrationPhase:
                        f"a mark or a rig edge out of view)"
                        if np.degrees(abs(angle)) < cfg.calibration_angle_deg - 1e-6 else "")
             state = self._event(state, t, f"calibration rotation {state.index}: {np.degrees(angle):+.1f} deg about "
-                                          f"tool axis {np.round(axis, 3).tolist()}{smaller}")
-            return replace(state, step="rotate", step_started=t, motion=motion)
+                                          f"tool axis {np.round(axis, 3).tolist()}{instead}{smaller}")
+            return replace(state, step="rotate", step_started=t, motion=motion,
+                           calibration_axes_used=state.calibration_axes_used + (tuple(float(v) for v in axis),))
         if state.step == "rotate":
             f = inp.features
             ends = f.segments[f.segment_valid].reshape(-1, 2)
             margin = float(np.min(_border_margin(np.vstack([f.points, ends]), f.image_size)))
-            if margin < cfg.keep_in_view_px and state.motion.kind == "tool":
-                # Stop where we are: the features must stay in view.
+            k = self.kinematics
+            # At a limit and moved towards it (a start near a limit may turn away from it).
+            pinned = np.flatnonzero(((inp.q <= k.q_lower + JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q < state.q_start))
+                                    | ((inp.q >= k.q_upper - JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q > state.q_start)))
+            floor = self._view_floor(state)
+            if state.motion.kind == "tool" and (margin < floor or pinned.size):
+                # Stop where we are: the features stay in view, the joints inside their limits.
                 here = self.kinematics.tool_pose(inp.q)
-                state = self._event(state, t, f"calibration rotation {state.index} stopped early: a feature is "
-                                              f"{margin:.0f} px from the border")
+                why = (f"a feature is {margin:.0f} px from the border" if margin < floor
+                       else f"joint {', '.join(str(j) for j in pinned)} at its limit")
+                state = self._event(state, t, f"calibration rotation {state.index} stopped early: {why}")
                 state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
                 return state
             if not self._arrived(state, inp):
@@ -105,7 +190,7 @@ class CalibrationPhase:
             X0 = self.kinematics.tool_pose(state.q_start)
             achieved = twist_between(X0, self.kinematics.tool_pose(inp.q))
             angle_deg = float(np.degrees(np.linalg.norm(achieved[:3])))
-            if angle_deg < cfg.min_calibration_angle_deg:
+            if angle_deg < cfg.min_calibration_angle_deg - 0.05:
                 return self._fail(state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
                                             f"(< {cfg.min_calibration_angle_deg:g}) with the features in view")
             est = estimate_homographies(inp.features, state.y_start)

@@ -179,6 +179,7 @@ class SupervisorState(Immutable):
     motion: Motion = field(default_factory=Motion)
     rotations: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     calibration_angles_deg: tuple[float, ...] = ()
+    calibration_axes_used: tuple[tuple[float, float, float], ...] = ()
     hand_eye_term: np.ndarray | None = None
     hand_eye_rank: int = 0
     hand_eye_source: str = ""

@@ -419,3 +419,66 @@ def test_calibration_rotations_keep_the_rig_edges_in_view_too() -> None:
     angle_deg = float(np.degrees(np.linalg.norm(achieved[:3]))) * np.sign(achieved[0])
     assert -15.0 < angle_deg < -13.0  # (40 - 15) px / 100 px/rad = 14.3 deg, on a 1 deg grid
     assert "smaller than the configured 25 deg" in new.events[-1]
+
+
+def _calibration_step(config, q0, L_columns: dict[int, float], marks: np.ndarray, model=None):
+    """One CALIBRATE 'next' step with J = L J_F, L moving every mark's u by the given px/rad
+    per tool rotation axis (0 x, 1 y, 2 z)."""
+    kin = RobotKinematics()
+    features = ImageFeatures(points=marks, point_valid=np.ones(len(marks), bool), image_size=(640, 480))
+    L = np.zeros((2 * len(marks), 6))
+    for axis, px_per_rad in L_columns.items():
+        L[0::2, axis] = px_per_rad
+    J = L @ kin.tool_jacobian(q0)
+    sv = np.linalg.svd(J, compute_uv=False)[:6]
+    jac = JacobianEstimate(J=J, row_valid=np.ones(len(L), bool), initialized=True, singular_values=sv,
+                           condition_number=10.0, updates=0, space="tool", method="model", model=model)
+    logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
+    state = SupervisorState(phase=Phase.CALIBRATE, history=(("calibrate", 0.0),), step="next", q_start=q0,
+                            y_start=features, last_seen=marks.copy())
+    inputs = SupervisorInputs(t=1.0, features=features, desired=features, q=q0, v=np.zeros(6), jacobian=jac,
+                              error_rms_px=10.0)
+    return kin, logic.step(state, inputs)
+
+
+MARKS_CENTRED = np.array([[280.0, 200.0], [360.0, 200.0], [360.0, 280.0], [280.0, 280.0]])
+
+
+def test_calibration_rotations_keep_every_joint_inside_its_limits() -> None:
+    """Rotating about the tool z axis turns the last joint one for one: 5 deg below its
+    upper limit, +25 deg would pass it, so the plan turns the other way (the old plan
+    took +25 deg and the arm stalled at the limit until 'move did not arrive')."""
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 355.0])
+    config = SupervisorConfig(calibration_axes=((0.0, 0.0, 1.0), (1.0, 0.0, 0.0)), calibration_angle_deg=25.0)
+    kin, new = _calibration_step(config, q0, {2: 50.0}, MARKS_CENTRED)
+    assert new.step == "rotate"
+    achieved = twist_between(kin.tool_pose(q0), RigidTransform(new.motion.X_target))
+    assert achieved[2] == pytest.approx(np.radians(-25.0), abs=1e-6)
+
+
+def test_a_calibration_axis_that_cannot_turn_is_replaced_by_one_that_can() -> None:
+    """Any turn about z takes the marks out of view at once (20 000 px/rad, a mark 20 px
+    from the border); the rotation is made about another tool axis, and says so."""
+    marks = np.vstack([MARKS_CENTRED, [[20.0, 240.0]]])
+    config = SupervisorConfig(calibration_axes=((0.0, 0.0, 1.0), (1.0, 0.0, 0.0)), calibration_angle_deg=25.0)
+    kin, new = _calibration_step(config, np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0]), {2: 20000.0}, marks)
+    assert new.step == "rotate"
+    achieved = twist_between(kin.tool_pose(np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])),
+                             RigidTransform(new.motion.X_target))
+    assert abs(achieved[2]) < 1e-6 and np.degrees(np.linalg.norm(achieved[:3])) == pytest.approx(25.0, abs=1e-6)
+    assert "instead of [0.0, 0.0, 1.0]" in new.events[-1]
+    assert new.calibration_axes_used[-1] != (0.0, 0.0, 1.0)
+
+
+def test_with_no_safe_rotation_the_camera_model_gives_the_hand_eye_term(world) -> None:
+    """Every axis would take a mark out of view at once: with a camera model the
+    rotations are skipped (said), without one the minimum rotation is tried."""
+    marks = np.vstack([MARKS_CENTRED, [[20.0, 240.0]]])
+    config = SupervisorConfig(calibration_angle_deg=25.0)
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+    blocked = {0: 20000.0, 1: 17000.0, 2: 23000.0}  # no candidate axis cancels them
+    _, tried = _calibration_step(config, q0, blocked, marks)
+    assert tried.step == "rotate" and "smaller than the configured" in tried.events[-1]
+    _, skipped = _calibration_step(config, q0, blocked, marks, model=_true_camera_model(world))
+    assert any("skipped: no tool axis turns 8 deg" in e for e in skipped.events), skipped.events
+    assert skipped.step != "rotate"
