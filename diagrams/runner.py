@@ -250,6 +250,15 @@ def run_servo_task(
         "num_joints": loop.simulation.num_joints,
     }
     report.update(measure(loop, log, scenario, tolerances))
+    generator = loop.subsystem("trajectory_generator")
+    if generator is not None:
+        plan = generator.GetOutputPort("plan_status").Eval(generator.GetMyContextFromRoot(context))
+        report.update(
+            plan=plan.kind or None,  # "shortest" | "visibility" (the detour that keeps the features in view)
+            plan_retreat=plan.retreat if plan.kind else None,
+            plan_margin_px=_finite(plan.view_margin_px),
+            plan_shortest_margin_px=_finite(plan.shortest_margin_px),
+        )
     if error is not None:
         report["failure"] = f"simulation error: {error}"
     elif status.failed:

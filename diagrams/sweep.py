@@ -40,7 +40,8 @@ METRIC_COLUMNS = (
     "ee_path_ratio", "ee_rotation_ratio", "camera_path_ratio", "camera_rotation_ratio",
     "final_translation_error_m", "final_rotation_error_deg", "ee_path_length_m", "straight_line_m",
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
-    "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "sim_time_s", "wall_time_s",
+    "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "plan", "plan_retreat",
+    "plan_margin_px", "plan_shortest_margin_px", "sim_time_s", "wall_time_s",
     "build_time_s", "worker", "after_run_error",
 )
 STATUSES = ("converged", "failed", "refused")
@@ -228,6 +229,15 @@ def summarize(rows: list[dict], methods: tuple[str, ...] | list[str]) -> dict:
             entry[f"{key}_median"] = _quantile(values, 0.5)
             entry[f"{key}_p95"] = _quantile(values, 0.95)
             entry[f"{key}_max"] = max(values) if values else None
+        # The planned frame (camera for ibuvs-c, tool for ibuvs-r) by plan kind: where the
+        # shortest path stayed in view, and where the visibility detour was needed.
+        planned = "camera_path_ratio" if method == "ibuvs-c" else "ee_path_ratio"
+        for kind in ("shortest", "visibility"):
+            values = [float(r[planned]) for r in converged if r.get("plan") == kind and r.get(planned) is not None]
+            entry[f"plans_{kind}"] = sum(r.get("plan") == kind for r in mine)
+            entry[f"planned_path_ratio_{kind}_median"] = _quantile(values, 0.5)
+            entry[f"planned_path_ratio_{kind}_p95"] = _quantile(values, 0.95)
+            entry[f"planned_path_ratio_{kind}_max"] = max(values) if values else None
         errors = [float(r["final_translation_error_m"]) for r in converged if r.get("final_translation_error_m") is not None]
         entry["final_translation_error_mm_median"] = _quantile([1000 * e for e in errors], 0.5)
         entry["final_translation_error_mm_p95"] = _quantile([1000 * e for e in errors], 0.95)
@@ -263,6 +273,18 @@ def summary_markdown(summary: dict, meta: dict) -> str:
             f"| {_fmt(s['camera_path_ratio_median'])} | {_fmt(s['camera_path_ratio_p95'])} "
             f"| {_fmt(s['final_translation_error_mm_median'])} | {_fmt(s['wall_time_s_median'], 2)} |"
         )
+    planned = [(m, s) for m, s in summary.items() if s.get("plans_shortest") or s.get("plans_visibility")]
+    if planned:
+        lines += ["", "Plans (planned frame: camera for ibuvs-c, tool for ibuvs-r; converged runs):", "",
+                  "| method | shortest plans | path ratio median | p95 | max | visibility plans | path ratio median "
+                  "| p95 | max |", "|---|---|---|---|---|---|---|---|---|"]
+        for method, s in planned:
+            lines.append(
+                f"| {method} | {s['plans_shortest']} | {_fmt(s['planned_path_ratio_shortest_median'])} "
+                f"| {_fmt(s['planned_path_ratio_shortest_p95'])} | {_fmt(s['planned_path_ratio_shortest_max'])} "
+                f"| {s['plans_visibility']} | {_fmt(s['planned_path_ratio_visibility_median'])} "
+                f"| {_fmt(s['planned_path_ratio_visibility_p95'])} | {_fmt(s['planned_path_ratio_visibility_max'])} |"
+            )
     lines += ["", "Failures by reason:", ""]
     for method, s in summary.items():
         if s["failed_by_reason"]:

@@ -270,6 +270,12 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if not status.ok:
                 return self._fail(state, t, f"planning failed: {status.reason}")
             if status.plan_id >= 1:
+                kind = getattr(status, "kind", "")
+                if kind:
+                    detail = (f"visibility (retreat {status.retreat:.2f} of the depth; predicted margin "
+                              f"{status.view_margin_px:.0f} px, the shortest path's {status.shortest_margin_px:.0f} px)"
+                              if kind == "visibility" else f"shortest (predicted margin {status.view_margin_px:.0f} px)")
+                    state = self._event(state, t, f"plan {status.plan_id}: {detail}")
                 return self._enter(state, Phase.TRACK, t, last_plan_time=t, best_error=math.inf,
                                    diverge_since=math.nan)
         return state

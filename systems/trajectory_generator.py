@@ -18,7 +18,13 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from uvs.systems.immutable import Immutable
 
 from .features import ImageFeatures, empty_features
-from .vision_geometry import DEFAULT_MAX_ROTATION_DEG, ImageTrajectoryPlan, make_trajectory_plan, max_image_speed
+from .vision_geometry import (
+    DEFAULT_MAX_ROTATION_DEG,
+    ImageTrajectoryPlan,
+    VISIBILITY_RETREATS,
+    make_visible_trajectory_plan,
+    max_image_speed,
+)
 from uvs.systems.ports import TypedInputPort
 
 __all__ = [
@@ -68,12 +74,19 @@ class TrajectoryGeneratorConfig:
         min_duration_s: the duration is never shorter than this.
         time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
         max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
+        keep_in_view_px: every planned point keeps this far inside the image;
+            when the shortest path (the paper's) does not, the plan is the
+            shortest detour that does (the planned frame backs away along its
+            optical axis while it turns; ``make_visible_trajectory_plan``).
+        visibility: False plans the shortest path always (the paper's method).
     """
 
     max_image_speed_px_per_s: float = 60.0
     min_duration_s: float = 3.0
     time_scaling: TimeScaling = "quintic"
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
+    keep_in_view_px: float = 10.0
+    visibility: bool = True
 
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
@@ -84,6 +97,10 @@ class TrajectoryGeneratorConfig:
             raise ValueError(f"time_scaling: must be 'quintic' or 'cubic', got {self.time_scaling!r}")
         if not 0 < self.max_rotation_deg < 180:
             raise ValueError(f"max_rotation_deg: must lie in (0, 180), got {self.max_rotation_deg}")
+        if not (0 <= self.keep_in_view_px < 100):
+            raise ValueError(f"keep_in_view_px: must lie in [0, 100), got {self.keep_in_view_px}")
+        if not isinstance(self.visibility, bool):
+            raise ValueError(f"visibility: must be true or false, got {self.visibility!r}")
 
 
 def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:
@@ -115,6 +132,12 @@ class PlanStatus:
         reason: why the last request did not produce a plan ("" if it did).
         failures: requests that did not produce a plan so far.
         rotation_angle_deg: rotation of the current plan (NaN before).
+        kind: "shortest" (the paper's path) or "visibility" (the detour that
+            keeps the features in view); "" before the first plan.
+        retreat: the visibility plan's retreat (fraction of the depth; 0 shortest).
+        view_margin_px: the current plan's predicted smallest distance of a
+            point from the border (NaN before).
+        shortest_margin_px: the shortest path's (negative: it left the view).
     """
 
     plan_id: int
@@ -129,6 +152,10 @@ class PlanStatus:
     reason: str
     failures: int
     rotation_angle_deg: float
+    kind: str = ""
+    retreat: float = 0.0
+    view_margin_px: float = math.nan
+    shortest_margin_px: float = math.nan
 
     @classmethod
     def none(cls, frame: str = "camera") -> "PlanStatus":
@@ -150,6 +177,9 @@ class _GeneratorState(Immutable):
     ok: bool = True
     reason: str = "waiting for a plan request"
     failures: int = 0
+    kind: str = ""
+    view_margin_px: float = math.nan
+    shortest_margin_px: float = math.nan
 
 
 class TrajectoryGenerator(LeafSystem):
@@ -294,7 +324,7 @@ class TrajectoryGenerator(LeafSystem):
             )
         return desired
 
-    def _freeze(self, context) -> tuple[ImageTrajectoryPlan, np.ndarray]:
+    def _freeze(self, context):
         """A new plan from the present inputs, and the output point of each planned point
         (raises ValueError if impossible)."""
         for port in (self._H, self._H_inf, self._desired):
@@ -322,16 +352,20 @@ class TrajectoryGenerator(LeafSystem):
                     p_current_off_plane=current.segments[use].mean(axis=1),
                 )
                 rows = np.concatenate([rows, self._n_plane + use])
-        plan = make_trajectory_plan(
+        c = self._config
+        chosen = make_visible_trajectory_plan(
             np.asarray(self._H.Eval(context), dtype=float),
             np.asarray(self._H_inf.Eval(context), dtype=float),
             desired.points,
             x,
-            max_rotation_deg=self._config.max_rotation_deg,
+            image_size=desired.image_size,
+            margin_px=c.keep_in_view_px,
+            retreats=() if not c.visibility else VISIBILITY_RETREATS,
+            max_rotation_deg=c.max_rotation_deg,
             **off,
         )
         rows.setflags(write=False)
-        return plan, rows
+        return chosen, rows
 
     def _update(self, context, state) -> None:
         old: _GeneratorState = context.get_abstract_state(self._state_index).get_value()
@@ -342,7 +376,8 @@ class TrajectoryGenerator(LeafSystem):
             new = replace(old, last_request=request)
         else:
             try:
-                plan, rows = self._freeze(context)
+                chosen, rows = self._freeze(context)
+                plan = chosen.plan
                 duration = plan_duration(plan, self._config)
             except ValueError as e:
                 new = replace(
@@ -359,6 +394,9 @@ class TrajectoryGenerator(LeafSystem):
                     ok=True,
                     reason="",
                     failures=old.failures,
+                    kind=chosen.kind,
+                    view_margin_px=chosen.margin_px,
+                    shortest_margin_px=chosen.shortest_margin_px,
                 )
         state.get_mutable_abstract_state(self._state_index).set_value(new)
 
@@ -420,6 +458,10 @@ class TrajectoryGenerator(LeafSystem):
             reason=st.reason,
             failures=st.failures,
             rotation_angle_deg=st.plan.rotation_angle_deg if has else math.nan,
+            kind=st.kind,
+            retreat=st.plan.retreat if has else 0.0,
+            view_margin_px=st.view_margin_px,
+            shortest_margin_px=st.shortest_margin_px,
         )
 
     def _calc_status(self, context, output) -> None:

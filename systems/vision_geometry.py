@@ -59,11 +59,13 @@ __all__ = [
     "fit_infinite_homography",
     "infinite_homography_power",
     "make_trajectory_plan",
+    "make_visible_trajectory_plan",
     "max_image_speed",
     "normalize_infinite_homography",
     "off_plane_parallax",
     "plan_camera_trajectory",
     "plan_tool_trajectory",
+    "plan_view_margin",
     "rotation_angle_deg",
     "scale_homography",
     "solve_hand_eye_term",
@@ -776,6 +778,9 @@ class ImageTrajectoryPlan:
         p_desired: (N, 2) desired pixels P1.
         x: (N, 3) hand-eye term (zeros for the camera frame).
         rotation_angle_deg: angle of the planned rotation.
+        retreat: the planned frame's retreat along the optical axis at mid-path,
+            as a fraction of the points' depth at the taught pose (0: the
+            shortest path; see ``make_trajectory_plan``).
     """
 
     frame: str
@@ -790,6 +795,8 @@ class ImageTrajectoryPlan:
     _xT: np.ndarray = field(repr=False)  # (3, N)
     _Wb: np.ndarray | None = field(repr=False)  # V^-1 b (complex)
     _Wc: np.ndarray | None = field(repr=False)  # V^-1 c (complex)
+    _r: np.ndarray | None = field(default=None, repr=False)  # (3, N) retreat term, sin(pi s) r
+    retreat: float = 0.0
 
     @property
     def num_points(self) -> int:
@@ -805,7 +812,7 @@ class ImageTrajectoryPlan:
             q = np.real(np.einsum("ij,sjn->sin", pp.V, ez)) - self._xT[None]
             dz = e[:, :, None] * (self._Wc[None] - pp.log_lambda[None, :, None] * z)
             dq = np.real(np.einsum("ij,sjn->sin", pp.V, dz))
-            return q, dq
+            return self._with_retreat(s, q, dq)
         q = np.empty((s.size, 3, self.num_points))
         dq = np.empty_like(q)
         for k, sk in enumerate(s):
@@ -813,7 +820,13 @@ class ImageTrajectoryPlan:
             bc = self._b + sk * self._c
             q[k] = M @ bc - self._xT
             dq[k] = M @ (self._c - pp.L @ bc)
-        return q, dq
+        return self._with_retreat(s, q, dq)
+
+    def _with_retreat(self, s: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._r is None:
+            return q, dq
+        return (q + np.sin(np.pi * s)[:, None, None] * self._r[None],
+                dq + (np.pi * np.cos(np.pi * s))[:, None, None] * self._r[None])
 
     @staticmethod
     def _pixels(q: np.ndarray, dq: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -877,12 +890,16 @@ class ImageTrajectoryPlan:
             e = np.exp(-s * pp.log_lambda)
             z = self._Wb + s * self._Wc
             q = (pp.V @ (e[:, None] * z)).real - self._xT
+            if self._r is not None:
+                q = q + math.sin(math.pi * s) * self._r
             with np.errstate(all="ignore"):
                 p = q[:2] / q[2]
                 out_p = p.T
                 out_dp = None
                 if derivative:
                     dq = (pp.V @ (e[:, None] * (self._Wc - pp.log_lambda[:, None] * z))).real
+                    if self._r is not None:
+                        dq = dq + math.pi * math.cos(math.pi * s) * self._r
                     out_dp = ((dq[:2] - p * dq[2]) / q[2]).T
         if not np.all(np.isfinite(out_p)) or (out_dp is not None and not np.all(np.isfinite(out_dp))):
             raise ValueError(f"the plan is not finite at s = {s}")
@@ -931,6 +948,8 @@ def make_trajectory_plan(
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG,
     p_desired_off_plane: ArrayLike | None = None,
     p_current_off_plane: ArrayLike | None = None,
+    retreat: float = 0.0,
+    principal_guess: ArrayLike | None = None,
 ) -> ImageTrajectoryPlan:
     """Freeze an image-space plan: eq. 12 (``x`` None) or eq. 20 (``x`` given).
 
@@ -955,6 +974,16 @@ def make_trajectory_plan(
             pixels of points off H's plane (e.g. on the edge rig), planned too
             (plane + parallax, see ``off_plane_parallax``); the plan's points are
             then the N plane points followed by these M.
+        retreat: beyond the paper, for visibility: the planned frame also
+            backs away along its optical axis by ``retreat`` x the points'
+            depth at the taught pose times sin(pi s) (none at either end), which
+            draws the image towards the principal point while it turns. A
+            retreat of depth d adds d / z1_i K e_z to point i's homogeneous
+            image; 1 / z1_i is known up to one scale from H - H_inf (rank one,
+            normalised here to mean 1), K e_z = [cx, cy, 1] is taken at
+            ``principal_guess`` (e.g. the image centre; only the shape of the
+            detour depends on it, not its ends).
+        principal_guess: (2,) pixel, required with a retreat.
 
     Raises:
         ValueError: non-finite or degenerate H / H_inf, bad shapes, no points,
@@ -979,6 +1008,9 @@ def make_trajectory_plan(
     P1 = _homogeneous(p1).T  # (3, N)
     xT = xx.T.copy()
     h = Hs @ P1  # the current image of each point, scaled z0 / z1
+    inverse_depth = None  # of each planned point at the taught pose, up to one scale (for a retreat)
+    if retreat:
+        _, inverse_depth = _epipole_and_inverse_depths(Hs, A, P1)
     if (p_desired_off_plane is None) != (p_current_off_plane is None):
         raise ValueError("give both p_desired_off_plane and p_current_off_plane, or neither")
     if p_desired_off_plane is not None:
@@ -988,6 +1020,8 @@ def make_trajectory_plan(
             raise ValueError(f"off-plane points: {q1.shape[0]} desired but {q0.shape[0]} current")
         e, w_plane = _epipole_and_inverse_depths(Hs, A, P1)
         kappa = off_plane_parallax(A, e, q1, q0)
+        if inverse_depth is not None:
+            inverse_depth = np.concatenate([inverse_depth, kappa])
         Q1 = _homogeneous(q1).T
         h = np.hstack([h, A @ Q1 + np.outer(e, kappa)])
         if frame == "tool":
@@ -1002,6 +1036,21 @@ def make_trajectory_plan(
         p1 = np.vstack([p1, q1])
     b = h + xT
     c = A @ P1 - h + (A - np.eye(3)) @ xT
+    r = None
+    if retreat:
+        if not (math.isfinite(retreat) and retreat > 0):
+            raise ValueError(f"retreat must be a positive fraction of the depth, got {retreat}")
+        if principal_guess is None:
+            raise ValueError("a retreat needs principal_guess (e.g. the image centre)")
+        w = inverse_depth * np.sign(np.mean(inverse_depth))  # the SVD's sign is arbitrary
+        if np.all(np.isfinite(w)) and np.all(w > 0.2 * np.mean(w)):
+            inverse_depth = w / float(np.mean(w))
+        else:
+            # No usable translation (a pure rotation: H ~ H_inf) or a degenerate split:
+            # the points taken at one depth (the target's extent is small against its distance).
+            inverse_depth = np.ones(P1.shape[1])
+        centre = np.append(_as_float_array(principal_guess, "principal_guess").reshape(2), 1.0)
+        r = retreat * np.outer(centre, inverse_depth)
     Wb = Wc = None
     if pp.V is not None:
         Wb = pp.V_inv @ b
@@ -1019,6 +1068,8 @@ def make_trajectory_plan(
         _xT=xT,
         _Wb=Wb,
         _Wc=Wc,
+        _r=r,
+        retreat=float(retreat),
     )
     for arr in (plan.H, plan.H_inf, plan.p_desired, plan.x, b, c, xT):
         arr.setflags(write=False)
@@ -1033,6 +1084,88 @@ def make_trajectory_plan(
             f"{depth[k, i]:.2g} at s = {s[k]:.3f}); the {frame}-frame plan is infeasible"
         )
     return plan
+
+
+#: Retreats tried, in order, when the shortest plan leaves the view (fractions of the depth);
+#: the smallest that keeps the margin is then refined by bisection.
+VISIBILITY_RETREATS = (0.01, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0)
+
+
+def plan_view_margin(plan: ImageTrajectoryPlan, image_size: tuple[int, int], num_samples: int = 65) -> float:
+    """The smallest distance in px of any planned point from the image border over s in
+    [0, 1] (negative: the plan takes a point outside the image)."""
+    width, height = image_size
+    P = plan.evaluate(np.linspace(0.0, 1.0, num_samples))
+    margin = np.minimum(np.minimum(P[..., 0], width - P[..., 0]), np.minimum(P[..., 1], height - P[..., 1]))
+    return float(np.min(margin))
+
+
+@dataclass(frozen=True)
+class VisiblePlan:
+    """A plan and why it was chosen (see ``make_visible_trajectory_plan``)."""
+
+    plan: ImageTrajectoryPlan
+    kind: str  # "shortest" | "visibility"
+    margin_px: float  # its predicted smallest distance from the border
+    shortest_margin_px: float  # the shortest path's (negative: it leaves the view)
+
+
+def make_visible_trajectory_plan(
+    H: ArrayLike,
+    H_inf: ArrayLike,
+    p_desired: ArrayLike,
+    x: ArrayLike | None = None,
+    *,
+    image_size: tuple[int, int],
+    margin_px: float,
+    retreats: tuple[float, ...] = VISIBILITY_RETREATS,
+    **kwargs,
+) -> VisiblePlan:
+    """The shortest plan when it keeps every point ``margin_px`` inside the image,
+    otherwise the shortest detour that does: the same straight line and geodesic,
+    with the planned frame backing away along its optical axis on the way (the
+    smallest of ``retreats`` that keeps the margin; ``make_trajectory_plan``'s
+    ``retreat``, the principal point guessed at the image centre). When none
+    keeps it, the plan with the largest margin (the caller may refuse it).
+
+    Args:
+        H, H_inf, p_desired, x, kwargs: as for ``make_trajectory_plan``.
+        image_size: (width, height) in px.
+        margin_px: the distance from the border every planned point keeps.
+    """
+    shortest = make_trajectory_plan(H, H_inf, p_desired, x, **kwargs)
+    m0 = plan_view_margin(shortest, image_size)
+    if m0 >= margin_px:
+        return VisiblePlan(shortest, "shortest", m0, m0)
+    centre = (image_size[0] / 2.0, image_size[1] / 2.0)
+    best = VisiblePlan(shortest, "shortest", m0, m0)
+
+    def attempt(retreat: float) -> VisiblePlan | None:
+        try:
+            plan = make_trajectory_plan(H, H_inf, p_desired, x, retreat=retreat, principal_guess=centre, **kwargs)
+        except ValueError:
+            return None
+        return VisiblePlan(plan, "visibility", plan_view_margin(plan, image_size), m0)
+
+    low = 0.0
+    for retreat in retreats:
+        found = attempt(retreat)
+        if found is None:
+            continue
+        if found.margin_px > best.margin_px:
+            best = found
+        if found.margin_px >= margin_px:
+            high = retreat
+            for _ in range(6):  # the smallest retreat that keeps the margin, to 1/64 of the step
+                mid = (low + high) / 2.0
+                trial = attempt(mid)
+                if trial is not None and trial.margin_px >= margin_px:
+                    high, found = mid, trial
+                else:
+                    low = mid
+            return found
+        low = retreat
+    return best
 
 
 def plan_camera_trajectory(

@@ -886,3 +886,53 @@ def test_views_ground_truth_matches_the_independent_projection(name: str) -> Non
         p_W = gt.to_frame(X_WT, rng.uniform(-0.2, 0.2, size=(20, 3)))
         (uv, z), (uv_gt, z_gt) = views.project(K, X_WC, p_W), gt.project(K, X_WC, p_W)
         assert np.abs(uv - uv_gt).max() <= 1e-9 and np.abs(z - z_gt).max() <= 1e-12
+
+
+# --------------------------------------------------------------------------
+# Visibility: the retreat detour (beyond the paper)
+
+
+@pytest.mark.parametrize("case", LARGE[:2] + CASES[:3], ids=lambda c: f"{c.angle_deg:.0f}deg")
+def test_a_retreat_plan_is_the_image_of_the_camera_backing_away_along_its_axis(case: syn.Case) -> None:
+    """With the true principal point, the planned pixels are exactly the projections from
+    the straight-line + geodesic pose backed off along its own optical axis by
+    retreat x (harmonic mean depth at the taught pose) x sin(pi s)."""
+    H, H_inf, v0, v1 = estimate(case)
+    K = case.scene.K
+    retreat = 0.3
+    plan = vg.make_trajectory_plan(H, H_inf, v1.points, retreat=retreat, principal_guess=(K[0, 2], K[1, 2]))
+    z1 = syn.project(K, case.X_WC1, case.scene.plane_W)[1]
+    delta = retreat / np.mean(1.0 / z1)
+    truth = []
+    for s, X in zip(S, syn.geodesic_path(case.X_WC0, case.X_WC1, S)):
+        backed = X @ syn.Pose(np.eye(3), np.array([0.0, 0.0, -delta * np.sin(np.pi * s)]))
+        truth.append(syn.project(K, backed, case.scene.plane_W)[0])
+    assert np.abs(plan.evaluate(S) - np.array(truth)).max() <= 1e-6
+    np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
+    np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+    # The fast path and the derivative agree with the vectorised ones.
+    np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
+    h = 1e-6
+    numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
+    np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
+
+
+def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_detour_otherwise() -> None:
+    case = LARGE[1]  # 150 deg
+    H, H_inf, v0, v1 = estimate(case)
+    size = (640, 480)
+    shortest = vg.make_trajectory_plan(H, H_inf, v1.points)
+    m0 = vg.plan_view_margin(shortest, size)
+    easy = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=m0 - 1.0)
+    assert easy.kind == "shortest" and easy.plan.retreat == 0.0
+    needed = m0 + 15.0  # the shortest path misses this margin by 15 px
+    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed)
+    assert chosen.kind == "visibility" and chosen.margin_px >= needed and chosen.shortest_margin_px == m0
+    assert chosen.plan.rotation_angle_deg == pytest.approx(shortest.rotation_angle_deg)  # still the geodesic
+    np.testing.assert_allclose(chosen.plan.evaluate(0.0)[0], v0.points, atol=1e-7)
+    np.testing.assert_allclose(chosen.plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+    # The least retreat that does (to the bisection's resolution): 10 % less does not.
+    less = vg.make_trajectory_plan(H, H_inf, v1.points, retreat=0.9 * chosen.plan.retreat, principal_guess=(320, 240))
+    assert vg.plan_view_margin(less, size) < needed
+    none = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, retreats=())
+    assert none.kind == "shortest" and none.margin_px == m0
