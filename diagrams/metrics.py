@@ -47,9 +47,20 @@ def pose_errors(X_WA: RigidTransform, X_WB: RigidTransform) -> tuple[float, floa
     )
 
 
+#: Below these the optimum is too short for a ratio to mean anything (a pure rotation's
+#: straight line, a pure translation's geodesic): the ratio is reported as not
+#: applicable (null), the absolute figures still are.
+MIN_STRAIGHT_LINE_M = 5e-3
+MIN_GEODESIC_DEG = 1.0
+
+
 @dataclass(frozen=True)
 class FramePathMetrics:
-    """How one frame moved over a stretch of the run, against the optimum."""
+    """How one frame moved over a stretch of the run, against the optimum.
+
+    The ratios are NaN (null in reports) where the optimum is shorter than
+    ``MIN_STRAIGHT_LINE_M`` or ``MIN_GEODESIC_DEG``.
+    """
 
     path_length_m: float
     rotation_traveled_deg: float
@@ -58,11 +69,11 @@ class FramePathMetrics:
 
     @property
     def path_ratio(self) -> float:
-        return self.path_length_m / self.straight_line_m if self.straight_line_m > 0 else float("nan")
+        return self.path_length_m / self.straight_line_m if self.straight_line_m >= MIN_STRAIGHT_LINE_M else float("nan")
 
     @property
     def rotation_ratio(self) -> float:
-        return self.rotation_traveled_deg / self.geodesic_deg if self.geodesic_deg > 0 else float("nan")
+        return self.rotation_traveled_deg / self.geodesic_deg if self.geodesic_deg >= MIN_GEODESIC_DEG else float("nan")
 
 
 def frame_path_metrics(poses: list[RigidTransform], X_W_goal: RigidTransform) -> FramePathMetrics:

@@ -200,6 +200,22 @@ def failure_reason(text: str | None) -> str:
     return re.sub(r"\s+", " ", text).strip(" :;,") or "unknown"
 
 
+def _ratio_applies(row: dict, key: str) -> bool:
+    """A ratio is summarised only where it means something (see uvs.diagrams.metrics:
+    null below a 5 mm straight line or a 1 deg geodesic; older rows are judged here)."""
+    from uvs.diagrams.metrics import MIN_GEODESIC_DEG, MIN_STRAIGHT_LINE_M
+
+    value = row.get(key)
+    if value is None or not math.isfinite(float(value)):
+        return False
+    if "rotation" in key:
+        optimum, floor = row.get("geodesic_deg"), MIN_GEODESIC_DEG
+    else:
+        optimum = row.get("camera_straight_line_m" if key.startswith("camera") else "straight_line_m")
+        floor = MIN_STRAIGHT_LINE_M
+    return optimum is None or float(optimum) >= floor
+
+
 def _quantile(values: list[float], q: float) -> float | None:
     return float(np.quantile(values, q)) if values else None
 
@@ -225,7 +241,7 @@ def summarize(rows: list[dict], methods: tuple[str, ...] | list[str]) -> dict:
             "failed_by_reason": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
         }
         for key in RATIO_KEYS:
-            values = [float(r[key]) for r in converged if r.get(key) is not None and math.isfinite(float(r[key]))]
+            values = [float(r[key]) for r in converged if _ratio_applies(r, key)]
             entry[f"{key}_median"] = _quantile(values, 0.5)
             entry[f"{key}_p95"] = _quantile(values, 0.95)
             entry[f"{key}_max"] = max(values) if values else None
@@ -233,7 +249,7 @@ def summarize(rows: list[dict], methods: tuple[str, ...] | list[str]) -> dict:
         # shortest path stayed in view, and where the visibility detour was needed.
         planned = "camera_path_ratio" if method == "ibuvs-c" else "ee_path_ratio"
         for kind in ("shortest", "visibility"):
-            values = [float(r[planned]) for r in converged if r.get("plan") == kind and r.get(planned) is not None]
+            values = [float(r[planned]) for r in converged if r.get("plan") == kind and _ratio_applies(r, planned)]
             entry[f"plans_{kind}"] = sum(r.get("plan") == kind for r in mine)
             entry[f"planned_path_ratio_{kind}_median"] = _quantile(values, 0.5)
             entry[f"planned_path_ratio_{kind}_p95"] = _quantile(values, 0.95)
