@@ -105,6 +105,10 @@ def from_mapping(cls: type[T], data: Any, path: str = "", base: T | None = None)
     for name, value in data.items():
         where_name = f"{path}.{name}" if path else name
         hint = hints[name]
+        if dataclasses.is_dataclass(hint) and value is None:
+            # 'camera:' with nothing under it would silently mean "the defaults".
+            raise ConfigError(f"{where_name}: expected a mapping of {hint.__name__} keys, got null (leave the key out "
+                              "for the defaults)")
         if dataclasses.is_dataclass(hint) and isinstance(value, dict):
             inner = getattr(base, name) if base is not None else _field_default(fields[name])
             kwargs[name] = from_mapping(hint, value, where_name, inner if isinstance(inner, hint) else None)

@@ -170,8 +170,9 @@ def run_servo_task(
 ) -> RunResult:
     """Builds the closed loop, runs it until the Supervisor stops it, and measures it.
 
-    A run that raises inside the simulation still returns (and its report says
-    why it stopped): nothing measured is lost.
+    A run that raises inside the simulation, or is interrupted (Ctrl-C), still
+    returns (its report says why it stopped; ``interrupted`` is true for Ctrl-C):
+    nothing measured is lost.
 
     Args:
         scenario: the task.
@@ -209,6 +210,7 @@ def run_servo_task(
         if visualizer is not None:
             visualizer.StartRecording(False)
     error: str | None = None
+    interrupted = False
     time_limit = loop.config.supervisor.time_limit_s + 1.0
     last_phase = None
     build_s = time.perf_counter() - wall0
@@ -227,6 +229,8 @@ def run_servo_task(
                 last_phase = phase
             if result.reason() == result.ReturnReason.kReachedTerminationCondition or status.stopped:
                 break
+    except KeyboardInterrupt:
+        interrupted = True
     except Exception as exc:  # noqa: BLE001 - any failure must still produce a report
         error = f"{type(exc).__name__}: {exc}"
         traceback.print_exc()
@@ -248,6 +252,7 @@ def run_servo_task(
         "arm": arm,
         "robot": scenario.robot.model,
         "num_joints": loop.simulation.num_joints,
+        "interrupted": interrupted,
     }
     report.update(measure(loop, log, scenario, tolerances))
     generator = loop.subsystem("trajectory_generator")
@@ -259,7 +264,9 @@ def run_servo_task(
             plan_margin_px=_finite(plan.view_margin_px),
             plan_shortest_margin_px=_finite(plan.shortest_margin_px),
         )
-    if error is not None:
+    if interrupted:
+        report["failure"] = f"interrupted (Ctrl-C) at t = {sim_time:.2f} s in {status.phase}"
+    elif error is not None:
         report["failure"] = f"simulation error: {error}"
     elif status.failed:
         report["failure"] = status.failure

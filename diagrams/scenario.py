@@ -127,6 +127,12 @@ class TargetConfig:
             resolve_model_file(self.model)
         except FileNotFoundError:
             raise ConfigError(f"model: no such target model file {self.model!r}") from None
+        from uvs.models.target_model import load_target_model
+
+        try:
+            load_target_model(self.model)
+        except ValueError as err:
+            raise ConfigError(f"model: {err}") from None
 
 
 @dataclass(frozen=True)
@@ -273,6 +279,49 @@ def scenario_from_mapping(data: dict, name: str = "custom") -> Scenario:
     return from_mapping(Scenario, data)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """safe_load that refuses a key given twice in one mapping (YAML would keep the last)."""
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise ConfigError(f"{key}: given twice (lines {seen[key] + 1} and {key_node.start_mark.line + 1})")
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def read_yaml_mapping(path: Path, what: str) -> dict:
+    """The mapping a YAML config file holds; every failure names the file and why.
+
+    Refused: an unreadable file, one that is not text, not valid YAML, empty (or
+    comments only: nothing would be configured), not a mapping, or with a key given
+    twice in one mapping.
+    """
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (YAML) file") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read it ({err.strerror or err})") from None
+    try:
+        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if data is None:
+        raise ConfigError(f"{path}: is empty (no {what}); write the keys to change, e.g. 'initial_offset:'")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of {what}, got {type(data).__name__}")
+    return data
+
+
 def load_scenario(name_or_path: str | Path, check_views: bool = True) -> Scenario:
     """Loads a built-in scenario by name (``case1``, ``case2``) or a YAML file.
 
@@ -281,8 +330,9 @@ def load_scenario(name_or_path: str | Path, check_views: bool = True) -> Scenari
         check_views: refuse a scenario whose desired or start view misses a feature.
 
     Raises:
-        ConfigError: naming the unknown key, mistyped or out-of-range value, or the
-            features out of view.
+        ConfigError: naming the unknown key, mistyped or out-of-range value, a key
+            given twice, the features out of view, or a file that is a folder,
+            unreadable, not text or empty.
         FileNotFoundError: when neither a built-in name nor an existing file.
     """
     text = str(name_or_path)
@@ -290,17 +340,14 @@ def load_scenario(name_or_path: str | Path, check_views: bool = True) -> Scenari
         path = model_path(f"scenarios/{text}.yaml")
     else:
         path = Path(text)
+        if path.is_dir():
+            raise ConfigError(f"scenario {text!r}: is a folder, expected a scenario (YAML) file")
         if not path.is_file():
             raise FileNotFoundError(
                 f"scenario {text!r}: not a built-in ({', '.join(BUILT_IN_SCENARIOS)}) and no such file"
             )
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
-    if data is not None and not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of scenario keys, got {type(data).__name__}")
-    scenario = scenario_from_mapping(data or {}, name=path.stem)
+    data = read_yaml_mapping(path, "scenario keys")
+    scenario = scenario_from_mapping(data, name=path.stem)
     if check_views:
         from uvs.diagrams.views import check_views as _check
 

@@ -46,11 +46,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation
 
 from uvs.diagrams.config_io import ConfigError
-from uvs.diagrams.scenario import Scenario, load_scenario, scenario_from_mapping
+from uvs.diagrams.scenario import Scenario, load_scenario, read_yaml_mapping, scenario_from_mapping
 from uvs.systems.supervision import METHODS
 
 #: The ``vary:`` keys: section -> its keys (None: a leaf value).
@@ -327,10 +326,7 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise ConfigError(f"{path}: is a folder, expected a sweep SPEC (YAML) file")
     if not path.is_file():
         raise FileNotFoundError(f"sweep spec {str(path)!r}: no such file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    data = read_yaml_mapping(path, "sweep keys")
     return spec_from_mapping(data, name=path.stem, folder=path.parent)
 
 

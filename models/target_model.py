@@ -95,7 +95,12 @@ def load_target_model(path: str | Path = "target.sdf") -> TargetModel:
         ValueError: naming the visual that does not follow the naming/geometry rules.
     """
     path = resolve_model_file(path)
-    root = ET.parse(path).getroot()
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as err:
+        raise ValueError(f"{path}: not a target SDF (XML): {err}") from None
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read it ({err.strerror or err})") from None
     planes: list[PlaneMark] = []
     edges: list[EdgeMark] = []
     for visual in root.iter("visual"):

@@ -96,9 +96,33 @@ def summary_line(report: dict) -> str:
     )
 
 
+def check_outputs(out: Path | None, json_path: Path | None) -> None:
+    """Fails fast, before any simulation, on an --out or --json the run could not write."""
+    from uvs.diagrams.config_io import ConfigError
+
+    def writable(folder: Path, flag: str) -> None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = folder / ".uvs_write_test"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as err:
+            raise ConfigError(f"{flag} {folder}: cannot write there ({err.strerror or err})") from None
+
+    if out is not None:
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out}: exists and is not a folder")
+        writable(out, "--out")
+    if json_path is not None:
+        if json_path.is_dir():
+            raise ConfigError(f"--json {json_path}: is a folder, expected a file name")
+        writable(json_path.parent, "--json")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.arm == "kinematic" and args.camera != "ideal":
         raise ValueError("--arm kinematic renders nothing: use it with --camera ideal")
+    check_outputs(args.out, args.json)
     scenario = load_scenario(args.scenario)
     meshcat = None
     if args.out is not None and not args.no_replay and args.arm == "dynamic":
@@ -110,4 +134,7 @@ def run(args: argparse.Namespace) -> int:
                             arm=args.arm)
     save_run(result, scenario, args.out, args.json, meshcat)
     print(summary_line(result.report))
+    if result.report.get("interrupted"):
+        print("uvs run: interrupted (Ctrl-C); what it measured is written", file=sys.stderr)
+        return 130
     return 0 if result.report["converged"] else 1

@@ -116,7 +116,7 @@ class SupervisorConfig:
             if not ok:
                 raise ValueError(f"{name}: {what}, got {getattr(self, name)!r}")
 
-        need(self.time_limit_s > 0, "time_limit_s", "must be positive")
+        need(self.time_limit_s > 0 and math.isfinite(self.time_limit_s), "time_limit_s", "must be positive and finite")
         need(0 < self.probe_step_deg <= 10, "probe_step_deg", "must be in (0, 10]")
         need(self.probe_leg_s > 0, "probe_leg_s", "must be positive")
         axes = np.array(self.calibration_axes, dtype=float).reshape(-1, 3)
