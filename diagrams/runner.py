@@ -157,6 +157,50 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
     return out
 
 
+def _push_arm(loop: ServoLoop, context, offsets: np.ndarray) -> float:
+    """Displaces the arm's joints by ``offsets`` now (a push), at rest; returns the time."""
+    sim = loop.simulation
+    sim_context = sim.diagram.GetMyMutableContextFromRoot(context)
+    q = np.array(sim.diagram.GetOutputPort("joint_state").Eval(sim_context)[: sim.num_joints])
+    sim.set_arm_positions(context, q + offsets)
+    return float(context.get_time())
+
+
+def _merged_events(supervisor_events, loop: ServoLoop, context) -> list[str]:
+    """The Supervisor's events and the feature gate's (outliers rejected), by time."""
+    gate = loop.subsystem("feature_gate")
+    events = list(supervisor_events)
+    if gate is not None:
+        events += list(gate.events(gate.GetMyContextFromRoot(context)))
+
+    def when(e: str) -> float:
+        try:
+            return float(e.split("s ", 1)[0])
+        except ValueError:
+            return math.inf
+
+    return sorted(events, key=when)
+
+
+def _fault_report(loop: ServoLoop, context, scenario: Scenario, push_times: dict[int, float]) -> list[dict]:
+    """Each injected fault and when it acted (None: its phase never came)."""
+    injector = loop.fault_injector
+    windows = iter(injector.windows(injector.GetMyContextFromRoot(context))) if injector is not None else iter(())
+    out = []
+    for i, fault in enumerate(scenario.faults):
+        entry = {"kind": fault.kind, "features": list(fault.features), "phase": fault.phase}
+        if fault.kind == "push":
+            t = push_times.get(i)
+            entry.update(joint_offsets_deg=list(fault.joint_offsets_deg), start_s=t, end_s=t)
+        else:
+            w = next(windows)
+            entry.update(start_s=_finite(w.start), end_s=_finite(min(w.end, float(context.get_time()))))
+            if fault.kind == "outlier":
+                entry["offset_px"] = list(fault.offset_px)
+        out.append(entry)
+    return out
+
+
 def run_servo_task(
     scenario: Scenario,
     method: str,
@@ -215,11 +259,22 @@ def run_servo_task(
     last_phase = None
     build_s = time.perf_counter() - wall0
     run_wall0 = time.perf_counter()
+    pushes = {i: f for i, f in enumerate(scenario.faults) if f.kind == "push"}
+    push_times: dict[int, float] = {}
+    period = loop.config.period_s
     try:
         simulator.Initialize()
         while context.get_time() < time_limit:
-            result = simulator.AdvanceTo(min(context.get_time() + progress_every_s, time_limit))
+            now = context.get_time()
+            stop = min(now + progress_every_s, time_limit)
+            if len(push_times) < len(pushes):
+                stop = min(stop, now + period)  # tick by tick until every push is done
+            result = simulator.AdvanceTo(stop)
             status = loop.supervisor.get_status(supervisor_context)
+            for i, fault in pushes.items():
+                started = next((t for name, t in status.history if name == fault.phase), None)
+                if i not in push_times and started is not None and context.get_time() >= started + fault.after_s - 1e-9:
+                    push_times[i] = _push_arm(loop, context, np.radians(fault.joint_offsets_deg))
             if progress is not None:
                 rms = float(loop.controller.GetOutputPort("feature_error_rms_px").Eval(
                     loop.controller.GetMyContextFromRoot(context))[0])
@@ -255,6 +310,7 @@ def run_servo_task(
         "interrupted": interrupted,
     }
     report.update(measure(loop, log, scenario, tolerances))
+    report["faults"] = _fault_report(loop, context, scenario, push_times)
     generator = loop.subsystem("trajectory_generator")
     if generator is not None:
         plan = generator.GetOutputPort("plan_status").Eval(generator.GetMyContextFromRoot(context))
@@ -297,7 +353,7 @@ def run_servo_task(
         refine_cycles=status.refine_cycles,
         refine_error_px=_finite(status.refine_error_px),
         plan_requests=status.plan_requests,
-        events=list(status.events),
+        events=_merged_events(status.events, loop, context),
         control_rate_hz=loop.config.rate_hz,
     )
     return RunResult(report=report, log=log, loop=loop, context=context)

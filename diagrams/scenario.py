@@ -16,6 +16,7 @@ Built-in scenarios ``case1`` and ``case2`` (the paper's two cases) load by name.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,6 +191,51 @@ class SimulationConfig:
         require(self.velocity_gain > 0, "velocity_gain", f"must be positive, got {self.velocity_gain}")
 
 
+FAULT_KINDS = ("occlude", "outlier", "freeze_frames", "push")
+_FAULT_PHASES = ("teach", "probe", "calibrate", "plan", "track", "settle", "refine")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One injected fault (simulator side: the camera's output or the arm's state).
+
+    kind: "occlude" (the ``features`` are not seen), "outlier" (they are seen
+    ``offset_px`` off), "freeze_frames" (the camera delivers the same features as at
+    the fault's start) or "push" (the joints are displaced by ``joint_offsets_deg``
+    once, at the start). It starts ``after_s`` after the first tick of ``phase`` and
+    lasts ``duration_s`` (None: to the end; a push is instantaneous). ``features``
+    are the target's mark names: ``dot_<i>`` (plane marks) and ``edge_<k>_<j>``.
+    """
+
+    kind: str = "occlude"
+    features: tuple[str, ...] = ()
+    phase: str = "track"
+    after_s: float = 0.0
+    duration_s: float | None = None
+    offset_px: tuple[float, float] = (0.0, 0.0)
+    joint_offsets_deg: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        require(self.kind in FAULT_KINDS, "kind", f"must be one of {', '.join(FAULT_KINDS)}, got {self.kind!r}")
+        require(self.phase in _FAULT_PHASES, "phase", f"must be one of {', '.join(_FAULT_PHASES)}, got {self.phase!r}")
+        require(self.after_s >= 0 and math.isfinite(self.after_s), "after_s", f"must be finite and >= 0, got {self.after_s}")
+        require(self.duration_s is None or (self.duration_s > 0 and math.isfinite(self.duration_s)), "duration_s",
+                f"must be positive and finite (omit it: to the end), got {self.duration_s}")
+        for name in self.features:
+            parts = name.split("_")
+            ok = (len(parts) == 2 and parts[0] == "dot" and parts[1].isdigit()) or (
+                len(parts) == 3 and parts[0] == "edge" and parts[1].isdigit() and parts[2].isdigit())
+            require(ok, "features", f"names are dot_<i> or edge_<k>_<j>, got {name!r}")
+        if self.kind in ("occlude", "outlier"):
+            require(len(self.features) > 0, "features", f"a {self.kind} fault needs the features it acts on")
+        if self.kind == "outlier":
+            _finite_vector(self.offset_px, "offset_px")
+            require(any(self.offset_px), "offset_px", "an outlier needs a non-zero offset")
+        if self.kind == "push":
+            require(len(self.joint_offsets_deg) > 0 and all(math.isfinite(v) for v in self.joint_offsets_deg),
+                    "joint_offsets_deg", f"a push needs one finite offset per joint, got {list(self.joint_offsets_deg)}")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One servo task: camera, mount, target, the taught view and the start offset.
@@ -216,6 +262,7 @@ class Scenario:
     feature_noise_px: float = 0.0
     seed: int = 0
     visibility_margin_px: float = 3.0
+    faults: tuple[FaultConfig, ...] = ()
 
     def __post_init__(self) -> None:
         reach = self.robot.kinematics().reach_m
@@ -232,6 +279,13 @@ class Scenario:
             f"must be in [0, 10] px, got {self.feature_noise_px}",
         )
         require(0 <= self.seed < 2**32, "seed", f"must be in [0, 2^32), got {self.seed}")
+        n = self.robot.kinematics().num_joints if self.faults else 0
+        names = set(_mark_names(self.target.model)) if self.faults else set()
+        for i, fault in enumerate(self.faults):
+            require(fault.kind != "push" or len(fault.joint_offsets_deg) == n, f"faults[{i}].joint_offsets_deg",
+                    f"needs {n} offsets (one per joint), got {len(fault.joint_offsets_deg)}")
+            unknown = [f for f in fault.features if f not in names]
+            require(not unknown, f"faults[{i}].features", f"the target has no mark {', '.join(unknown)}")
         require(
             0.0 <= self.visibility_margin_px < min(self.camera.width, self.camera.height) / 4,
             "visibility_margin_px",
@@ -277,6 +331,13 @@ def scenario_from_mapping(data: dict, name: str = "custom") -> Scenario:
     data = dict(data or {})
     data.setdefault("name", name)
     return from_mapping(Scenario, data)
+
+
+def _mark_names(model: str) -> list[str]:
+    from uvs.models.target_model import load_target_model
+
+    target = load_target_model(model)
+    return [m.name for m in target.plane_marks] + [e.name for e in target.edge_marks]
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -364,6 +425,7 @@ __all__ = [
     "BUILT_IN_SCENARIOS",
     "CameraConfig",
     "ConfigError",
+    "FaultConfig",
     "InitialOffsetConfig",
     "PoseConfig",
     "RobotConfig",

@@ -25,6 +25,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 from pydrake.systems.sensors import ImageRgba8U
 
+from uvs.diagrams.fault_injector import FaultInjector
 from uvs.diagrams.ideal_feature_camera import IdealFeatureCamera
 from uvs.diagrams.scenario import Scenario
 from uvs.diagrams.simulation import ArmCameraSimulation, build_simulation
@@ -48,6 +49,11 @@ class ServoLoop:
     servo: UncalibratedServo
     camera: LeafSystem | None  # the station's own feature source (ideal camera, noisy detector), or None
     loggers: dict[str, VectorLogSink]
+
+    @property
+    def fault_injector(self) -> FaultInjector | None:
+        """The station's camera-fault injector (scenarios with camera faults), or None."""
+        return next((s for s in self.diagram.GetSystems() if isinstance(s, FaultInjector)), None)
 
     def subsystem(self, name: str):
         """A servo system by name (e.g. "supervisor"), or None for one this method lacks."""
@@ -173,9 +179,10 @@ def build_servo_loop(
     camera_system = None
     if camera == "ideal":
         camera_system = ideal_camera_for(scenario, simulation)
-    elif scenario.feature_noise_px > 0:
-        # Simulated detector noise belongs to the simulator side: the station detects
-        # (the same detector as the block's) and adds the noise in front of the block.
+    elif scenario.feature_noise_px > 0 or any(f.kind != "push" for f in scenario.faults):
+        # Simulated detector noise and camera faults belong to the simulator side: the
+        # station detects (the same detector as the block's), adds the noise and the
+        # faults in front of the block.
         camera_system = FeatureDetector(
             simulation.target.appearance(), size, config.detector, scenario.feature_noise_px, scenario.seed
         )
@@ -212,7 +219,17 @@ def build_servo_loop(
             builder.Connect(sim.GetOutputPort("X_WC"), camera_system.GetInputPort("X_WC"))
         else:
             builder.Connect(sim.GetOutputPort("color_image"), camera_system.get_input_port())
-        builder.Connect(camera_system.GetOutputPort("features"), servo.GetInputPort("features"))
+        source = camera_system.GetOutputPort("features")
+        camera_faults = tuple(f for f in scenario.faults if f.kind != "push")
+        if camera_faults:
+            target = simulation.target
+            names = [m.name for m in target.plane_marks] + [e.name for e in target.edge_marks]
+            injector = builder.AddNamedSystem("fault_injector", FaultInjector(
+                camera_faults, names, len(target.plane_marks), period, source.Allocate().get_value()))
+            builder.Connect(source, injector.GetInputPort("features"))
+            builder.Connect(servo.GetOutputPort("phase"), injector.GetInputPort("phase"))
+            source = injector.GetOutputPort("features")
+        builder.Connect(source, servo.GetInputPort("features"))
     joint_state = sim.GetOutputPort("joint_state")
     builder.Connect(joint_state, servo.GetInputPort("joint_state"))
     builder.Connect(servo.GetOutputPort("joint_velocity_command"), sim.GetInputPort("joint_velocity_command"))

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 from uvs.systems.feature_averager import FeatureAveragerConfig
 from uvs.systems.feature_detector import DetectorConfig
+from uvs.systems.feature_gate import FeatureGateConfig
 from uvs.systems.jacobian_estimator import JacobianEstimatorConfig
 from uvs.systems.servo_controller import ServoControllerConfig
 from uvs.systems.supervision import SupervisorConfig
@@ -26,13 +27,14 @@ class ServoConfig:
         plan_off_plane: also plan (plane + parallax) and track the rig-edge
             midpoints; False tracks the plane marks only and adds the midpoints
             when settling.
-        detector, jacobian, controller, planner, supervisor, averager: the
-            systems' own configs.
+        detector, gate, jacobian, controller, planner, supervisor, averager: the
+            systems' own configs (``gate``: the FeatureGate's outlier rejection).
     """
 
     rate_hz: float = 20.0
     plan_off_plane: bool = False
     detector: DetectorConfig = field(default_factory=DetectorConfig)
+    gate: FeatureGateConfig = field(default_factory=FeatureGateConfig)
     jacobian: JacobianEstimatorConfig = field(default_factory=JacobianEstimatorConfig)
     controller: ServoControllerConfig = field(default_factory=ServoControllerConfig)
     planner: TrajectoryGeneratorConfig = field(default_factory=TrajectoryGeneratorConfig)

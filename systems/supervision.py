@@ -15,6 +15,7 @@ outputs of the other servo systems.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -64,7 +65,8 @@ def settle_test(
     n = errors.shape[0]
     if n < 2:
         return False, math.nan
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a mark not seen in the whole window (NaN column)
         mean = np.nanmean(errors, axis=0).reshape(-1, 2)
         rms = float(np.sqrt(np.nanmean(np.sum(mean**2, axis=1))))
         # Per coordinate, robust: a step in the window (a jump, the hold starting) does not count as noise.
@@ -78,6 +80,10 @@ def settle_test(
 
 def _names(indices) -> str:
     return ", ".join(f"P{i}" for i in indices)
+
+
+#: Phases that go on with a mark missing (as long as min_visible_points are seen).
+_GO_ON_PHASES = (Phase.TRACK, Phase.SETTLE, Phase.REFINE)
 
 
 class SupervisorLogic(CalibrationPhase, RefinePhase):
@@ -155,6 +161,12 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         state = replace(state, invalid_steps=tuple(int(c) for c in counts), last_seen=last)
         gone = np.flatnonzero(counts >= self.config.lost_feature_steps)
         if gone.size == 0:
+            return state, ""
+        if int(valid.sum()) >= self.config.min_visible_points and state.phase in _GO_ON_PHASES:
+            # Enough marks left: the servo goes on with them (each one's rows are masked).
+            newly = gone[counts[gone] == self.config.lost_feature_steps]
+            if newly.size:
+                state = self._event(state, inp.t, f"{_names(newly)} not seen: going on with {int(valid.sum())} marks")
             return state, ""
         margin = _border_margin(last[gone], f.image_size)
         left = gone[np.nan_to_num(margin, nan=0.0) < self.config.left_image_px]

@@ -40,6 +40,10 @@ class SupervisorConfig:
         rest_joint_tol_rad, rest_pose_tol_m, rest_angle_tol_rad: how close a
             point-to-point move must end before it counts as arrived.
         move_timeout_s: a point-to-point move that takes longer fails the task.
+        min_visible_points: while tracking, settling and refining, a plane mark not
+            seen (occluded, rejected as an outlier, out of view) fails the task
+            only when fewer than this many are seen; the servo goes on with the
+            others (an event says which).
         settle_enter_px: IBUVS switches from track to settle below this RMS error.
         converged_rms_px: settle ends (done) once the RMS feature error stays
             below this for ``settle_hold_s`` with the arm at rest.
@@ -90,6 +94,7 @@ class SupervisorConfig:
     rest_pose_tol_m: float = 2e-5
     rest_angle_tol_rad: float = 5e-5
     move_timeout_s: float = 10.0
+    min_visible_points: int = 5
     settle_enter_px: float = 2.0
     converged_rms_px: float = 0.15
     settle_hold_s: float = 0.5

@@ -21,6 +21,7 @@ from pydrake.systems.sensors import ImageRgba8U
 from uvs.systems.dither import dither_offsets, dither_phases
 from uvs.systems.feature_averager import FeatureAverager, FeatureAveragerConfig, average_still_frames
 from uvs.systems.feature_detector import FeatureDetector, FeatureExtractor
+from uvs.systems.feature_gate import FeatureGate
 from uvs.systems.features import ImageFeatures, MarkAppearance, servo_features
 from uvs.systems.homography_estimator import HomographyEstimator
 from uvs.systems.jacobian_estimator import JacobianEstimator
@@ -147,8 +148,9 @@ class UncalibratedServo(Diagram):
     loggers.
 
     Inside, each its own LeafSystem reachable by name (``GetSubsystemByName``):
-    ``feature_detector`` (when built from an image) or ``servo_feature_selector``,
-    ``feature_averager``, ``homography_estimator`` and ``trajectory_generator``
+    ``feature_detector`` (when built from an image), ``feature_gate`` (plane marks
+    that do not fit the plane's homography are treated as not seen: outliers
+    rejected, ``config.gate``), ``servo_feature_selector``, ``feature_averager``, ``homography_estimator`` and ``trajectory_generator``
     (IBUVS-C/R), ``jacobian_estimator``, ``servo_controller``, ``supervisor``,
     ``command_hold``.
 
@@ -241,7 +243,6 @@ class UncalibratedServo(Diagram):
             detector = builder.AddNamedSystem("feature_detector", FeatureDetector(appearance, size, config.detector))
             builder.ExportInput(detector.get_input_port(), "color_image")
             features = detector.GetOutputPort("features")
-            servo = detector.GetOutputPort("servo_features")
         else:
             given = _as_sequence(taught_features, "taught_features")
             for i, f in enumerate(given):
@@ -260,13 +261,20 @@ class UncalibratedServo(Diagram):
                         raise TypeError(f"{what}[{i}]: expected ImageFeatures like the taught ones")
                 return out
 
-            selector = builder.AddNamedSystem(
-                "servo_feature_selector", ServoFeatureSelector(taught.num_points, taught.num_segments, size)
-            )
-            builder.ExportInput(selector.get_input_port(), "features")
-            features = None  # the exported input, connected below with ConnectInput
-            servo = selector.get_output_port()
+            features = None  # the exported input "features", connected to the gate below
         _check_taught(taught, method, "taught_image" if from_image else "taught_features")
+        # Every system reads the gated features: outlier marks are not seen.
+        gate = builder.AddNamedSystem("feature_gate", FeatureGate(taught, config.gate, period))
+        if features is None:
+            builder.ExportInput(gate.get_input_port(), "features")
+        else:
+            builder.Connect(features, gate.get_input_port())
+        features = gate.get_output_port()
+        selector = builder.AddNamedSystem(
+            "servo_feature_selector", ServoFeatureSelector(taught.num_points, taught.num_segments, size)
+        )
+        builder.Connect(features, selector.get_input_port())
+        servo = selector.get_output_port()
         self._taught = taught
         taught_servo = servo_features(taught)
         num_points, num_servo = taught.num_points, taught_servo.num_points
@@ -285,10 +293,7 @@ class UncalibratedServo(Diagram):
             refined = taught_servo.point_vector()
 
         def connect_features(port) -> None:
-            if features is None:
-                builder.ConnectInput("features", port)
-            else:
-                builder.Connect(features, port)
+            builder.Connect(features, port)
 
         taught_source = builder.AddNamedSystem("taught_features", ConstantValueSource(AbstractValue.Make(taught)))
         refined_source = builder.AddNamedSystem("taught_refine_reference", ConstantVectorSource(refined))

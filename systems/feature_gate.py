@@ -1,0 +1,189 @@
+"""FeatureGate: rejects plane marks that the plane's homography says are outliers."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from uvs.systems.features import ImageFeatures
+from uvs.systems.immutable import Immutable
+from uvs.systems.ports import TypedInputPort
+
+
+@dataclass(frozen=True)
+class FeatureGateConfig:
+    """When a detected plane mark is an outlier.
+
+    Attributes:
+        enabled: False passes every feature through (no gating).
+        outlier_px: a mark farther than this from where the homography of the
+            other marks (taught -> current image) puts it is an outlier (coplanar
+            marks under a pinhole camera obey one homography exactly; detection
+            noise is a fraction of a pixel).
+        max_outliers: at most this many marks are rejected in one image (at least
+            5 marks stay, so that the homography of the others is over-determined).
+    """
+
+    enabled: bool = True
+    outlier_px: float = 4.0
+    max_outliers: int = 2
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"enabled: must be true or false, got {self.enabled!r}")
+        if not (self.outlier_px > 0 and math.isfinite(self.outlier_px)):
+            raise ValueError(f"outlier_px: must be positive and finite, got {self.outlier_px}")
+        if not (isinstance(self.max_outliers, int) and 0 <= self.max_outliers <= 10):
+            raise ValueError(f"max_outliers: must be an integer in [0, 10], got {self.max_outliers!r}")
+
+
+def _residuals(H: np.ndarray, taught: np.ndarray, points: np.ndarray) -> np.ndarray:
+    projected = np.column_stack([taught, np.ones(len(taught))]) @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.linalg.norm(projected[:, :2] / projected[:, 2:3] - points, axis=1)
+
+
+def _fit(taught: np.ndarray, points: np.ndarray):
+    """OpenCV's least-squares homography taught -> current (None if degenerate)."""
+    H, _ = cv2.findHomography(taught.astype(np.float64), points.astype(np.float64), 0)
+    if H is None or not np.all(np.isfinite(H)):
+        return None, None
+    return H, None
+
+
+def homography_outliers(
+    points: np.ndarray, valid: np.ndarray, taught: np.ndarray, outlier_px: float, max_outliers: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(outlier mask (N,), residual px (N,)) of the valid plane marks.
+
+    Coplanar marks obey one homography taught -> current exactly (up to detection
+    noise). When the least-squares homography of all valid marks reprojects every
+    one within ``outlier_px``, none is an outlier (the common case, one fit).
+    Otherwise the outliers are the fewest marks (at most ``max_outliers``) whose
+    removal leaves the others within ``outlier_px`` of their least-squares
+    homography (OpenCV's ``findHomography``), the tightest such fit when several
+    do; at least 5 marks must remain (else nothing is rejected: no consensus to
+    judge by). Residuals (NaN for marks not valid) are against the final fit.
+    """
+    points = np.asarray(points, dtype=float)
+    taught = np.asarray(taught, dtype=float)
+    valid = np.asarray(valid, dtype=bool) & np.all(np.isfinite(points), axis=1) & np.all(np.isfinite(taught), axis=1)
+    outlier = np.zeros(len(points), dtype=bool)
+    nan = np.full(len(points), np.nan)
+    idx = np.flatnonzero(valid)
+    if idx.size < 5 or max_outliers == 0:
+        return outlier, nan
+    H, _ = _fit(taught[idx], points[idx])
+    if H is None:
+        return outlier, nan
+    r = _residuals(H, taught, points)
+    if np.all(r[idx] <= outlier_px):
+        return outlier, np.where(valid, r, np.nan)
+    # The fewest marks whose removal leaves the rest on one homography (within outlier_px),
+    # the tightest such fit among those: exhaustive, k = 1 .. max_outliers (<= 36 small fits for 8 marks).
+    for k in range(1, min(max_outliers, idx.size - 5) + 1):
+        best, best_rms = None, math.inf
+        for drop in itertools.combinations(range(idx.size), k):
+            keep = np.delete(idx, drop)
+            Hk, _ = _fit(taught[keep], points[keep])
+            if Hk is None:
+                continue
+            rk = _residuals(Hk, taught, points)
+            if np.all(rk[keep] <= outlier_px):
+                rms = float(np.sqrt(np.mean(rk[keep] ** 2)))
+                if rms < best_rms:
+                    best, best_rms = (idx[list(drop)], rk), rms
+        if best is not None:
+            outlier[best[0]] = True
+            return outlier, np.where(valid, best[1], np.nan)
+    return outlier, np.where(valid, r, np.nan)
+
+
+@dataclass(frozen=True)
+class _GateState(Immutable):
+    rejected: tuple[bool, ...] = ()
+    events: tuple[str, ...] = ()
+
+
+class FeatureGate(LeafSystem):
+    """Marks the plane marks that do not fit the plane's homography as not seen.
+
+    .. pydrake_system::
+
+        name: FeatureGate
+        input_ports:
+        - features
+        output_ports:
+        - features
+
+    Input ``features`` (ImageFeatures, as detected); output ``features``, the same
+    with each outlier's mark invalid (NaN, ``point_valid`` False): every system of the
+    servo then treats it as a mark not seen this frame (the servo goes on with the
+    others). Outliers are found with :func:`homography_outliers` against the taught
+    image, frame by frame, so a mark is accepted again as soon as it fits. The
+    rejections and returns are kept as events (with times) in the state, read with
+    :meth:`events`. Rig edges pass unchanged.
+
+    Args:
+        taught: the taught features (their plane marks).
+        config: when a mark is an outlier.
+        period_s: the control period (events are recorded on its ticks).
+    """
+
+    def __init__(self, taught: ImageFeatures, config: FeatureGateConfig, period_s: float) -> None:
+        super().__init__()
+        self._taught = np.array(taught.points, dtype=float)
+        self._config = config
+        model = taught
+        self._input = TypedInputPort(self, "features", model)
+        n = taught.num_points
+        self._state = self.DeclareAbstractState(AbstractValue.Make(_GateState((False,) * n)))
+        self._gated = self.DeclareCacheEntry(
+            "gated",
+            ValueProducer(allocate=lambda: AbstractValue.Make((model, np.zeros(n, dtype=bool), np.full(n, np.nan))),
+                          calc=self._calc_gated),
+            prerequisites_of_calc={self._input.ticket()},
+        )
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
+        self.DeclareAbstractOutputPort(
+            "features", lambda: AbstractValue.Make(model),
+            lambda context, output: output.set_value(self._gated.Eval(context)[0]), {self._gated.ticket()},
+        )
+
+    def events(self, context) -> tuple[str, ...]:
+        """'<t>s outlier rejected: P<i> (<r> px off ...)' and '... accepted again' lines."""
+        return context.get_abstract_state(self._state).get_value().events
+
+    def _calc_gated(self, context, value) -> None:
+        f: ImageFeatures = self._input.Eval(context)
+        c = self._config
+        if not c.enabled or f.num_points != len(self._taught):
+            value.set_value((f, np.zeros(f.num_points, dtype=bool), np.full(f.num_points, np.nan)))
+            return
+        outlier, residual = homography_outliers(f.points, f.point_valid, self._taught, c.outlier_px, c.max_outliers)
+        if outlier.any():
+            points = np.where(outlier[:, None], np.nan, f.points)
+            f = ImageFeatures(points, f.point_valid & ~outlier, f.segments, f.segment_valid, f.segment_direction,
+                              f.image_size)
+        value.set_value((f, outlier, residual))
+
+    def _update(self, context, state) -> None:
+        st: _GateState = context.get_abstract_state(self._state).get_value()
+        _, outlier, residual = self._gated.Eval(context)
+        t = context.get_time()
+        events = list(st.events)
+        for i, (was, now) in enumerate(zip(st.rejected, outlier)):
+            if now and not was:
+                events.append(f"{t:.2f}s outlier rejected: P{i} ({residual[i]:.1f} px off the homography of the "
+                              "other marks)")
+            elif was and not now:
+                events.append(f"{t:.2f}s P{i} accepted again")
+        if events != list(st.events) or tuple(bool(o) for o in outlier) != st.rejected:
+            state.get_mutable_abstract_state(self._state).set_value(
+                replace(st, rejected=tuple(bool(o) for o in outlier), events=tuple(events)))

@@ -1,0 +1,139 @@
+"""Injected faults (simulator side) and what the servo does about them, end to end in
+fast mode, against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from uvs.diagrams.config_io import ConfigError
+from uvs.diagrams.fault_injector import apply_faults
+from uvs.diagrams.runner import run_servo_task
+from uvs.diagrams.scenario import FaultConfig, load_scenario, scenario_from_mapping
+from uvs.systems.feature_gate import homography_outliers
+from uvs.systems.features import ImageFeatures
+
+
+def with_faults(name: str, faults: list[dict]):
+    data = load_scenario(name).to_mapping()
+    data["faults"] = faults
+    return scenario_from_mapping(data, name=name)
+
+
+@pytest.mark.parametrize(
+    "fault, field",
+    [
+        ({"kind": "smash"}, "faults[0].kind"),
+        ({"kind": "occlude"}, "faults[0].features"),
+        ({"kind": "occlude", "features": ["dot_12"]}, "faults[0].features"),
+        ({"kind": "occlude", "features": ["P3"]}, "faults[0].features"),
+        ({"kind": "outlier", "features": ["dot_1"]}, "faults[0].offset_px"),
+        ({"kind": "push", "joint_offsets_deg": [1, 2]}, "faults[0].joint_offsets_deg"),
+        ({"kind": "freeze_frames", "phase": "lunch"}, "faults[0].phase"),
+        ({"kind": "freeze_frames", "duration_s": 0}, "faults[0].duration_s"),
+        ({"kind": "occlude", "features": ["dot_1"], "colour": "red"}, "faults[0].colour"),
+    ],
+)
+def test_bad_faults_are_refused_naming_the_field(fault, field):
+    with pytest.raises(ConfigError) as err:
+        with_faults("case1", [fault])
+    assert str(err.value).startswith(field), str(err.value)
+
+
+def _plane(seed: int):
+    rng = np.random.default_rng(seed)
+    taught = rng.uniform(100, 540, (8, 2))
+    H = np.array([[1.0 + rng.normal(0, 0.1), rng.normal(0, 0.1), rng.normal(0, 30)],
+                  [rng.normal(0, 0.1), 1.0 + rng.normal(0, 0.1), rng.normal(0, 30)],
+                  [rng.normal(0, 2e-4), rng.normal(0, 2e-4), 1.0]])
+    current = np.column_stack([taught, np.ones(8)]) @ H.T
+    return taught, current[:, :2] / current[:, 2:3], rng
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_one_or_two_outliers_of_10_to_50_px_are_found_and_noise_is_not(seed):
+    taught, current, rng = _plane(seed)
+    noisy = current + rng.normal(0, 0.5, current.shape)
+    outlier, _ = homography_outliers(noisy, np.ones(8, bool), taught, 4.0, 2)
+    assert not outlier.any()  # 0.5 px noise is no outlier
+    bad = rng.choice(8, size=int(rng.integers(1, 3)), replace=False)
+    shifted = noisy.copy()
+    for i in bad:
+        angle = rng.uniform(0, 2 * np.pi)
+        shifted[i] += rng.uniform(10, 50) * np.array([np.cos(angle), np.sin(angle)])
+    outlier, residual = homography_outliers(shifted, np.ones(8, bool), taught, 4.0, 2)
+    assert set(np.flatnonzero(outlier)) == set(bad)
+    assert np.all(residual[bad] > 8.0)
+
+
+def test_with_no_consensus_nothing_is_rejected():
+    taught, current, _ = _plane(3)
+    broken = current.copy()
+    broken[:4] += 40.0  # half the marks moved alike: no 5 agree on one homography
+    outlier, _ = homography_outliers(broken, np.ones(8, bool), taught, 4.0, 2)
+    assert not outlier.any()
+
+
+def test_occlusion_and_outlier_act_on_the_named_marks_only():
+    f = ImageFeatures(np.arange(16.0).reshape(8, 2), np.ones(8, bool), np.ones((3, 2, 2)), np.ones(3, bool),
+                      np.array([0, 0, 1]), (640, 480))
+    occlude = FaultConfig("occlude", ("dot_1",))
+    outlier = FaultConfig("outlier", ("dot_3",), offset_px=(5.0, -2.0))
+    rows = ((np.array([1]), np.array([2])), (np.array([3]), np.array([], dtype=int)))
+    out = apply_faults(f, (occlude, outlier), (True, True), rows)
+    assert list(np.flatnonzero(~out.point_valid)) == [1] and not out.segment_valid[2]
+    np.testing.assert_allclose(out.points[3], f.points[3] + [5.0, -2.0])
+    same = [i for i in range(8) if i not in (1, 3)]
+    np.testing.assert_array_equal(out.points[same], f.points[same])
+    idle = apply_faults(f, (occlude, outlier), (False, False), rows)
+    np.testing.assert_array_equal(idle.points, f.points)
+
+
+def _run(name: str, method: str, faults: list[dict]):
+    result = run_servo_task(with_faults(name, faults), method, camera="ideal", arm="kinematic")
+    v_limit = result.loop.simulation.plant.GetVelocityUpperLimits()
+    # At no time does the arm move faster than its limits (commanded or measured).
+    assert np.all(np.abs(result.log.v) <= v_limit * (1 + 1e-9))
+    assert np.all(np.abs(result.log.command[np.isfinite(result.log.command).all(axis=1)]) <= v_limit * (1 + 1e-9))
+    return result.report
+
+
+def test_a_lasting_30px_outlier_is_rejected_and_the_run_converges():
+    """The defect: P2 detected 30 px off from early in TRACK to the end (Case II, IBUVS-R)
+    swung the tool 1.9 m; now it is rejected, said, and the task ends at the taught pose."""
+    r = _run("case2", "ibuvs-r", [{"kind": "outlier", "features": ["dot_2"], "offset_px": [30, 0],
+                                   "phase": "track", "after_s": 1.0}])
+    assert r["converged"], r["failure"]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["ee_path_ratio"] <= 1.02
+    assert any("outlier rejected: P2" in e for e in r["events"]), r["events"]
+    (fault,) = r["faults"]
+    assert fault["kind"] == "outlier" and fault["start_s"] > 11 and fault["end_s"] == pytest.approx(r["sim_time_s"], abs=0.06)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name, method, faults",
+    [
+        ("case2", "ibuvs-r", [{"kind": "outlier", "features": ["dot_2", "dot_5"], "offset_px": [25, -18],
+                               "phase": "track", "after_s": 0.5, "duration_s": 2.0}]),
+        ("case1", "ibuvs-c", [{"kind": "occlude", "features": ["dot_2", "dot_5", "edge_0_0", "edge_1_1"],
+                               "phase": "track", "after_s": 1.0, "duration_s": 3.0}]),
+        ("case1", "ibuvs-r", [{"kind": "freeze_frames", "phase": "track", "after_s": 1.0, "duration_s": 0.5}]),
+        ("case1", "ibuvs-r", [{"kind": "push", "joint_offsets_deg": [0, 3, -3, 0, 0, 0], "phase": "track",
+                               "after_s": 2.0}]),
+    ],
+    ids=["two-outliers", "occlude-2-marks-2-edges", "freeze-0.5s", "push-3deg"],
+)
+def test_the_servo_rides_through_faults_and_converges(name, method, faults):
+    r = _run(name, method, faults)
+    assert r["converged"], r["failure"]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert all(f["start_s"] is not None for f in r["faults"])  # every fault acted
+
+
+def test_too_few_marks_left_stops_the_arm_and_says_which():
+    r = _run("case1", "ibuvs-c", [{"kind": "occlude", "features": ["dot_0", "dot_1", "dot_2", "dot_3"],
+                                   "phase": "track", "after_s": 1.0}])
+    assert not r["converged"] and r["failure"].startswith("feature lost: P0, P1, P2, P3"), r["failure"]
