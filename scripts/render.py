@@ -34,6 +34,11 @@ def add_parser(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
+def _px(value, fmt: str = ".3f", unit: str = " px") -> str:
+    """A pixel figure, or 'n/a' where there is none (no valid point in the view)."""
+    return "n/a" if value is None or value != value else f"{value:{fmt}}{unit}"
+
+
 def render_views(scenario_name: str, out: Path) -> dict:
     """Renders and annotates the desired and start views of one scenario; returns the report."""
     scenario = load_scenario(scenario_name)
@@ -78,14 +83,16 @@ def render_views(scenario_name: str, out: Path) -> dict:
         print(
             f"{scenario.name:>8} {view:>7}: {int(features.point_valid.sum())}/{features.num_points} points, "
             f"{int(features.segment_valid.sum())}/{features.num_segments} edges, error vs truth "
-            f"rms {result['views'][view]['point_error_vs_truth_px']['rms']:.3f} px, bbox "
-            f"[{', '.join(f'{b:.0f}' for b in reports[view].bbox_px)}] px -> {png}"
+            f"rms {_px(result['views'][view]['point_error_vs_truth_px']['rms'])}, bbox "
+            f"[{', '.join(_px(b, '.0f', '') for b in reports[view].bbox_px)}] px -> {png}"
         )
     return result
 
 
 def run(args: argparse.Namespace) -> int:
-    args.out.mkdir(parents=True, exist_ok=True)
+    from uvs.run import check_outputs
+
+    check_outputs(args.out, None)
     for name in args.scenario:
         report = render_views(name, args.out)
         path = args.out / f"{report['scenario']}_views.json"

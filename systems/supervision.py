@@ -159,6 +159,19 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         counts = np.array(state.invalid_steps or (0,) * f.num_points)
         counts = np.where(valid, 0, counts + 1)
         state = replace(state, invalid_steps=tuple(int(c) for c in counts), last_seen=last)
+        # Rig edges: none is needed to go on (H_inf is estimated at rest), but losing one is said.
+        seg_valid = np.asarray(f.segment_valid, dtype=bool)
+        seg_counts = np.array(state.edge_invalid_steps or (0,) * f.num_segments)
+        lost_before = seg_counts >= self.config.lost_feature_steps
+        seg_counts = np.where(seg_valid, 0, seg_counts + 1)
+        lost_now = seg_counts >= self.config.lost_feature_steps
+        state = replace(state, edge_invalid_steps=tuple(int(c) for c in seg_counts))
+        if np.any(lost_now & ~lost_before):
+            state = self._event(state, inp.t, f"rig edge(s) {', '.join(f'E{i}' for i in np.flatnonzero(lost_now & ~lost_before))} "
+                                              f"not seen ({int(seg_valid.sum())} of {f.num_segments} seen)")
+        if np.any(lost_before & seg_valid):
+            state = self._event(state, inp.t, f"rig edge(s) {', '.join(f'E{i}' for i in np.flatnonzero(lost_before & seg_valid))} "
+                                              "seen again")
         gone = np.flatnonzero(counts >= self.config.lost_feature_steps)
         if gone.size == 0:
             return state, ""
@@ -340,6 +353,9 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if settled:
                 if cfg.refine_cycles > 0 and inp.refined_reference is not None:
                     return self._enter(state, Phase.REFINE, t, motion=Motion(), refine_cycle=0, refine_samples=())
+                why = ("refine_cycles is 0" if cfg.refine_cycles <= 0
+                       else "no refined reference is connected")
+                state = self._event(state, t, f"settled at {rms:.3f} px; REFINE skipped ({why})")
                 return self._enter(state, Phase.DONE, t, motion=Motion())
         if t - state.phase_started > cfg.settle_timeout_s:
             return self._fail(

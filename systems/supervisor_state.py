@@ -191,6 +191,7 @@ class SupervisorState(Immutable):
     plan_request: int = 0
     last_plan_time: float = math.nan
     invalid_steps: tuple[int, ...] = ()
+    edge_invalid_steps: tuple[int, ...] = ()
     last_seen: np.ndarray | None = None
     best_error: float = math.inf
     diverge_since: float = math.nan

@@ -137,3 +137,15 @@ def test_too_few_marks_left_stops_the_arm_and_says_which():
     r = _run("case1", "ibuvs-c", [{"kind": "occlude", "features": ["dot_0", "dot_1", "dot_2", "dot_3"],
                                    "phase": "track", "after_s": 1.0}])
     assert not r["converged"] and r["failure"].startswith("feature lost: P0, P1, P2, P3"), r["failure"]
+
+
+def test_rig_edges_lost_and_back_and_a_skipped_refine_are_said():
+    r = _run("case1", "ibuvs-c", [{"kind": "occlude", "features": ["edge_0_0", "edge_1_1"], "phase": "track",
+                                   "after_s": 1.0, "duration_s": 2.0}])
+    assert r["converged"], r["failure"]
+    assert any("rig edge(s) E0, E3 not seen (10 of 12 seen)" in e for e in r["events"]), r["events"]
+    assert any("rig edge(s) E0, E3 seen again" in e for e in r["events"])
+    data = load_scenario("case1").to_mapping()
+    data["servo"]["supervisor"]["refine_cycles"] = 0
+    quick = run_servo_task(scenario_from_mapping(data, name="case1"), "ibuvs", camera="ideal", arm="kinematic").report
+    assert any("REFINE skipped (refine_cycles is 0)" in e for e in quick["events"]), quick["events"]
