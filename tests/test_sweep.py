@@ -197,3 +197,21 @@ def test_the_demo_runs_its_tasks_in_parallel_and_saves_each_run(tmp_path):
         assert (folder / "errors.png").stat().st_size > 10_000
     assert reports[1]["camera_path_ratio"] <= 1.02 < reports[0]["camera_path_ratio"]
     assert "| case1 | ur10e.urdf | ibuvs-c | yes |" in (out / "summary.md").read_text()
+
+
+def test_ctrl_c_keeps_the_finished_rows_and_says_interrupted(cluster, tmp_path):
+    spec = spec_from_mapping(dict(SPEC, samples=3))
+    out = tmp_path / "out"
+
+    def ctrl_c_after_first(row, done, total):
+        raise KeyboardInterrupt
+
+    outcome = run_sweep(spec, out, scheduler=cluster.address, on_row=ctrl_c_after_first)
+    assert outcome.interrupted == "interrupted (Ctrl-C)"
+    rows = read_results(out / "results.csv")
+    assert len(rows) == 1 and rows[0]["status"] in ("converged", "failed", "refused")
+    meta = json.loads((out / "summary.json").read_text())["meta"]
+    assert meta["interrupted"] == "interrupted (Ctrl-C)" and meta["runs_done"] == 1 and meta["runs_total"] == 3
+    assert "INTERRUPTED" in (out / "summary.md").read_text()
+    resumed = run_sweep(spec, out, scheduler=cluster.address, resume=True)
+    assert resumed.interrupted is None and len(resumed.rows) == 3
