@@ -47,8 +47,9 @@ class CalibrationPhase:
         to the configured one, that keeps in view every plane mark and every rig edge seen
         at the start (an edge by its midpoint, with half its image length added to the
         margin), predicted linearly from the estimated Jacobian of the servo points, and
-        keeps every joint ``JOINT_LIMIT_MARGIN_RAD`` inside its limits (the joint path of
-        the pure rotation integrated with the arm's own kinematics)."""
+        keeps every joint ``JOINT_LIMIT_MARGIN_RAD`` inside its limits and the arm able to
+        make it (the joint path of the pure rotation integrated with the arm's own
+        kinematics; near a singularity it falls behind)."""
         cfg = self.config
         start = state.y_start
         servo = servo_features(start)
@@ -71,6 +72,7 @@ class CalibrationPhase:
         best = (0.0, -math.inf)
         angles = np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))
         floor = self._view_floor(state)
+        X0 = k.tool_pose(state.q_start)
         for sign in (1.0, -1.0):
             reach = 0.0
             q = np.array(state.q_start, dtype=float)
@@ -79,6 +81,11 @@ class CalibrationPhase:
                     break
                 q = q + k.joint_velocity_for_tool_twist(q, sign * twist) * (angle - previous)
                 if np.any(q < lower) or np.any(q > upper):
+                    break
+                # Near a singularity (an arm stretched out) the joints cannot turn the tool:
+                # the rotation the joint path actually makes falls behind the one asked for.
+                achieved = twist_between(X0, k.tool_pose(q))
+                if abs(float(achieved[:3] @ twist[:3]) - sign * angle) > 0.1 * angle + math.radians(0.5):
                     break
                 reach = angle
             m = margin(sign * reach)
