@@ -254,6 +254,19 @@ def summarize(rows: list[dict], methods: tuple[str, ...] | list[str]) -> dict:
             entry[f"planned_path_ratio_{kind}_median"] = _quantile(values, 0.5)
             entry[f"planned_path_ratio_{kind}_p95"] = _quantile(values, 0.95)
             entry[f"planned_path_ratio_{kind}_max"] = max(values) if values else None
+        # Finished: the image converged (no failure), whatever the pose error (e.g. under noise).
+        finished = [r for r in mine if r.get("status") in ("converged", "failed") and not r.get("failure")]
+        entry["finished"] = len(finished)
+        fin_errors = [1000 * float(r["final_translation_error_m"]) for r in finished
+                      if r.get("final_translation_error_m") is not None]
+        entry["finished_error_mm_median"] = _quantile(fin_errors, 0.5)
+        entry["finished_error_mm_p95"] = _quantile(fin_errors, 0.95)
+        fin_rot = [float(r["final_rotation_error_deg"]) for r in finished if r.get("final_rotation_error_deg") is not None]
+        entry["finished_rotation_error_deg_median"] = _quantile(fin_rot, 0.5)
+        for key in ("ee_path_ratio", "camera_path_ratio", "ee_rotation_ratio"):
+            values = [float(r[key]) for r in finished if _ratio_applies(r, key)]
+            entry[f"finished_{key}_median"] = _quantile(values, 0.5)
+            entry[f"finished_{key}_p95"] = _quantile(values, 0.95)
         errors = [float(r["final_translation_error_m"]) for r in converged if r.get("final_translation_error_m") is not None]
         entry["final_translation_error_mm_median"] = _quantile([1000 * e for e in errors], 0.5)
         entry["final_translation_error_mm_p95"] = _quantile([1000 * e for e in errors], 0.95)
@@ -270,12 +283,13 @@ def _fmt(value, digits: int = 3) -> str:
 def summary_markdown(summary: dict, meta: dict) -> str:
     """summary.md: the table a README quotes, and the failures by reason."""
     lines = [
-        f"# Sweep `{meta.get('name')}`: {meta.get('runs_done')} of {meta.get('runs_total')} runs"
+        f"# Sweep `{meta.get('name')}`: {meta.get('runs_done')} of {meta.get('runs_total', '?')} runs"
         + (" (INTERRUPTED: " + meta["interrupted"] + ")" if meta.get("interrupted") else ""),
         "",
         f"camera {meta.get('camera')}, arm {meta.get('arm')}; {meta.get('cases')} scenarios"
         + (f" ({meta.get('redraws')} inadmissible draws redrawn)" if meta.get("redraws") else "")
-        + f"; wall time {meta.get('wall_time_s', 0):.0f} s on {meta.get('workers')} workers.",
+        + (f"; wall time {meta['wall_time_s']:.0f} s" if meta.get("wall_time_s") else "")
+        + f" on {meta.get('workers')} workers.",
         "",
         "| method | runs | converged | failed | refused | path ratio median | p95 | rotation ratio median | p95 "
         "| camera path ratio median | p95 | final error mm median | wall s median |",
@@ -301,6 +315,18 @@ def summary_markdown(summary: dict, meta: dict) -> str:
                 f"| {s['plans_visibility']} | {_fmt(s['planned_path_ratio_visibility_median'])} "
                 f"| {_fmt(s['planned_path_ratio_visibility_p95'])} | {_fmt(s['planned_path_ratio_visibility_max'])} |"
             )
+    lines += ["", "Finished at the taught image (no failure), whatever the pose error:", "",
+              "| method | finished | final error mm median | p95 | rotation error deg median | tool path ratio median "
+              "| p95 | camera path ratio median | p95 | rotation ratio median | p95 |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for method, s in summary.items():
+        lines.append(
+            f"| {method} | {s['finished']} | {_fmt(s['finished_error_mm_median'], 2)} | {_fmt(s['finished_error_mm_p95'], 2)} "
+            f"| {_fmt(s['finished_rotation_error_deg_median'], 3)} "
+            f"| {_fmt(s['finished_ee_path_ratio_median'])} | {_fmt(s['finished_ee_path_ratio_p95'])} "
+            f"| {_fmt(s['finished_camera_path_ratio_median'])} | {_fmt(s['finished_camera_path_ratio_p95'])} "
+            f"| {_fmt(s['finished_ee_rotation_ratio_median'])} | {_fmt(s['finished_ee_rotation_ratio_p95'])} |"
+        )
     lines += ["", "Failures by reason:", ""]
     for method, s in summary.items():
         if s["failed_by_reason"]:

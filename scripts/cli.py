@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 
 
@@ -27,9 +29,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum, frame) -> None:
+    # A polite kill (SIGTERM: a batch system, `kill`) ends a run like Ctrl-C: what ran is written.
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args) or 0)
     except (ValueError, OSError) as err:
@@ -37,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"uvs {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"uvs {args.command}: interrupted (Ctrl-C)", file=sys.stderr)
+        print(f"uvs {args.command}: interrupted (Ctrl-C or SIGTERM)", file=sys.stderr)
         return 130
 
 

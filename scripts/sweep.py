@@ -155,6 +155,11 @@ def redraw(folder: Path) -> int:
     if old.exists():
         meta = dict(json.loads(old.read_text()).get("meta", {}), **{k: v for k, v in meta.items() if k not in ("runs_done",)})
     meta["runs_done"] = len(rows)
+    cases_path = folder / "cases.json"
+    if not meta.get("runs_total") and cases_path.exists():
+        meta["runs_total"] = len(json.loads(cases_path.read_text())) * len(methods)
+    if meta.get("runs_done", 0) < meta.get("runs_total", 0) and not meta.get("interrupted"):
+        meta["interrupted"] = "stopped before the end (resume with --resume)"
     summary = summarize(rows, methods)
     (folder / "summary.json").write_text(json.dumps({"meta": meta, "methods": summary}, indent=2))
     (folder / "summary.md").write_text(summary_markdown(summary, meta))

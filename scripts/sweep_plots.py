@@ -78,9 +78,11 @@ def path_ratio_figure(rows: list[dict], methods: Sequence[str], path: Path) -> P
                     color=_COLOURS.get(method), label=f"{method} (median {np.median(values):.3f})")
         if any_data:
             ax.set_xscale("log")
+            ax.legend(loc="lower right", fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no converged run", transform=ax.transAxes, ha="center", va="center")
         ax.set_xlabel(label + " (log)")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="lower right", fontsize=8)
     axes[0].set_ylabel("converged runs at or below (%)")
     fig.suptitle("Path ratios of the converged runs")
     fig.tight_layout()
