@@ -222,9 +222,10 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
     # The other mount is about independence from K and X_FC, and its weakest direction
     # ends 0.37-0.40 mm off (measured): 1 mm there.
     [(str(OTHER), "ibuvs-r", "ee", 1.0e-3),
-     # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm).
-     ("case1_iiwa7", "ibuvs-c", "camera", 0.5e-3), ("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
-    ids=["other-ibuvs-r", "case1_iiwa7-ibuvs-c", "case2_iiwa7-ibuvs-r"],
+     # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm; its
+     # IBUVS-C runs in fast mode, and rendered in the README's example with Drake's renderer).
+     ("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
+    ids=["other-ibuvs-r", "case2_iiwa7-ibuvs-r"],
 )
 def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_error_m) -> None:
     _, result = rendered_run(name, method)
