@@ -180,11 +180,14 @@ class CalibrationPhase:
             pinned = np.flatnonzero(((inp.q <= k.q_lower + JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q < state.q_start))
                                     | ((inp.q >= k.q_upper - JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q > state.q_start)))
             floor = self._view_floor(state)
-            if state.motion.kind == "tool" and (margin < floor or pinned.size):
+            # At rest short of the target for a second: the arm cannot go on (a singularity).
+            stalled = (t - state.step_started > 1.0 and self._at_rest(inp) and not self._arrived(state, inp))
+            if state.motion.kind == "tool" and (margin < floor or pinned.size or stalled):
                 # Stop where we are: the features stay in view, the joints inside their limits.
                 here = self.kinematics.tool_pose(inp.q)
                 why = (f"a feature is {margin:.0f} px from the border" if margin < floor
-                       else f"joint {', '.join(str(j) for j in pinned)} at its limit")
+                       else f"joint {', '.join(str(j) for j in pinned)} at its limit" if pinned.size
+                       else "the arm stopped short of it (near a singularity)")
                 state = self._event(state, t, f"calibration rotation {state.index} stopped early: {why}")
                 state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
                 return state
@@ -198,6 +201,11 @@ class CalibrationPhase:
             achieved = twist_between(X0, self.kinematics.tool_pose(inp.q))
             angle_deg = float(np.degrees(np.linalg.norm(achieved[:3])))
             if angle_deg < cfg.min_calibration_angle_deg - 0.05:
+                if cfg.hand_eye_source != "homography" and getattr(inp.jacobian, "model", None) is not None:
+                    state = self._event(
+                        state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
+                                  f"(< {cfg.min_calibration_angle_deg:g}); the hand-eye term comes from the camera model")
+                    return self._finish_calibration(state, inp)
                 return self._fail(state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
                                             f"(< {cfg.min_calibration_angle_deg:g}) with the features in view")
             est = estimate_homographies(inp.features, state.y_start)

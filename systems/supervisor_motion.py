@@ -10,6 +10,10 @@ from uvs.systems.robot_kinematics import RobotKinematics, twist_between
 from uvs.systems.supervisor_state import Motion, SupervisorConfig
 
 
+#: Damping of the tool moves' least-squares joint velocities (rad or m).
+TOOL_MOTION_DAMPING = 0.02
+
+
 def motion_command(
     motion: Motion, q: np.ndarray, t: float, kinematics: RobotKinematics, config: SupervisorConfig
 ) -> np.ndarray:
@@ -42,7 +46,9 @@ def motion_command(
         w = np.linalg.norm(twist[:3])
         if motion.max_rate > 0 and w > motion.max_rate:
             twist *= motion.max_rate / w
-        qdot = kinematics.joint_velocity_for_tool_twist(q, twist)
+        # Damped enough that near a singularity (an arm stretched out) the arm slows down
+        # instead of chattering across it; the calibration then stops there (stalled).
+        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=TOOL_MOTION_DAMPING)
         peak = np.max(np.abs(qdot))
         return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
     raise ValueError(f"unknown motion kind {motion.kind!r}")
