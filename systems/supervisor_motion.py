@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.math import RigidTransform
 
@@ -10,8 +12,10 @@ from uvs.systems.robot_kinematics import RobotKinematics, twist_between
 from uvs.systems.supervisor_state import Motion, SupervisorConfig
 
 
-#: Damping of the tool moves' least-squares joint velocities (rad or m).
+#: Damping of the tool moves' least-squares joint velocities (rad or m) at a singularity,
+#: fading to none as the tool Jacobian's smallest singular value reaches SINGULAR_SIGMA.
 TOOL_MOTION_DAMPING = 0.02
+SINGULAR_SIGMA = 0.05
 
 
 def motion_command(
@@ -46,9 +50,13 @@ def motion_command(
         w = np.linalg.norm(twist[:3])
         if motion.max_rate > 0 and w > motion.max_rate:
             twist *= motion.max_rate / w
-        # Damped enough that near a singularity (an arm stretched out) the arm slows down
-        # instead of chattering across it; the calibration then stops there (stalled).
-        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=TOOL_MOTION_DAMPING)
+        # Damped near a singularity (an arm stretched out), so that the arm slows down there
+        # instead of chattering across it (the calibration then stops: stalled); exact elsewhere.
+        sigma_min = float(np.linalg.svd(kinematics.tool_jacobian(q), compute_uv=False)[-1])
+        damping = 1e-4
+        if sigma_min < SINGULAR_SIGMA:
+            damping = max(damping, TOOL_MOTION_DAMPING * math.sqrt(1.0 - (sigma_min / SINGULAR_SIGMA) ** 2))
+        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=damping)
         peak = np.max(np.abs(qdot))
         return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
     raise ValueError(f"unknown motion kind {motion.kind!r}")
