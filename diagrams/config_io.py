@@ -142,3 +142,18 @@ def require(condition: bool, path: str, message: str) -> None:
     """Raises ConfigError ``"<path>: <message>"`` unless ``condition``."""
     if not condition:
         raise ConfigError(f"{path}: {message}")
+
+
+def writable_folder(folder, flag: str) -> None:
+    """Creates ``folder`` if needed and checks that a file can be written there, before
+    any work that would be lost: raises ConfigError naming ``flag`` (e.g. "--out") otherwise."""
+    from pathlib import Path
+
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".uvs_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise ConfigError(f"{flag} {folder}: cannot write there ({err.strerror or err})") from None

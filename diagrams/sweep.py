@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uvs.diagrams.config_io import ConfigError
+from uvs.diagrams.config_io import ConfigError, writable_folder
 from uvs.diagrams.sweep_spec import SweepCase, SweepSpec, study_cases
 
 #: Columns of every row, in order (the drawn parameters follow ``scenario``'s).
@@ -358,13 +358,7 @@ def prepare_out(out: Path, resume: bool) -> None:
         raise ConfigError(f"--out {out}: exists and is not a folder")
     if (out / "results.csv").exists() and not resume:
         raise ConfigError(f"--out {out}: holds a results.csv already; add --resume to go on with it, or use another folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".uvs_write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise ConfigError(f"--out {out}: cannot write there ({err.strerror or err})") from err
+    writable_folder(out, "--out")
 
 
 def _client(workers: int, scheduler: str | None):

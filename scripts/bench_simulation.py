@@ -282,7 +282,6 @@ def bench_servo_ticks(scenario: Scenario, method: str, seconds: float | None) ->
         sampled_ticks, _, _ = run_task(sampler)
     world_ms = 1000.0 * statistics.median(_world_ticks(scenario, min(len(ticks), 200)))
     shares = sampler.shares()
-    mean_tick_ms = 1000.0 * statistics.fmean(ticks)
     servo_share = sum(v for k, v in shares.items() if k in systems)
     sampled_ms = 1000.0 * statistics.fmean(sampled_ticks)
     servo_ms = [max(1000.0 * t - world_ms, 0.0) for t in ticks]

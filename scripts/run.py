@@ -98,25 +98,16 @@ def summary_line(report: dict) -> str:
 
 def check_outputs(out: Path | None, json_path: Path | None) -> None:
     """Fails fast, before any simulation, on an --out or --json the run could not write."""
-    from uvs.diagrams.config_io import ConfigError
-
-    def writable(folder: Path, flag: str) -> None:
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            probe = folder / ".uvs_write_test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as err:
-            raise ConfigError(f"{flag} {folder}: cannot write there ({err.strerror or err})") from None
+    from uvs.diagrams.config_io import ConfigError, writable_folder
 
     if out is not None:
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out}: exists and is not a folder")
-        writable(out, "--out")
+        writable_folder(out, "--out")
     if json_path is not None:
         if json_path.is_dir():
             raise ConfigError(f"--json {json_path}: is a folder, expected a file name")
-        writable(json_path.parent, "--json")
+        writable_folder(json_path.parent, "--json")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -3,7 +3,6 @@ fast mode, against the simulator's ground truth."""
 
 from __future__ import annotations
 
-import itertools
 
 import numpy as np
 import pytest
