@@ -49,12 +49,10 @@ def _residuals(H: np.ndarray, taught: np.ndarray, points: np.ndarray) -> np.ndar
         return np.linalg.norm(projected[:, :2] / projected[:, 2:3] - points, axis=1)
 
 
-def _fit(taught: np.ndarray, points: np.ndarray):
+def _fit(taught: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     """OpenCV's least-squares homography taught -> current (None if degenerate)."""
     H, _ = cv2.findHomography(taught.astype(np.float64), points.astype(np.float64), 0)
-    if H is None or not np.all(np.isfinite(H)):
-        return None, None
-    return H, None
+    return H if H is not None and np.all(np.isfinite(H)) else None
 
 
 def homography_outliers(
@@ -79,7 +77,7 @@ def homography_outliers(
     idx = np.flatnonzero(valid)
     if idx.size < 5 or max_outliers == 0:
         return outlier, nan
-    H, _ = _fit(taught[idx], points[idx])
+    H = _fit(taught[idx], points[idx])
     if H is None:
         return outlier, nan
     r = _residuals(H, taught, points)
@@ -91,7 +89,7 @@ def homography_outliers(
         best, best_rms = None, math.inf
         for drop in itertools.combinations(range(idx.size), k):
             keep = np.delete(idx, drop)
-            Hk, _ = _fit(taught[keep], points[keep])
+            Hk = _fit(taught[keep], points[keep])
             if Hk is None:
                 continue
             rk = _residuals(Hk, taught, points)

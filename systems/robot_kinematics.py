@@ -186,14 +186,16 @@ class RobotKinematics:
         return null @ (null.T @ step)
 
     def joint_velocity_for_tool_twist(
-        self, q: np.ndarray, V_F: np.ndarray, damping: float = 1e-4, centring_gain: float = 0.0
+        self, q: np.ndarray, V_F: np.ndarray, damping: float = 1e-4, centring_gain: float = 0.0,
+        J_F: np.ndarray | None = None,
     ) -> np.ndarray:
         """Joint velocities giving the body twist V_F = [w; v] (in F), damped near singularities.
 
         The least-norm solution, plus (redundant arms) ``centring_gain`` times the
-        null-space centring of :meth:`null_space_velocity`.
+        null-space centring of :meth:`null_space_velocity`. ``J_F``: the tool
+        Jacobian at q when the caller has it already.
         """
-        J = self.tool_jacobian(q)
+        J = self.tool_jacobian(q) if J_F is None else J_F
         qdot = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(TASK_DOF), np.asarray(V_F, dtype=float))
         if centring_gain > 0.0:
             qdot = qdot + self.null_space_velocity(q, centring_gain, J)

@@ -52,11 +52,12 @@ def motion_command(
             twist *= motion.max_rate / w
         # Damped near a singularity (an arm stretched out), so that the arm slows down there
         # instead of chattering across it (the calibration then stops: stalled); exact elsewhere.
-        sigma_min = float(np.linalg.svd(kinematics.tool_jacobian(q), compute_uv=False)[-1])
+        J_F = kinematics.tool_jacobian(q)
+        sigma_min = float(np.linalg.svd(J_F, compute_uv=False)[-1])
         damping = 1e-4
         if sigma_min < SINGULAR_SIGMA:
             damping = max(damping, TOOL_MOTION_DAMPING * math.sqrt(1.0 - (sigma_min / SINGULAR_SIGMA) ** 2))
-        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=damping)
+        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=damping, J_F=J_F)
         peak = np.max(np.abs(qdot))
         return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
     raise ValueError(f"unknown motion kind {motion.kind!r}")
