@@ -144,3 +144,23 @@ def servo_features(features: ImageFeatures) -> ImageFeatures:
         point_valid=np.concatenate([features.point_valid, features.segment_valid]),
         image_size=features.image_size,
     )
+
+
+def same_frame(a: ImageFeatures | None, b: ImageFeatures | None) -> bool:
+    """Whether two feature sets are bit for bit the same measurement (a repeated camera frame).
+
+    A camera that delivers a new image of a moving scene never repeats its
+    detections exactly (sub-pixel centres change); a frozen camera, or one slower
+    than the control loop, repeats them. Points and segments are compared with
+    their validity (NaN where invalid counts as equal). None is never the same.
+    """
+    if a is None or b is None:
+        return False
+    return bool(
+        a.points.shape == b.points.shape
+        and a.segments.shape == b.segments.shape
+        and np.array_equal(a.point_valid, b.point_valid)
+        and np.array_equal(a.segment_valid, b.segment_valid)
+        and np.array_equal(a.points, b.points, equal_nan=True)
+        and np.array_equal(a.segments, b.segments, equal_nan=True)
+    )

@@ -38,7 +38,7 @@ from pydrake.systems.framework import LeafSystem
 
 from .immutable import Immutable
 from .camera_model import CameraModel, ModelSamples, fit_camera_model, initial_camera_model
-from .features import ImageFeatures, empty_features
+from .features import ImageFeatures, empty_features, same_frame
 from .phase import Phase
 from .recursive_estimators import (
     DEFAULT_MAX_CONDITION,
@@ -293,6 +293,8 @@ class _EstimatorState(Immutable):
         anchor_valid: (2N,) their validity.
         probe: sums of the pairs of the current / last probe phase.
         model: method "model": the camera model's samples and fit.
+        last_features: the features of the previous update (a repeated frame,
+            bit for bit the same, is no new measurement and is not used).
     """
 
     estimate: np.ndarray
@@ -307,6 +309,7 @@ class _EstimatorState(Immutable):
     anchor_valid: np.ndarray
     probe: ProbeSums
     model: _ModelState | None = None
+    last_features: ImageFeatures | None = None
 
 
 @dataclass(frozen=True)
@@ -639,10 +642,14 @@ class JacobianEstimator(LeafSystem):
         phase = self._read_phase(context)
         phase_code = -1 if phase is None else int(phase)
         q = np.array(self._joint_state.Eval(context)[: self._num_joints], dtype=float)
-        y, valid = _feature_vector(self._features.Eval(context), self._num_points)
+        features = self._features.Eval(context)
+        y, valid = _feature_vector(features, self._num_points)
+        # A repeated frame (a frozen camera, or one slower than the control loop)
+        # says nothing about the motion since it: no step, no model sample.
+        fresh = not same_frame(features, old.last_features)
         if not np.all(np.isfinite(q)):
             # No usable sample: forget the anchor so no step spans the gap.
-            new = replace(old, prev_phase=phase_code, anchor_q=None, anchor_X_WF=None)
+            new = replace(old, prev_phase=phase_code, anchor_q=None, anchor_X_WF=None, last_features=features)
             state.get_mutable_abstract_state(self._state_index).set_value(new)
             return
         X_WF = self._kinematics.tool_pose(q).GetAsMatrix4() if c.space == "tool" else None
@@ -659,7 +666,7 @@ class JacobianEstimator(LeafSystem):
             pair_valid = valid & old.anchor_valid
             dy = np.where(pair_valid, y - old.anchor_y, 0.0)
         step = math.inf if du is None else float(np.linalg.norm(du))
-        informative = du is not None and step >= c.min_step and step > 0.0
+        informative = du is not None and step >= c.min_step and step > 0.0 and fresh
 
         estimate, P, row_init, initialized, updates, probe = (
             old.estimate, old.P, old.row_init, old.initialized, old.updates, old.probe,
@@ -688,7 +695,7 @@ class JacobianEstimator(LeafSystem):
         if model is not None:
             model = self._update_model(
                 model, context.get_time(), phase, old.prev_phase, q, X_WF, y, valid, probe_ended,
-                estimate, row_init, self._features.Eval(context).image_size,
+                estimate, row_init, features.image_size, fresh,
             )
 
         move_anchor = old.anchor_q is None or informative
@@ -705,6 +712,7 @@ class JacobianEstimator(LeafSystem):
             anchor_valid=valid if move_anchor else old.anchor_valid,
             probe=probe,
             model=model,
+            last_features=features,
         )
         state.get_mutable_abstract_state(self._state_index).set_value(new)
 
@@ -722,6 +730,7 @@ class JacobianEstimator(LeafSystem):
         estimate: np.ndarray,
         row_init: np.ndarray,
         image_size: tuple[int, int],
+        fresh: bool = True,
     ) -> _ModelState:
         """The camera model's state after one sample: collect it, and fit when due."""
         c = self._config
@@ -733,7 +742,7 @@ class JacobianEstimator(LeafSystem):
         point_valid = valid.reshape(N, 2).all(axis=1)
         # Every phase where the arm may move and the image is meaningful adds samples.
         active = phase not in _STILL_PHASES
-        if active:
+        if active and fresh:
             samples, permanent, added = add_model_sample(
                 ms.samples, ms.permanent, X_WF, y.reshape(N, 2), point_valid, phase is Phase.PROBE,
                 min_step=c.model_sample_step, max_samples=c.model_max_samples,

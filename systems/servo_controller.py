@@ -298,6 +298,7 @@ class ServoController(LeafSystem):
         - phase
         - override_velocity
         - joint_state
+        - hold (optional)
         output_ports:
         - joint_velocity_command
         - feature_error_rms_px
@@ -317,6 +318,8 @@ class ServoController(LeafSystem):
     - SETTLE: :func:`servo_law` regulating onto ``reference_features`` with
       zero reference velocity and ``settle_gain``.
     - TEACH, PLAN, DONE, FAILED, an unknown phase: zero.
+    - any phase while ``hold`` (1, optional: unconnected reads as 0) is above
+      0.5: zero (the Supervisor holds the arm still: too few marks, stale frames).
 
     In TRACK/SETTLE the command is zero as well when the Jacobian is not
     initialised, fewer than ``min_valid_points`` points are usable (valid,
@@ -329,7 +332,8 @@ class ServoController(LeafSystem):
 
     With ``error_filter_s`` = 0 the system is stateless. Otherwise a periodic
     update (every ``period_s``) low-passes the feature error y - y* in TRACK and
-    SETTLE (restarted at each phase change) and the feedback term uses it.
+    SETTLE (restarted at each phase change and after a hold) and the feedback
+    term uses it.
 
     Args:
         num_joints: n.
@@ -370,6 +374,7 @@ class ServoController(LeafSystem):
         self._phase = self.DeclareVectorInputPort("phase", 1)
         self._override = self.DeclareVectorInputPort("override_velocity", self._n)
         self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * self._n)
+        self._hold = self.DeclareVectorInputPort("hold", 1)
         if kinematics is not None and kinematics.num_joints != self._n:
             raise ValueError(f"kinematics has {kinematics.num_joints} joints, the controller {self._n}")
         # Only a redundant arm has a null space to use (and reads joint_state for it).
@@ -465,9 +470,12 @@ class ServoController(LeafSystem):
                 qdot = qdot + self._null_space.null_space_velocity(q, c.null_space_gain)
         return qdot
 
+    def _holding(self, context) -> bool:
+        return self._hold.HasValue(context) and float(self._hold.Eval(context)[0]) > 0.5
+
     def _update_filter(self, context, state) -> None:
         phase = self._read_phase(context)
-        if phase is None or not phase.servoing:
+        if phase is None or not phase.servoing or self._holding(context):
             state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState())
             return
         features = self._features_now(context)
@@ -482,7 +490,9 @@ class ServoController(LeafSystem):
     def _calc_command(self, context, output) -> None:
         phase = self._read_phase(context)
         qdot = np.zeros(self._n)
-        if phase is not None and phase.moves_by_supervisor:
+        if self._holding(context):
+            pass  # holding still
+        elif phase is not None and phase.moves_by_supervisor:
             qdot = np.asarray(self._override.Eval(context), dtype=float)
         elif phase is not None and phase.servoing:
             qdot = self._servo(context, phase)

@@ -22,7 +22,7 @@ import numpy as np
 from pydrake.math import RigidTransform
 
 from uvs.systems.calibration import CalibrationPhase
-from uvs.systems.features import servo_features
+from uvs.systems.features import same_frame, servo_features
 from uvs.systems.homography_estimator import estimate_homographies
 from uvs.systems.phase import Phase
 from uvs.systems.refinement import RefinePhase
@@ -84,6 +84,10 @@ def _names(indices) -> str:
 
 #: Phases that go on with a mark missing (as long as min_visible_points are seen).
 _GO_ON_PHASES = (Phase.TRACK, Phase.SETTLE, Phase.REFINE)
+#: Phases where the servo law drives the arm, which may hold still (too few marks, stale frames).
+_HOLD_PHASES = (Phase.TRACK, Phase.SETTLE)
+#: The hold while a re-plan comes into effect (one control period).
+_AWAIT_PLAN = "waiting for the new plan"
 
 
 class SupervisorLogic(CalibrationPhase, RefinePhase):
@@ -150,8 +154,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             )
         return True
 
-    def _check_features(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str]:
-        """Counts missing features; returns a failure reason when one is gone for good."""
+    def _check_features(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str, str]:
+        """Counts missing features: (state, failure reason when one is gone for good, why to hold still)."""
         f = inp.features
         valid = np.asarray(f.point_valid, dtype=bool)
         last = state.last_seen if state.last_seen is not None else np.full((f.num_points, 2), np.nan)
@@ -173,20 +177,86 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             state = self._event(state, inp.t, f"rig edge(s) {', '.join(f'E{i}' for i in np.flatnonzero(lost_before & seg_valid))} "
                                               "seen again")
         gone = np.flatnonzero(counts >= self.config.lost_feature_steps)
+        cfg = self.config
         if gone.size == 0:
-            return state, ""
-        if int(valid.sum()) >= self.config.min_visible_points and state.phase in _GO_ON_PHASES:
+            return replace(state, few_marks_since=math.nan), "", ""
+        seen = int(valid.sum())
+        if seen >= cfg.min_visible_points and state.phase in _GO_ON_PHASES:
             # Enough marks left: the servo goes on with them (each one's rows are masked).
-            newly = gone[counts[gone] == self.config.lost_feature_steps]
+            newly = gone[counts[gone] == cfg.lost_feature_steps]
             if newly.size:
-                state = self._event(state, inp.t, f"{_names(newly)} not seen: going on with {int(valid.sum())} marks")
-            return state, ""
+                state = self._event(state, inp.t, f"{_names(newly)} not seen: going on with {seen} marks")
+            return replace(state, few_marks_since=math.nan), "", ""
         margin = _border_margin(last[gone], f.image_size)
-        left = gone[np.nan_to_num(margin, nan=0.0) < self.config.left_image_px]
+        left = gone[np.nan_to_num(margin, nan=0.0) < cfg.left_image_px]
         if left.size:
             where = "; ".join(f"P{i} last at ({last[i, 0]:.0f}, {last[i, 1]:.0f})" for i in left)
-            return state, f"feature left the image: {where}"
-        return state, f"feature lost: {_names(gone)} (not found while inside the image: occluded or unrecognised)"
+            return state, f"feature left the image: {where}", ""
+        if state.phase in _HOLD_PHASES:
+            # Too few to servo on, but they may come back (an occlusion): hold still and wait.
+            since = state.few_marks_since if math.isfinite(state.few_marks_since) else inp.t
+            state = replace(state, few_marks_since=since)
+            if inp.t - since >= cfg.lost_hold_s - 1e-9:
+                return state, (f"features lost: {_names(gone)} (only {seen} marks seen for {inp.t - since:.1f} s; "
+                               f"the servo needs {cfg.min_visible_points})"), ""
+            return state, "", f"only {seen} marks seen ({_names(gone)} not seen)"
+        return state, f"feature lost: {_names(gone)} (not found while inside the image: occluded or unrecognised)", ""
+
+    def _predicted_motion_px(self, inp: SupervisorInputs, q0: np.ndarray | None) -> float:
+        """The largest image motion of a feature the Jacobian predicts for the joints' move from q0."""
+        jac = inp.jacobian
+        if q0 is None or not getattr(jac, "initialized", False):
+            return 0.0
+        with np.errstate(invalid="ignore"):
+            d = (np.asarray(jac.J, dtype=float) @ (np.asarray(inp.q, dtype=float) - q0)).reshape(-1, 2)
+        norm = np.hypot(d[:, 0], d[:, 1])
+        norm = norm[np.isfinite(norm)]
+        return float(norm.max()) if norm.size else 0.0
+
+    def _check_frames(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str, str]:
+        """Stale camera frames: (state, failure reason, why to hold still)."""
+        cfg, t, f = self.config, inp.t, inp.features
+        if not same_frame(f, state.frame):
+            if state.stale_said:
+                state = self._event(state, t, f"a new camera frame after {t - state.frame_time:.2f} s")
+            return replace(state, frame=f, frame_q=np.array(inp.q, dtype=float), frame_time=t, stale_said=False), "", ""
+        moved = self._predicted_motion_px(inp, state.frame_q)
+        if not moved > cfg.frozen_motion_px:
+            return replace(state, frame_time=t), "", ""  # a still arm sees the same image
+        age = t - state.frame_time
+        if age >= cfg.max_frozen_s - 1e-9:
+            return state, (f"camera frozen: no new frame for {age:.2f} s while the arm moved "
+                           f"({moved:.1f} px of image motion predicted)"), ""
+        if age >= cfg.frame_timeout_s - 1e-9:
+            if not state.stale_said:
+                state = replace(self._event(state, t, f"no new camera frame for {age:.2f} s while the arm moved "
+                                                      f"({moved:.1f} px of image motion predicted)"), stale_said=True)
+            return state, "", f"no new camera frame for {age:.2f} s"
+        return state, "", ""
+
+    def _replan(self, state: SupervisorState, t: float, why: str, hold: bool = False) -> SupervisorState:
+        """Requests a plan from the current image; with ``hold``, the arm holds still until it is in
+        effect (the old plan's reference, run on or left behind, must not drive the arm meanwhile)."""
+        state = self._event(state, t, f"re-plan {state.plan_request + 1} from the current image ({why})")
+        state = replace(state, plan_request=state.plan_request + 1, last_plan_time=t)
+        return replace(state, hold=_AWAIT_PLAN, hold_since=t) if hold else state
+
+    def _update_hold(self, state: SupervisorState, inp: SupervisorInputs, why: str) -> SupervisorState:
+        """Starts or ends holding still (tracking, settling); a track resumes with a re-plan."""
+        t = inp.t
+        if state.phase not in _HOLD_PHASES:
+            why = ""
+        if not why and state.hold == _AWAIT_PLAN:
+            return state  # _track ends it when the new plan is in effect
+        if why and state.hold in ("", _AWAIT_PLAN):
+            return replace(self._event(state, t, f"holding still: {why}"), hold=why, hold_since=t)
+        if not why and state.hold:
+            state = self._event(state, t, f"resuming after holding still for {t - state.hold_since:.2f} s")
+            state = replace(state, hold="", hold_since=math.nan, best_error=math.inf, diverge_since=math.nan,
+                            settle_window=())
+            if state.phase == Phase.TRACK and self.method != "ibuvs":
+                state = self._replan(state, t, "the plan went on while the arm held still", hold=True)
+        return state
 
     def _check_servo(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str]:
         """Jacobian conditioning and divergence while the servo law drives the arm."""
@@ -225,9 +295,13 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if t - (state.history[0][1] if state.history else 0.0) > self.config.time_limit_s:
             return self._fail(state, t, f"timeout after {self.config.time_limit_s:g} s in {state.phase.name.lower()}")
         if state.phase != Phase.TEACH:
-            state, reason = self._check_features(state, inp)
+            state, reason, few = self._check_features(state, inp)
             if reason:
                 return self._fail(state, t, reason)
+            state, reason, stale = self._check_frames(state, inp)
+            if reason:
+                return self._fail(state, t, reason)
+            state = self._update_hold(state, inp, few or stale)
             if state.motion.kind in ("joint", "tool") and t - state.step_started > self.config.move_timeout_s:
                 return self._fail(state, t, f"{state.phase.name.lower()} move did not arrive in "
                                              f"{self.config.move_timeout_s:g} s")
@@ -313,6 +387,11 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
 
     def _track(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t
+        status = inp.plan_status
+        if state.hold == _AWAIT_PLAN and (status is None or status.request >= state.plan_request):
+            state = replace(state, hold="", hold_since=math.nan, best_error=math.inf, diverge_since=math.nan)
+        if state.hold:
+            return state  # the plan's time runs on; resuming re-plans
         state, reason = self._servo_checks(state, inp)
         if reason:
             return self._fail(state, t, reason)
@@ -320,12 +399,20 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if inp.error_rms_px < self.config.settle_enter_px:
                 return self._enter(state, Phase.SETTLE, t)
             return state
-        status = inp.plan_status
         if status is not None and not status.ok and status.request >= state.plan_request:
             state = self._event(state, t, f"re-plan refused ({status.reason}); keeping the current plan")
+        cfg = self.config
+        if (
+            cfg.replan_error_px > 0
+            and status is not None
+            and status.request >= state.plan_request
+            and inp.error_rms_px > cfg.replan_error_px
+            and not t - state.last_plan_time < cfg.replan_min_interval_s
+        ):
+            # Off the plan (a push, a slip): a new plan from where the arm is beats catching up.
+            return self._replan(state, t, f"{inp.error_rms_px:.1f} px off the plan", hold=True)
         if status is not None and status.finished and status.request >= state.plan_request:
             return self._enter(state, Phase.SETTLE, t)
-        cfg = self.config
         if (
             cfg.replan_period_s > 0
             and status is not None
@@ -333,13 +420,14 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             and t - state.last_plan_time >= cfg.replan_period_s
             and status.start_time + status.duration - t > cfg.replan_min_remaining_s
         ):
-            state = self._event(state, t, f"re-plan {state.plan_request + 1} from the current image")
-            return replace(state, plan_request=state.plan_request + 1, last_plan_time=t)
+            return self._replan(state, t, f"every {cfg.replan_period_s:g} s")
         return state
 
     def _settle(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t
         cfg = self.config
+        if state.hold:
+            return replace(state, phase_started=state.phase_started + self.period_s)  # the timeout waits too
         state, reason = self._servo_checks(state, inp)
         if reason:
             return self._fail(state, t, reason)
@@ -376,4 +464,5 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             events=state.events,
             refine_cycles=state.refine_cycle,
             refine_error_px=state.refine_error_px,
+            hold=state.hold,
         )

@@ -42,6 +42,7 @@ class Supervisor(LeafSystem):
         - override_velocity
         - plan_request
         - hand_eye_term
+        - hold
         - status
 
     Every ``period_s`` an unrestricted update advances the state machine of
@@ -49,8 +50,11 @@ class Supervisor(LeafSystem):
     is the joint velocity of the Supervisor's own motions (probe, calibration
     rotations, returns), computed when evaluated from the current joint state,
     so it has no sampling delay. ``hand_eye_term`` is the (N, 3) x of eq. 18
-    once calibrated (zeros before). ``status`` is a SupervisorStatus with the
-    phase history and, when failed, the reason.
+    once calibrated (zeros before). ``hold`` is 1 while the arm must hold still
+    in track or settle (fewer than ``min_visible_points`` marks seen, or stale
+    camera frames: see :class:`SupervisorConfig`), else 0; the ServoController
+    commands zero then. ``status`` is a SupervisorStatus with the phase
+    history, the events and, when failed, the reason.
 
     Args:
         method: "ibuvs", "ibuvs-c" or "ibuvs-r".
@@ -113,6 +117,10 @@ class Supervisor(LeafSystem):
         )
         self.DeclareAbstractOutputPort(
             "hand_eye_term", lambda: AbstractValue.Make(np.zeros((num_points, 3))), self._calc_hand_eye, {state_ticket}
+        )
+        self.DeclareVectorOutputPort(
+            "hold", BasicVector(1), lambda c, o: o.SetFromVector([1.0 if self._get(c).hold else 0.0]),
+            {state_ticket},
         )
         self.DeclareAbstractOutputPort(
             "status", lambda: AbstractValue.Make(self._logic.status(self._logic.initial_state())),

@@ -41,9 +41,31 @@ class SupervisorConfig:
             point-to-point move must end before it counts as arrived.
         move_timeout_s: a point-to-point move that takes longer fails the task.
         min_visible_points: while tracking, settling and refining, a plane mark not
-            seen (occluded, rejected as an outlier, out of view) fails the task
-            only when fewer than this many are seen; the servo goes on with the
-            others (an event says which).
+            seen (occluded, rejected as an outlier, out of view) does not stop
+            the servo as long as this many are seen: it goes on with them (an
+            event says which). Fewer while tracking or settling: the arm holds
+            still (zero command) for up to ``lost_hold_s`` waiting for marks to
+            return, then resumes (a re-plan from the image seen then) or fails
+            with "features lost". Fewer while refining, or a mark that left the
+            image (holding still cannot bring it back): fails at once.
+        lost_hold_s: see ``min_visible_points``.
+        frame_timeout_s: a camera frame repeated bit for bit (no new image)
+            while the joints moved enough to move the image by
+            ``frozen_motion_px`` (predicted by the Jacobian) is stale; stale for
+            this long while tracking or settling, the arm holds still until a
+            new frame comes (then a re-plan, while tracking). A camera slower
+            than the control loop repeats frames too: keep this above two of
+            its periods.
+        max_frozen_s: stale frames for this long, in any phase, fail the task
+            with "camera frozen".
+        frozen_motion_px: see ``frame_timeout_s``. Before the first Jacobian
+            estimate (teach, probe) a frozen camera cannot be told from a still
+            one; the JacobianEstimator skips repeated frames in every phase.
+        replan_error_px: while tracking a plan, an RMS feature error against the
+            planned image above this means the arm is off its plan (pushed,
+            slipped, held): re-plan from the current image (at most once per
+            ``replan_min_interval_s``); 0 disables it.
+        replan_min_interval_s: see ``replan_error_px``.
         settle_enter_px: IBUVS switches from track to settle below this RMS error.
         converged_rms_px: settle ends (done) once the RMS feature error stays
             below this for ``settle_hold_s`` with the arm at rest.
@@ -95,6 +117,12 @@ class SupervisorConfig:
     rest_angle_tol_rad: float = 5e-5
     move_timeout_s: float = 10.0
     min_visible_points: int = 5
+    lost_hold_s: float = 3.0
+    frame_timeout_s: float = 0.2
+    max_frozen_s: float = 1.0
+    frozen_motion_px: float = 0.5
+    replan_error_px: float = 5.0
+    replan_min_interval_s: float = 1.0
     settle_enter_px: float = 2.0
     converged_rms_px: float = 0.15
     settle_hold_s: float = 0.5
@@ -134,6 +162,13 @@ class SupervisorConfig:
         need(self.converged_rms_px > 0, "converged_rms_px", "must be positive")
         need(self.settle_enter_px >= self.converged_rms_px, "settle_enter_px", "must be >= converged_rms_px")
         need(self.lost_feature_steps >= 1, "lost_feature_steps", "must be >= 1")
+        need(self.min_visible_points >= 4, "min_visible_points", "must be >= 4 (a homography needs 4 marks)")
+        need(0 <= self.lost_hold_s < math.inf, "lost_hold_s", "must be >= 0 and finite")
+        need(0 < self.frame_timeout_s <= self.max_frozen_s < math.inf, "frame_timeout_s",
+             "need 0 < frame_timeout_s <= max_frozen_s < inf")
+        need(self.frozen_motion_px > 0, "frozen_motion_px", "must be positive")
+        need(self.replan_error_px >= 0, "replan_error_px", "must be >= 0 (0 disables it)")
+        need(self.replan_min_interval_s >= 0, "replan_min_interval_s", "must be >= 0")
         need(self.max_condition > 1, "max_condition", "must be > 1")
         need(self.replan_period_s >= 0, "replan_period_s", "must be >= 0")
         need(self.refine_cycles >= 0, "refine_cycles", "must be >= 0")
@@ -200,6 +235,13 @@ class SupervisorState(Immutable):
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_error_px: float = math.nan
     events: tuple[str, ...] = ()
+    hold: str = ""  # why the arm holds still while tracking / settling ("" = it does not)
+    hold_since: float = math.nan
+    few_marks_since: float = math.nan  # fewer than min_visible_points seen since then
+    frame: ImageFeatures | None = None  # the last camera frame that was new (or consistent with a still arm)
+    frame_q: np.ndarray | None = None  # the joints when the image was last seen to change
+    frame_time: float = math.nan  # when the last frame was new (or consistent with a still arm)
+    stale_said: bool = False  # the stale frames were said (an event)
 
 
 @dataclass(frozen=True)
@@ -233,6 +275,8 @@ class SupervisorStatus:
         hand_eye_source: "model" or "homography" (IBUVS-R), "" before / otherwise.
         refine_cycles: REFINE dither cycles run.
         refine_error_px: the last cycle's dithered feature error (NaN: none).
+        hold: why the arm holds still now while tracking or settling (too few
+            marks seen, stale camera frames), "" when it does not.
     """
 
     phase: str
@@ -245,6 +289,7 @@ class SupervisorStatus:
     hand_eye_source: str = ""
     refine_cycles: int = 0
     refine_error_px: float = math.nan
+    hold: str = ""
 
     @property
     def done(self) -> bool:

@@ -325,6 +325,7 @@ class UncalibratedServo(Diagram):
         builder.Connect(estimator.GetOutputPort("jacobian"), controller.GetInputPort("jacobian"))
         builder.Connect(phase, controller.GetInputPort("phase"))
         builder.Connect(supervisor.GetOutputPort("override_velocity"), controller.GetInputPort("override_velocity"))
+        builder.Connect(supervisor.GetOutputPort("hold"), controller.GetInputPort("hold"))
         builder.Connect(controller.GetOutputPort("joint_velocity_command"), hold.get_input_port())
         connect_features(supervisor.GetInputPort("features"))
         builder.Connect(taught_source.get_output_port(), supervisor.GetInputPort("desired_features"))

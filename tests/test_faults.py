@@ -119,11 +119,8 @@ def test_a_lasting_30px_outlier_is_rejected_and_the_run_converges():
                                "phase": "track", "after_s": 0.5, "duration_s": 2.0}]),
         ("case1", "ibuvs-c", [{"kind": "occlude", "features": ["dot_2", "dot_5", "edge_0_0", "edge_1_1"],
                                "phase": "track", "after_s": 1.0, "duration_s": 3.0}]),
-        ("case1", "ibuvs-r", [{"kind": "freeze_frames", "phase": "track", "after_s": 1.0, "duration_s": 0.5}]),
-        ("case1", "ibuvs-r", [{"kind": "push", "joint_offsets_deg": [0, 3, -3, 0, 0, 0], "phase": "track",
-                               "after_s": 2.0}]),
     ],
-    ids=["two-outliers", "occlude-2-marks-2-edges", "freeze-0.5s", "push-3deg"],
+    ids=["two-outliers", "occlude-2-marks-2-edges"],
 )
 def test_the_servo_rides_through_faults_and_converges(name, method, faults):
     r = _run(name, method, faults)
@@ -132,10 +129,54 @@ def test_the_servo_rides_through_faults_and_converges(name, method, faults):
     assert all(f["start_s"] is not None for f in r["faults"])  # every fault acted
 
 
-def test_too_few_marks_left_stops_the_arm_and_says_which():
-    r = _run("case1", "ibuvs-c", [{"kind": "occlude", "features": ["dot_0", "dot_1", "dot_2", "dot_3"],
-                                   "phase": "track", "after_s": 1.0}])
-    assert not r["converged"] and r["failure"].startswith("feature lost: P0, P1, P2, P3"), r["failure"]
+def _window(log, start: float, end: float) -> np.ndarray:
+    return (log.t >= start) & (log.t < end)
+
+
+def test_too_few_marks_hold_the_arm_still_until_they_return_or_the_wait_ends():
+    """4 of 8 marks hidden (the servo needs 5): the arm holds still; they come back after
+    1 s: it resumes with a re-plan and ends at the taught pose; they stay away: it stops
+    after lost_hold_s naming them."""
+    occlude = {"kind": "occlude", "features": ["dot_0", "dot_1", "dot_2", "dot_3"], "phase": "track", "after_s": 1.0}
+    result = run_servo_task(with_faults("case1", [dict(occlude, duration_s=1.0)]), "ibuvs-c", camera="ideal",
+                            arm="kinematic")
+    r, log = result.report, result.log
+    assert r["converged"], r["failure"]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    (fault,) = r["faults"]
+    held = [e for e in r["events"] if "holding still: only 4 marks seen" in e]
+    assert held and any("resuming after holding still" in e for e in r["events"]), r["events"]
+    assert any("the plan went on while the arm held still" in e for e in r["events"])
+    hold_start = float(held[0].split("s ", 1)[0])
+    assert fault["start_s"] <= hold_start <= fault["start_s"] + 0.2
+    # Between the hold and the marks' return the arm stands still (the truth: joint speeds).
+    still = _window(log, hold_start + 0.1, fault["end_s"])
+    assert still.any() and np.all(np.abs(log.v[still]) < 1e-6)
+
+    r = _run("case1", "ibuvs-c", [occlude])
+    assert not r["converged"]
+    assert r["failure"].startswith("features lost: P0, P1, P2, P3 (only 4 marks seen for 3.0 s"), r["failure"]
+
+
+def test_frozen_frames_are_found_ridden_through_when_short_and_stop_the_arm_when_long():
+    freeze = {"kind": "freeze_frames", "phase": "track", "after_s": 1.0}
+    r = _run("case1", "ibuvs-r", [dict(freeze, duration_s=0.5)])
+    assert r["converged"], r["failure"]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert any("no new camera frame" in e for e in r["events"]), r["events"]
+    assert any("a new camera frame after" in e for e in r["events"])
+    r = _run("case1", "ibuvs-r", [dict(freeze, duration_s=3.0)])
+    assert not r["converged"] and r["failure"].startswith("camera frozen: no new frame for 1.0"), r["failure"]
+    (fault,) = r["faults"]
+    assert fault["start_s"] + 1.0 <= r["sim_time_s"] <= fault["start_s"] + 1.5
+
+
+def test_a_push_during_track_is_noticed_and_re_planned_from_the_current_image():
+    r = _run("case1", "ibuvs-r", [{"kind": "push", "joint_offsets_deg": [0, 3, -3, 0, 0, 0], "phase": "track",
+                                   "after_s": 2.0}])
+    assert r["converged"], r["failure"]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert any("px off the plan" in e for e in r["events"]), r["events"]
 
 
 def test_rig_edges_lost_and_back_and_a_skipped_refine_are_said():

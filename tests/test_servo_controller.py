@@ -308,6 +308,15 @@ def test_track_runs_the_tracking_law(rig, cam):
     assert np.any(out != 0.0)
 
 
+@pytest.mark.parametrize("phase", [Phase.TRACK, Phase.SETTLE, Phase.PROBE])
+def test_hold_stops_the_arm_in_any_phase_and_releases_it(rig, phase):
+    _, _, _, fix = rig
+    moving = fix(phase=phase, hold=[0.0])
+    assert np.any(moving != 0.0)
+    assert np.all(fix(hold=[1.0]) == 0.0)
+    np.testing.assert_array_equal(fix(hold=[0.0]), moving)
+
+
 def test_settle_regulates_with_the_settle_gain(rig, cam):
     _, _, inputs, fix = rig
     out = fix(phase=Phase.SETTLE)
@@ -378,7 +387,8 @@ def test_output_ports_and_feedthrough():
     ctrl = ServoController(6, N, ServoControllerConfig(), V_LIMIT, 0.05)
     names = [ctrl.get_input_port(i).get_name() for i in range(ctrl.num_input_ports())]
     assert names == [
-        "features", "jacobian", "reference_features", "reference_velocity", "phase", "override_velocity", "joint_state"
+        "features", "jacobian", "reference_features", "reference_velocity", "phase", "override_velocity", "joint_state",
+        "hold",
     ]
     err = ctrl.GetOutputPort("feature_error_rms_px").get_index()
     cmd = ctrl.GetOutputPort("joint_velocity_command").get_index()

@@ -482,3 +482,96 @@ def test_with_no_safe_rotation_the_camera_model_gives_the_hand_eye_term(world) -
     _, skipped = _calibration_step(config, q0, blocked, marks, model=_true_camera_model(world))
     assert any("skipped: no tool axis turns 8 deg" in e for e in skipped.events), skipped.events
     assert skipped.step != "rotate"
+
+
+def _hide(f: ImageFeatures, marks) -> ImageFeatures:
+    valid = f.point_valid.copy()
+    valid[list(marks)] = False
+    return replace(f, points=np.where(valid[:, None], f.points, np.nan), point_valid=valid)
+
+
+def test_too_few_marks_hold_the_arm_still_then_it_resumes_with_a_re_plan_or_stops(world, poses):
+    q = poses[0]
+    config = SupervisorConfig(lost_feature_steps=2, lost_hold_s=1.0)
+    logic = SupervisorLogic("ibuvs-c", world.kinematics, config, DT)
+    hidden = _hide(world.features(q), range(4))  # 4 of 8 seen, the servo needs 5
+    state = _servoing_state(logic, world, q)
+    requests = state.plan_request
+    for k in range(4):
+        state = logic.step(state, _inputs(world, q, 0.1 + DT * k, error=3.0, features=hidden))
+    assert state.phase == Phase.TRACK and state.hold.startswith("only 4 marks seen (P0, P1, P2, P3 not seen)")
+    assert logic.status(state).hold == state.hold
+    assert any("holding still: only 4 marks seen" in e for e in state.events)
+    back = logic.step(state, _inputs(world, q, 0.4, error=3.0))
+    assert back.phase == Phase.TRACK and back.hold == ""
+    assert back.plan_request == requests + 1, "a track resumes with a plan from the image seen then"
+    assert any("resuming after holding still" in e for e in back.events)
+    assert any(f"re-plan {requests + 1} from the current image" in e for e in back.events)
+    for k in range(30):
+        state = logic.step(state, _inputs(world, q, 0.3 + DT * k, error=3.0, features=hidden))
+        if state.phase == Phase.FAILED:
+            break
+    assert state.phase == Phase.FAILED
+    assert state.reason.startswith("features lost: P0, P1, P2, P3 (only 4 marks seen for 1.0 s; the servo needs 5)")
+
+
+def test_stale_camera_frames_hold_the_arm_still_and_a_frozen_camera_stops_it(world, poses):
+    config = SupervisorConfig(frame_timeout_s=0.2, max_frozen_s=1.0)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    q = np.array(poses[0], dtype=float)
+    state = _servoing_state(logic, world, q)
+    frozen = world.features(q)
+    # The arm at rest sees the same image for 3 s: that is no frozen camera.
+    for k in range(60):
+        state = logic.step(state, _inputs(world, q, 0.1 + DT * k, error=3.0, features=frozen))
+    assert state.phase == Phase.TRACK and state.hold == "" and not any("camera" in e for e in state.events)
+    # The joints move but the image does not: stale after frame_timeout_s, the arm holds still.
+    t = 3.1
+    qdot = np.full(6, 0.02)
+    held_at = None
+    for k in range(8):
+        q = q + qdot * DT
+        t += DT
+        state = logic.step(state, _inputs(world, q, t, error=3.0, features=frozen))
+        if state.hold and held_at is None:
+            held_at = t
+    assert held_at is not None and state.hold.startswith("no new camera frame")
+    assert held_at - 3.1 <= 0.2 + 2 * DT + 1e-9, "within a frame timeout of the first moved tick"
+    assert any("no new camera frame" in e for e in state.events)
+    # A new frame: the servo resumes.
+    state = logic.step(state, _inputs(world, q, t + DT, error=3.0))
+    assert state.hold == "" and any("a new camera frame after" in e for e in state.events)
+    # Frozen for longer than max_frozen_s: it stops and says so.
+    frozen, t = world.features(q), t + DT
+    for k in range(40):
+        q = q + qdot * DT
+        t += DT
+        state = logic.step(state, _inputs(world, q, t, error=3.0, features=frozen))
+        if state.phase == Phase.FAILED:
+            break
+    assert state.phase == Phase.FAILED and state.reason.startswith("camera frozen: no new frame for 1.0")
+
+
+def test_off_the_plan_by_more_than_replan_error_px_re_plans_at_most_once_per_interval(world, poses):
+    q = poses[0]
+    config = SupervisorConfig(replan_error_px=8.0, replan_min_interval_s=1.0)
+    logic = SupervisorLogic("ibuvs-c", world.kinematics, config, DT)
+    state = replace(_servoing_state(logic, world, q), last_plan_time=0.0)
+    status = _plan_status(request=state.plan_request)
+    state = logic.step(state, _inputs(world, q, 0.5, error=20.0, plan_status=status))
+    assert state.plan_request == status.request, "not within replan_min_interval_s of the plan"
+    state = logic.step(state, _inputs(world, q, 1.05, error=5.0, plan_status=status))
+    assert state.plan_request == status.request, "on the plan"
+    state = logic.step(state, _inputs(world, q, 1.1, error=20.0, plan_status=status))
+    assert state.plan_request == status.request + 1
+    assert any("20.0 px off the plan" in e for e in state.events)
+    status = _plan_status(request=state.plan_request)
+    state = logic.step(state, _inputs(world, q, 1.6, error=20.0, plan_status=status))
+    assert state.plan_request == status.request, "once per interval"
+
+
+def _plan_status(request: int):
+    from uvs.systems.trajectory_generator import PlanStatus
+
+    return replace(PlanStatus.none(), plan_id=max(request, 1), request=float(request), start_time=0.0, duration=10.0,
+                   active=True)
