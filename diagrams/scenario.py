@@ -280,7 +280,7 @@ class Scenario:
         )
         require(0 <= self.seed < 2**32, "seed", f"must be in [0, 2^32), got {self.seed}")
         n = self.robot.kinematics().num_joints if self.faults else 0
-        names = set(_mark_names(self.target.model)) if self.faults else set()
+        names = set(mark_names(self.target.model)) if self.faults else set()
         for i, fault in enumerate(self.faults):
             require(fault.kind != "push" or len(fault.joint_offsets_deg) == n, f"faults[{i}].joint_offsets_deg",
                     f"needs {n} offsets (one per joint), got {len(fault.joint_offsets_deg)}")
@@ -333,7 +333,8 @@ def scenario_from_mapping(data: dict, name: str = "custom") -> Scenario:
     return from_mapping(Scenario, data)
 
 
-def _mark_names(model: str) -> list[str]:
+def mark_names(model: str) -> list[str]:
+    """The names of a target's marks (plane marks, then edges), as faults name them."""
     from uvs.models.target_model import load_target_model
 
     target = load_target_model(model)

@@ -24,6 +24,17 @@ A SPEC (YAML) reads like the study's description::
         offset_m: {uniform: [-0.03, 0.03]}
         rotation_deg: {uniform: [-10, 10]}
       feature_noise_px: [0.0, 0.5]   # a list is a grid: every draw at each value
+      faults:                    # injected into every draw (a scenario's ``faults``), numbers drawn
+        - kind: outlier          # occlude | outlier | freeze_frames | push
+          features: {choose: 1, from: [dot_0, dot_1, dot_2, dot_3, dot_4, dot_5, dot_6, dot_7]}
+          offset_px: {uniform: [10, 50]}     # the size; the direction is drawn (uniform)
+          phase: track
+          after_s: {uniform: [0.5, 3.0]}
+          duration_s: 2.0        # omit: to the end
+        - kind: push
+          joint_offsets_deg: [2, 4]          # the push's size (norm over the joints), direction drawn
+          phase: track
+          after_s: 2.0
 
 A value is a number (fixed), a list (a grid: the study runs every draw at every
 combination of the grids, so methods and noise levels are compared on the same
@@ -59,7 +70,10 @@ VARY_KEYS: dict[str, tuple[str, ...] | None] = {
     "camera": ("focal_px", "aspect", "principal_offset_px"),
     "hand_eye": ("offset_m", "rotation_deg"),
     "feature_noise_px": None,
+    "faults": None,
 }
+#: The keys of one fault template in ``vary.faults``.
+FAULT_TEMPLATE_KEYS = ("kind", "features", "phase", "after_s", "duration_s", "offset_px", "joint_offsets_deg")
 _AXES = ("optical", "tool_z", "random")
 _TOP_KEYS = ("name", "methods", "base", "samples", "seed", "admissible_only", "vary", "scenarios", "max_redraws")
 
@@ -148,6 +162,85 @@ def _direction(value: Any, path: str, named: tuple[str, ...]) -> str | tuple[flo
 
 
 @dataclass(frozen=True)
+class FaultTemplate:
+    """One fault of ``vary.faults``: a scenario fault whose numbers are drawn.
+
+    ``features`` are fixed, or (``choose`` > 0) that many are drawn from them for
+    each draw. ``offset_px`` (outlier) is the offset's size, in a drawn direction;
+    ``joint_offsets_deg`` (push) the push's size (the norm of the joint offsets),
+    in a drawn direction over the joints. None: the fault's default (``duration_s``:
+    to the end).
+    """
+
+    kind: str
+    phase: str = "track"
+    features: tuple[str, ...] = ()
+    choose: int = 0
+    after_s: Distribution | None = None
+    duration_s: Distribution | None = None
+    offset_px: Distribution | None = None
+    joint_offsets_deg: Distribution | None = None
+
+    def distributions(self, prefix: str) -> dict[str, Distribution]:
+        named = {"after_s": self.after_s, "duration_s": self.duration_s, "offset_px": self.offset_px,
+                 "joint_offsets_deg": self.joint_offsets_deg}
+        return {f"{prefix}_{k}": d for k, d in named.items() if d is not None}
+
+
+def parse_fault_template(data: Any, path: str) -> FaultTemplate:
+    """A ``vary.faults[i]`` entry, checked like a scenario fault; errors name ``path``."""
+    from uvs.diagrams.scenario import FaultConfig
+
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping with kind, features, phase, ..., got {data!r}")
+    for key in data:
+        if key not in FAULT_TEMPLATE_KEYS:
+            raise ConfigError(f"{path}.{key}: unknown key (known: {', '.join(FAULT_TEMPLATE_KEYS)})")
+    if "kind" not in data:
+        raise ConfigError(f"{path}.kind: missing (occlude, outlier, freeze_frames or push)")
+    features, choose = data.get("features", []), 0
+    if isinstance(features, dict):
+        if set(features) != {"choose", "from"}:
+            raise ConfigError(f"{path}.features: expected a list of names or {{choose: k, from: [names]}}, got {features!r}")
+        choose, features = features["choose"], features["from"]
+        if not isinstance(features, list) or not all(isinstance(n, str) for n in features):
+            raise ConfigError(f"{path}.features.from: expected a list of mark names, got {features!r}")
+        if isinstance(choose, bool) or not isinstance(choose, int) or not 1 <= choose <= len(features):
+            raise ConfigError(f"{path}.features.choose: expected a whole number from 1 to {len(features)}, got {choose!r}")
+    elif not isinstance(features, list) or not all(isinstance(n, str) for n in features):
+        raise ConfigError(f"{path}.features: expected a list of mark names or {{choose: k, from: [names]}}, got {features!r}")
+    drawn = {k: parse_distribution(data[k], f"{path}.{k}")
+             for k in ("after_s", "duration_s", "offset_px", "joint_offsets_deg") if k in data}
+    for key, d in drawn.items():
+        if d.kind == "normal":
+            continue  # a drawn after_s below 0 is 0, a duration_s below 1 ms is 1 ms
+        lo = min(d.values)
+        if lo < 0 or (key == "duration_s" and lo <= 0):
+            raise ConfigError(f"{path}.{key}: must be {'positive' if key == 'duration_s' else '>= 0'}, got {d.describe()}")
+    kind = data["kind"]
+    try:  # the scenario's own rules, on a representative fault
+        FaultConfig(
+            kind=kind, features=tuple(features[: choose or len(features)]), phase=data.get("phase", "track"),
+            after_s=drawn["after_s"].values[0] if "after_s" in drawn else 0.0,
+            duration_s=abs(drawn["duration_s"].values[0]) or None if "duration_s" in drawn else None,
+            offset_px=(1.0, 0.0) if kind == "outlier" else (0.0, 0.0),
+            joint_offsets_deg=(1.0,) if kind == "push" else (),
+        )
+    except ConfigError as err:
+        raise ConfigError(f"{path}.{err}") from None
+    if kind == "outlier" and "offset_px" not in drawn:
+        raise ConfigError(f"{path}.offset_px: an outlier needs its size (px)")
+    if kind == "push" and "joint_offsets_deg" not in drawn:
+        raise ConfigError(f"{path}.joint_offsets_deg: a push needs its size (deg)")
+    return FaultTemplate(kind=kind, phase=data.get("phase", "track"), features=tuple(features), choose=choose, **drawn)
+
+
+def _unit_in(n: int, rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=n)
+    return v / np.linalg.norm(v)
+
+
+@dataclass(frozen=True)
 class Vary:
     """The parsed ``vary:`` section (None: that parameter is the base's)."""
 
@@ -162,6 +255,7 @@ class Vary:
     hand_eye_offset_m: Distribution | None = None
     hand_eye_rotation_deg: Distribution | None = None
     feature_noise_px: Distribution | None = None
+    faults: tuple[FaultTemplate, ...] = ()
 
     def distributions(self) -> dict[str, Distribution]:
         """{parameter name: distribution} of what is varied (the CSV's column names)."""
@@ -171,6 +265,8 @@ class Vary:
             "principal_offset_px": self.principal_offset_px, "hand_eye_offset_m": self.hand_eye_offset_m,
             "hand_eye_rotation_deg": self.hand_eye_rotation_deg, "feature_noise_px": self.feature_noise_px,
         }
+        for i, template in enumerate(self.faults):
+            names.update(template.distributions(f"fault{i}"))
         return {k: v for k, v in names.items() if v is not None}
 
     def grids(self) -> dict[str, Distribution]:
@@ -188,6 +284,11 @@ def parse_vary(data: Any, path: str = "vary") -> Vary:
         if section not in VARY_KEYS:
             raise ConfigError(f"{where}: unknown key (known: {', '.join(VARY_KEYS)})")
         keys = VARY_KEYS[section]
+        if section == "faults":
+            if not isinstance(value, list):
+                raise ConfigError(f"{where}: expected a list of faults, got {value!r}")
+            out["faults"] = tuple(parse_fault_template(v, f"{where}[{i}]") for i, v in enumerate(value))
+            continue
         if keys is None:
             out["feature_noise_px"] = parse_distribution(value, where)
             continue
@@ -420,7 +521,38 @@ def draw_scenario(base: Scenario, vary: Vary, rng: np.random.Generator, grid: di
     noise = get("feature_noise_px", vary.feature_noise_px)
     if noise is not None:
         data["feature_noise_px"] = float(noise)
+    if vary.faults:
+        data["faults"] = list(data.get("faults") or []) + [
+            _draw_fault(t, f"fault{i}", base, rng, get, params) for i, t in enumerate(vary.faults)
+        ]
     return data, params
+
+
+def _draw_fault(template: FaultTemplate, prefix: str, base: Scenario, rng: np.random.Generator, get,
+                params: dict) -> dict:
+    """One drawn fault of the scenario's ``faults`` (its drawn numbers go into ``params``)."""
+    fault: dict[str, Any] = {"kind": template.kind, "phase": template.phase}
+    features = list(template.features)
+    if template.choose:
+        features = sorted(rng.choice(features, size=template.choose, replace=False).tolist())
+        params[f"{prefix}_features"] = " ".join(features)
+    if features:
+        fault["features"] = features
+    after = get(f"{prefix}_after_s", template.after_s)
+    if after is not None:
+        fault["after_s"] = round(max(after, 0.0), 4)
+    duration = get(f"{prefix}_duration_s", template.duration_s)
+    if duration is not None:
+        fault["duration_s"] = round(max(duration, 1e-3), 4)
+    size = get(f"{prefix}_offset_px", template.offset_px)
+    if size is not None:
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        fault["offset_px"] = [round(size * math.cos(angle), 3), round(size * math.sin(angle), 3)]
+    size = get(f"{prefix}_joint_offsets_deg", template.joint_offsets_deg)
+    if size is not None:
+        n = base.robot.kinematics().num_joints
+        fault["joint_offsets_deg"] = [round(float(v), 4) for v in size * _unit_in(n, rng)]
+    return fault
 
 
 def study_cases(spec: SweepSpec) -> tuple[list[SweepCase], int]:
@@ -451,6 +583,14 @@ def study_cases(spec: SweepSpec) -> tuple[list[SweepCase], int]:
                                    _refusal(scenario, check_views)))
         return cases, 0
     base = load_scenario(spec.base, check_views=False)
+    if spec.vary.faults:
+        from uvs.diagrams.scenario import mark_names
+
+        known = set(mark_names(base.target.model))
+        for i, template in enumerate(spec.vary.faults):
+            unknown = [n for n in template.features if n not in known]
+            if unknown:
+                raise ConfigError(f"vary.faults[{i}].features: the target of {spec.base} has no mark {', '.join(unknown)}")
     grids = spec.vary.grids()
     combos = [dict(zip(grids, values)) for values in itertools.product(*(g.values for g in grids.values()))]
     rng = np.random.default_rng(spec.seed)

@@ -40,6 +40,23 @@ def _shade_phases(ax, t: np.ndarray, phase: np.ndarray) -> None:
             start = i
 
 
+def _mark_faults(ax, faults: list[dict], t_end: float, label: bool) -> None:
+    """The injected faults' windows (hatched; a push, which has no duration, a line), named on top."""
+    for f in faults:
+        start, end = f.get("start_s"), f.get("end_s")
+        if start is None:
+            continue  # its phase never came
+        end = t_end if end is None or not np.isfinite(end) else min(end, t_end)
+        name = f["kind"] + (f" {', '.join(f['features'])}" if f.get("features") else "")
+        if end - start > 1e-9:
+            ax.axvspan(start, end, facecolor="none", edgecolor="tab:red", hatch="///", lw=0.8, alpha=0.8)
+        else:
+            ax.axvline(start, color="tab:red", lw=1.2)
+        if label:
+            ax.text(start, 0.98, name, transform=ax.get_xaxis_transform(), color="tab:red", fontsize=7,
+                    ha="left", va="top", rotation=90)
+
+
 def image_trajectories(
     log: RunLog, desired: np.ndarray, image_size: tuple[int, int], path: Path, title: str, num_marks: int
 ) -> None:
@@ -110,8 +127,8 @@ def paths_3d(log: RunLog, X_WF1, X_WC1, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def errors_over_time(log: RunLog, X_WF1, path: Path, title: str) -> None:
-    """Feature error and true tool pose errors against time, phases shaded."""
+def errors_over_time(log: RunLog, X_WF1, path: Path, title: str, faults: list[dict] | None = None) -> None:
+    """Feature error and true tool pose errors against time, phases shaded, injected faults hatched."""
     errs = np.array([pose_errors(X, X_WF1) for X in log.X_WF]) if log.X_WF else np.zeros((0, 2))
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     series = (
@@ -121,6 +138,8 @@ def errors_over_time(log: RunLog, X_WF1, path: Path, title: str) -> None:
     )
     for ax, (y, label) in zip(axes, series):
         _shade_phases(ax, log.t, log.phase)
+        if faults and len(log.t):
+            _mark_faults(ax, faults, float(log.t[-1]), label=ax is axes[0])
         ax.semilogy(log.t[: len(y)], np.maximum(y, 1e-6), color="k", lw=1.0)
         ax.set_ylabel(label, fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
@@ -145,5 +164,5 @@ def write_run_figures(result, scenario, out: Path) -> list[Path]:
         return []
     image_trajectories(log, desired, size, paths[0], title, result.loop.taught_features.num_points)
     paths_3d(log, scenario.X_WF_desired(), scenario.X_WC_desired(), paths[1], title)
-    errors_over_time(log, scenario.X_WF_desired(), paths[2], title)
+    errors_over_time(log, scenario.X_WF_desired(), paths[2], title, result.report.get("faults"))
     return paths

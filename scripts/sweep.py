@@ -54,6 +54,16 @@ SPEC (YAML), errors name the field:
       offset_m: {uniform: [-0.03, 0.03]}
       rotation_deg: {uniform: [-10, 10]}
     feature_noise_px: [0.0, 0.5]  # a list is a grid: every draw at each value
+    faults:                       # injected into every draw, numbers drawn
+      - kind: outlier             # occlude | outlier | freeze_frames | push
+        features: {choose: 1, from: [dot_0, dot_1, dot_2, dot_3]}   # or a list
+        offset_px: {uniform: [10, 50]}   # its size; the direction is drawn
+        phase: track
+        after_s: {uniform: [0.5, 3.0]}
+        duration_s: 2.0           # omit: to the end
+      - kind: push
+        joint_offsets_deg: [2, 4] # its size (norm over the joints), direction drawn
+        after_s: 2.0
 
 A value is a number (fixed), a list (grid), {uniform: [lo, hi]},
 {normal: [mean, sd]} or {choice: [a, b, ...]}. Instead of base/samples/vary,

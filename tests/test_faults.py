@@ -189,3 +189,20 @@ def test_rig_edges_lost_and_back_and_a_skipped_refine_are_said():
     data["servo"]["supervisor"]["refine_cycles"] = 0
     quick = run_servo_task(scenario_from_mapping(data, name="case1"), "ibuvs", camera="ideal", arm="kinematic").report
     assert any("REFINE skipped (refine_cycles is 0)" in e for e in quick["events"]), quick["events"]
+
+
+def test_a_sweep_varies_faults_and_each_row_says_what_was_injected():
+    from uvs.diagrams.sweep import run_case
+    from uvs.diagrams.sweep_spec import spec_from_mapping, study_cases
+
+    spec = spec_from_mapping({
+        "methods": ["ibuvs-r"], "base": "case2", "samples": 1, "seed": 5,
+        "vary": {"faults": [{"kind": "outlier", "features": {"choose": 1, "from": [f"dot_{i}" for i in range(8)]},
+                             "offset_px": {"uniform": [20, 40]}, "phase": "track", "after_s": {"uniform": [0.5, 2]}}]},
+    })
+    cases, _ = study_cases(spec)
+    for case in cases:
+        row = run_case(case, "ibuvs-r", "ideal", "kinematic")
+        assert row["status"] == "converged", row["failure"]
+        assert row["final_translation_error_m"] <= 0.5e-3
+        assert row["vary.fault0_features"] in [f"dot_{i}" for i in range(8)] and 20 <= row["vary.fault0_offset_px"] <= 40

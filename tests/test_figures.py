@@ -194,11 +194,36 @@ def test_error_figure_draws_the_errors_against_time(runs) -> None:
             assert spans[0][0] == pytest.approx(log.t[0]) and spans[-1][1] == pytest.approx(log.t[-1])
 
 
+def test_the_error_figure_shows_each_injected_fault_where_it_acted(tmp_path: Path) -> None:
+    result, scenario = synthetic_run(5)
+    t_end = float(result.log.t[-1])
+    result.report["faults"] = [
+        {"kind": "occlude", "features": ["dot_2"], "phase": "track", "start_s": 0.5, "end_s": 1.5},
+        {"kind": "outlier", "features": ["dot_1"], "phase": "track", "start_s": 2.0, "end_s": None},  # to the end
+        {"kind": "push", "features": [], "phase": "track", "start_s": 1.0, "end_s": 1.0},
+        {"kind": "freeze_frames", "features": [], "phase": "refine", "start_s": None, "end_s": None},  # never acted
+    ]
+    captured = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(figures.plt, "close", lambda fig=None: captured.append(fig))
+        figures.write_run_figures(result, scenario, tmp_path)
+    fig = captured[-1]
+    try:
+        for k, ax in enumerate(fig.axes):
+            hatched = sorted((p.get_x(), p.get_x() + p.get_width()) for p in ax.patches if p.get_hatch())
+            assert hatched == [pytest.approx((0.5, 1.5)), pytest.approx((2.0, t_end))]
+            assert any(_same(line.get_xdata(), [1.0, 1.0]) for line in ax.get_lines())
+            names = [text.get_text() for text in ax.texts if text.get_color() == "tab:red"]
+            assert names == (["occlude dot_2", "outlier dot_1", "push"] if k == 0 else [])
+    finally:
+        matplotlib.pyplot.close(fig)
+
+
 def test_the_title_says_how_the_run_ended(tmp_path: Path, monkeypatch) -> None:
     titles = []  # record what each figure would be titled, draw nothing
     monkeypatch.setattr(figures, "image_trajectories", lambda log, desired, size, path, title, n: titles.append(title))
     monkeypatch.setattr(figures, "paths_3d", lambda log, X_WF1, X_WC1, path, title: titles.append(title))
-    monkeypatch.setattr(figures, "errors_over_time", lambda log, X_WF1, path, title: titles.append(title))
+    monkeypatch.setattr(figures, "errors_over_time", lambda log, X_WF1, path, title, faults: titles.append(title))
     result, scenario = synthetic_run(4, converged=False)
     figures.write_run_figures(result, scenario, tmp_path)
     assert titles == ["synthetic / ibuvs-c: not converged (timeout after 6.0 s)"] * 3

@@ -134,3 +134,69 @@ def test_listed_scenarios_resolve_relative_to_the_spec_with_globs(tmp_path):
     spec_file.write_text(yaml.safe_dump({"scenarios": ["missing/*.yaml"]}))
     with pytest.raises(ConfigError, match=r"scenarios\[0\]: 'missing/\*.yaml' matches no file"):
         load_spec(spec_file)
+
+
+MARKS = [f"dot_{i}" for i in range(8)]
+FAULTS = [
+    {"kind": "outlier", "features": {"choose": 2, "from": MARKS}, "offset_px": {"uniform": [10, 50]},
+     "phase": "track", "after_s": {"uniform": [0.5, 3.0]}, "duration_s": 2.0},
+    {"kind": "push", "joint_offsets_deg": [2, 4], "phase": "track", "after_s": 2.0},
+]
+
+
+@pytest.mark.parametrize(
+    "fault, field",
+    [
+        ({"features": ["dot_1"]}, "vary.faults[0].kind"),
+        ({"kind": "smash"}, "vary.faults[0].kind"),
+        ({"kind": "occlude", "features": ["dot_1"], "colour": "red"}, "vary.faults[0].colour"),
+        ({"kind": "occlude", "features": {"choose": 9, "from": MARKS}}, "vary.faults[0].features.choose"),
+        ({"kind": "occlude", "features": {"pick": 1, "from": MARKS}}, "vary.faults[0].features"),
+        ({"kind": "occlude", "features": ["P3"]}, "vary.faults[0].features"),
+        ({"kind": "outlier", "features": ["dot_1"]}, "vary.faults[0].offset_px"),
+        ({"kind": "outlier", "features": ["dot_1"], "offset_px": {"uniform": [-5, 5]}}, "vary.faults[0].offset_px"),
+        ({"kind": "push"}, "vary.faults[0].joint_offsets_deg"),
+        ({"kind": "freeze_frames", "duration_s": 0}, "vary.faults[0].duration_s"),
+        ({"kind": "freeze_frames", "phase": "lunch"}, "vary.faults[0].phase"),
+        ({"kind": "freeze_frames", "after_s": {"uniform": [0, "late"]}}, "vary.faults[0].after_s.uniform[1]"),
+    ],
+)
+def test_bad_fault_templates_are_refused_naming_the_field(fault, field):
+    with pytest.raises(ConfigError) as err:
+        spec_from_mapping(dict(DRAWN, vary={"faults": [fault]}))
+    assert str(err.value).startswith(field), str(err.value)
+
+
+def test_a_fault_template_naming_a_mark_the_target_lacks_is_refused():
+    spec = spec_from_mapping(dict(DRAWN, vary={"faults": [{"kind": "occlude", "features": ["dot_12"]}]}))
+    with pytest.raises(ConfigError, match=r"^vary.faults\[0\].features: the target of case1 has no mark dot_12"):
+        study_cases(spec)
+
+
+def test_drawn_faults_follow_their_templates():
+    """Each draw gets both faults: two distinct marks of the list, an offset of 10-50 px in
+    some direction, a push of 2 or 4 deg (a grid: every start at both) over all 6 joints."""
+    spec = spec_from_mapping(dict(DRAWN, samples=5, vary=dict(DRAWN["vary"], faults=FAULTS)))
+    cases, _ = study_cases(spec)
+    assert len(cases) == 10
+    directions, chosen = [], set()
+    for case in cases:
+        scenario = scenario_from_mapping(case.scenario, name=case.name)  # a valid scenario
+        outlier, push = scenario.faults
+        assert outlier.kind == "outlier" and push.kind == "push"
+        assert len(set(outlier.features)) == 2 and set(outlier.features) <= set(MARKS)
+        chosen.add(outlier.features)
+        assert case.params["fault0_features"] == " ".join(outlier.features)
+        size = np.hypot(*outlier.offset_px)
+        assert 10 - 1e-2 <= size <= 50 + 1e-2 and size == pytest.approx(case.params["fault0_offset_px"], abs=1e-2)
+        directions.append(np.arctan2(outlier.offset_px[1], outlier.offset_px[0]))
+        assert 0.5 <= outlier.after_s <= 3.0 and outlier.duration_s == 2.0 and outlier.phase == "track"
+        assert len(push.joint_offsets_deg) == 6
+        assert np.linalg.norm(push.joint_offsets_deg) == pytest.approx(case.params["fault1_joint_offsets_deg"], abs=1e-3)
+        assert push.after_s == 2.0 and push.duration_s is None
+    sizes = [c.params["fault1_joint_offsets_deg"] for c in cases]
+    assert sizes == [2.0, 4.0] * 5
+    for a, b in zip(cases[0::2], cases[1::2]):  # the grid's two values share the start and the outlier
+        assert a.scenario["initial_offset"] == b.scenario["initial_offset"]
+        assert a.scenario["faults"][0] == b.scenario["faults"][0]
+    assert len(chosen) > 1 and np.ptp(directions) > 1.0  # drawn, not fixed
