@@ -3,6 +3,7 @@ optionally the plan error under pixel noise.
 
     python -m uvs.bench_geometry            # timings, median of repeats, us
     python -m uvs.bench_geometry --noise    # plan error statistics, both frames
+    python -m uvs.bench_geometry --memory   # peak memory against the point count
 
 The timings use one fixed synthetic view pair (8 plane marks, 6 rig
 directions with 4 edges each, a 100 deg rotation). The noise statistics come
@@ -165,6 +166,45 @@ def timings(repeats: int = 7, number: int = 200) -> list[tuple[str, float]]:
     return rows
 
 
+def _many_points(n: int, seed: int = 0) -> dict:
+    """n plane marks seen from the fixture's two cameras, and n directions' vanishing points."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[600.0, 3.0, 320.0], [0.0, 590.0, 240.0], [0.0, 0.0, 1.0]])
+    R1 = np.diag([1.0, -1.0, -1.0])
+    R0 = _rot(np.radians(60.0) * np.array([0.1, 0.2, 1.0]) / np.linalg.norm([0.1, 0.2, 1.0])) @ R1
+    p1, p0 = np.array([0.0, 0.0, 0.9]), np.array([0.05, -0.08, 1.0])
+    plane = np.c_[rng.uniform(-0.1, 0.1, (n, 2)), np.zeros(n)]
+    dirs = rng.normal(size=(n, 3))
+    van1, van0 = dirs @ (K @ R1).T, dirs @ (K @ R0).T
+    return dict(p0=_project(K, R0, p0, plane), p1=_project(K, R1, p1, plane), van0=van0, van1=van1)
+
+
+def memory(counts: Sequence[int] = (1000, 2000, 4000, 8000)) -> list[tuple[str, list[float]]]:
+    """(name, peak MiB per count) of the geometry functions that take every point."""
+    import tracemalloc
+
+    rows: dict[str, list[float]] = {}
+    for n in counts:
+        f = _many_points(n)
+        H = vg.estimate_homography(f["p1"], f["p0"])
+        H_inf = vg.estimate_infinite_homography(f["van1"][:8], f["van0"][:8])
+        plan = vg.make_trajectory_plan(H, H_inf, f["p1"])
+        calls = {
+            "fit_homography": lambda: vg.fit_homography(f["p1"], f["p0"]),
+            "fit_infinite_homography": lambda: vg.fit_infinite_homography(f["van1"], f["van0"]),
+            "make_trajectory_plan": lambda: vg.make_trajectory_plan(H, H_inf, f["p1"]),
+            "plan_view_margin": lambda: vg.plan_view_margin(plan, (640, 480)),
+            "ImageTrajectoryPlan.evaluate_at": lambda: plan.evaluate_at(0.4),
+        }
+        for name, fn in calls.items():
+            tracemalloc.start()
+            fn()
+            _, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            rows.setdefault(name, []).append(peak / 2**20)
+    return list(rows.items())
+
+
 def _load_synthetic():
     path = Path(__file__).resolve().parents[1] / "tests" / "synthetic.py"
     if not path.exists():
@@ -206,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=7, help="timing repeats (the median is printed)")
     p.add_argument("--number", type=int, default=200, help="calls per repeat for the fast functions")
     p.add_argument("--noise", action="store_true", help="print plan error statistics under pixel noise instead")
+    p.add_argument("--memory", action="store_true",
+                   help="print the peak memory (tracemalloc) of the functions that take every point, for "
+                        "1000-8000 points, and its growth (8x the points: 8x is linear, 64x quadratic)")
     p.add_argument("--trials", type=int, default=200, help="noise trials (>= 200 for the reported figures)")
     p.add_argument("--sigma", type=float, default=0.5, help="pixel noise standard deviation")
     p.add_argument("--seed", type=int, default=20240603)
@@ -232,6 +275,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         print(f"  hand-eye term relative error: median {out['hand_eye_rel_median']:.3f}")
         print(f"({time.perf_counter() - t0:.1f} s)")
+        return 0
+    if args.memory:
+        counts = (1000, 2000, 4000, 8000)
+        rows = memory(counts)
+        width = max(len(n) for n, _ in rows)
+        print("peak memory per call (MiB) for " + ", ".join(f"{n}" for n in counts) + " points; growth 1000 -> 8000")
+        for name, peaks in rows:
+            print(f"  {name:{width}s}  " + "  ".join(f"{p:8.2f}" for p in peaks) + f"   x{peaks[-1] / peaks[0]:.1f}")
         return 0
     rows = timings(args.repeats, args.number)
     width = max(len(n) for n, _ in rows)

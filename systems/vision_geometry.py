@@ -198,14 +198,36 @@ def _unit_rows(a: np.ndarray) -> np.ndarray:
     return a / np.linalg.norm(a, axis=1, keepdims=True)
 
 
+def coincident_pairs(u: np.ndarray, tol: float = _DEGENERATE_TOL) -> np.ndarray:
+    """(K, 2) index pairs i < j, in lexicographic order, of unit homogeneous rows that are
+    the same projective point: |u_i x u_j| <= tol (u_j = +-u_i up to tol).
+
+    Memory and time grow with N log N (a k-d tree over the rows and their antipodes),
+    not with the N^2 pairs: two directions this close are within a chord of
+    2 sin(asin(tol) / 2) of each other or of each other's antipode. The candidates
+    are then judged by the exact cross-product rule.
+    """
+    n = u.shape[0]
+    if n < 2:
+        return np.zeros((0, 2), dtype=int)
+    from scipy.spatial import cKDTree
+
+    chord = 2.0 * math.sin(math.asin(min(tol, 1.0)) / 2.0)
+    both = np.vstack([u, -u])
+    pairs = cKDTree(both).query_pairs(chord * (1.0 + 1e-6) + 1e-15, output_type="ndarray")
+    pairs = np.sort(pairs % n, axis=1)
+    pairs = np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0)
+    if pairs.size == 0:
+        return np.zeros((0, 2), dtype=int)
+    sep = np.linalg.norm(np.cross(u[pairs[:, 0]], u[pairs[:, 1]]), axis=1)
+    return pairs[sep <= tol]
+
+
 def _check_coincident(u: np.ndarray, name: str, what: str = "points") -> None:
     """u: (N, 3) unit homogeneous rows in conditioned coordinates."""
-    n = u.shape[0]
-    i, j = np.triu_indices(n, k=1)
-    sep = np.linalg.norm(np.cross(u[i], u[j]), axis=1)
-    bad = np.flatnonzero(sep <= _DEGENERATE_TOL)
+    bad = coincident_pairs(u)
     if bad.size:
-        a, b = int(i[bad[0]]), int(j[bad[0]])
+        a, b = int(bad[0, 0]), int(bad[0, 1])
         raise ValueError(f"{name}: {what} {a} and {b} coincide")
 
 

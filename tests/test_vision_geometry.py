@@ -936,3 +936,43 @@ def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_de
     assert vg.plan_view_margin(less, size) < needed
     none = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, retreats=())
     assert none.kind == "shortest" and none.margin_px == m0
+
+
+def _brute_coincident(u: np.ndarray, tol: float) -> np.ndarray:
+    i, j = np.triu_indices(u.shape[0], k=1)
+    bad = np.linalg.norm(np.cross(u[i], u[j]), axis=1) <= tol
+    return np.column_stack([i[bad], j[bad]])
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_coincident_pairs_are_exactly_the_pairs_the_cross_product_rule_finds(seed):
+    """Planted near-coincident pairs, either sign, just inside and just outside the tolerance."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 60))
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    for _ in range(int(rng.integers(0, 6))):
+        a, b = rng.choice(n, 2, replace=False)
+        u[b] = rng.choice([-1.0, 1.0]) * u[a] + rng.normal(scale=rng.choice([0.0, 1e-11, 3e-10, 8e-10, 3e-9]), size=3)
+        u[b] /= np.linalg.norm(u[b])
+    np.testing.assert_array_equal(vg.coincident_pairs(u, 1e-9), _brute_coincident(u, 1e-9))
+
+
+def test_the_geometry_memory_grows_with_the_point_count_not_its_square():
+    """Defect: the coincidence check built every pair (3 000 points: ~620 MB, 8 000: 4.6 GB)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(1)
+    p_from = rng.uniform(0, 640, (3000, 2))
+    H = np.array([[1.02, 0.03, 5.0], [-0.02, 0.98, -7.0], [1e-5, -2e-5, 1.0]])
+    q = np.column_stack([p_from, np.ones(3000)]) @ H.T
+    tracemalloc.start()
+    fit = vg.fit_homography(p_from, q[:, :2] / q[:, 2:])
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    np.testing.assert_allclose(fit.H / fit.H[2, 2], H, atol=1e-8)
+    assert peak < 20 * 2**20, f"peak {peak / 2**20:.0f} MiB"
+    twin = p_from.copy()
+    twin[2999] = twin[17]
+    with pytest.raises(ValueError, match="p_from: points 17 and 2999 coincide"):
+        vg.fit_homography(twin, q[:, :2] / q[:, 2:])
