@@ -161,8 +161,11 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         last = state.last_seen if state.last_seen is not None else np.full((f.num_points, 2), np.nan)
         last = np.where(valid[:, None], f.points, last)
         counts = np.array(state.invalid_steps or (0,) * f.num_points)
+        back = np.flatnonzero(valid & (counts >= self.config.lost_feature_steps))
         counts = np.where(valid, 0, counts + 1)
         state = replace(state, invalid_steps=tuple(int(c) for c in counts), last_seen=last)
+        if back.size and state.phase in _GO_ON_PHASES:
+            state = self._event(state, inp.t, f"{_names(back)} seen again ({int(valid.sum())} marks seen)")
         # Rig edges: none is needed to go on (H_inf is estimated at rest), but losing one is said.
         seg_valid = np.asarray(f.segment_valid, dtype=bool)
         seg_counts = np.array(state.edge_invalid_steps or (0,) * f.num_segments)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from uvs.diagrams.runner import run_servo_task
-from uvs.diagrams.scenario import load_scenario
+from uvs.diagrams.scenario import load_scenario, scenario_from_mapping
 from uvs.diagrams.servo_diagram import build_servo_loop
 from uvs.run import save_run
 
@@ -185,15 +185,20 @@ def rendered_run(name: str, method: str):
     return scenario, run_servo_task(scenario, method, camera="rendered")
 
 
+# Rendered runs cost 1-7 min each on a 2-core machine (the renderer uses both cores), so
+# the suite renders one run per question: Case I with IBUVS-R here, classical IBUVS
+# failing Case II here, the 7-DOF arm on Case II (IBUVS-R) and another camera and mount
+# under faults (IBUVS-C) below, a user's own Diagram in test_servo_block / test_readme.
+# The six Case I/II x method runs were measured rendered against fast mode before (all
+# four ratios within 0.007); `uvs demo` runs them.
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["case1", "case2"])
-@pytest.mark.parametrize("method", ["ibuvs", "ibuvs-c", "ibuvs-r"])
+@pytest.mark.parametrize("name, method", [("case1", "ibuvs-r"), ("case2", "ibuvs")])
 def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
-    """The product (rendered camera, detector, MultibodyPlant arm) on Case I and II, and
-    the fast mode of studies (ideal camera, kinematic arm) on the same task: the same
-    outcome, and path ratios within 0.01 of each other (measured: within 0.007). The
-    planned methods reach the taught pose (0.5 mm, 0.05 deg) along the straight line
-    (2 %); classical IBUVS fails Case II, stopping safely and saying why."""
+    """The product (rendered camera, detector, MultibodyPlant arm) and the fast mode of
+    studies (ideal camera, kinematic arm) on the same task: the same outcome, and path
+    ratios within 0.01 of each other (measured: within 0.007). The planned method reaches
+    the taught pose (0.5 mm, 0.05 deg) along the straight line (2 %); classical IBUVS
+    fails Case II, stopping safely and saying why."""
     scenario, rendered = rendered_run(name, method)
     fast = run_servo_task(scenario, method, camera="ideal", arm="kinematic").report
     r = rendered.report
@@ -219,13 +224,10 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "name, method, frame, max_error_m",
-    # The other mount is about independence from K and X_FC, and its weakest direction
-    # ends 0.37-0.40 mm off (measured): 1 mm there.
-    [(str(OTHER), "ibuvs-r", "ee", 1.0e-3),
-     # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm; its
-     # IBUVS-C runs in fast mode, and rendered in the README's example with Drake's renderer).
-     ("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
-    ids=["other-ibuvs-r", "case2_iiwa7-ibuvs-r"],
+    # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm; its
+    # IBUVS-C runs in fast mode, and rendered in the README's example with Drake's renderer).
+    [("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
+    ids=["case2_iiwa7-ibuvs-r"],
 )
 def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_error_m) -> None:
     _, result = rendered_run(name, method)
@@ -237,6 +239,33 @@ def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method
     assert r["refine_cycles"] >= 1
     if method == "ibuvs-r":
         assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
+
+
+@pytest.mark.slow
+def test_rendered_faults_on_another_camera_and_mount_are_rejected_ridden_through_and_said() -> None:
+    """Faults act on the rendered camera's detections too (the station's detector, then
+    the FaultInjector): a 26 px outlier on P3 for 2 s and P6 + one rig edge occluded for
+    1.5 s during TRACK, IBUVS-C, another camera and mount, rendered at supersampling 1
+    (a quarter of the rendering; measured 78 s, 0.13 mm, camera path 1.030)."""
+    data = load_scenario(OTHER).to_mapping()
+    data["camera"]["supersampling"] = 1
+    data["faults"] = [
+        {"kind": "outlier", "features": ["dot_3"], "offset_px": [22, -15], "phase": "track", "after_s": 0.5,
+         "duration_s": 2.0},
+        {"kind": "occlude", "features": ["dot_6", "edge_0_0"], "phase": "track", "after_s": 1.0, "duration_s": 1.5},
+    ]
+    result = run_servo_task(scenario_from_mapping(data, name="other_faults"), "ibuvs-c", camera="rendered")
+    r = result.report
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
+    assert r["final_translation_error_m"] <= 1.0e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert r["camera_path_ratio"] <= 1.05 and r["camera_rotation_ratio"] <= 1.02
+    outlier, occlude = r["faults"]
+    assert outlier["start_s"] is not None and occlude["start_s"] is not None
+    events = r["events"]
+    assert any("outlier rejected: P3" in e for e in events), events
+    assert any("P6 not seen: going on with" in e for e in events) and any("P6 seen again" in e for e in events)
+    v_limit = result.loop.simulation.plant.GetVelocityUpperLimits()
+    assert np.all(np.abs(result.log.v) <= v_limit * 1.001)
 
 
 def test_the_7dof_arm_takes_the_shortest_tool_path_and_keeps_its_joints_centred() -> None:

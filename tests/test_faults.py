@@ -147,6 +147,7 @@ def test_too_few_marks_hold_the_arm_still_until_they_return_or_the_wait_ends():
     held = [e for e in r["events"] if "holding still: only 4 marks seen" in e]
     assert held and any("resuming after holding still" in e for e in r["events"]), r["events"]
     assert any("the plan went on while the arm held still" in e for e in r["events"])
+    assert any("P0, P1, P2, P3 seen again (8 marks seen)" in e for e in r["events"])
     hold_start = float(held[0].split("s ", 1)[0])
     assert fault["start_s"] <= hold_start <= fault["start_s"] + 0.2
     # Between the hold and the marks' return the arm stands still (the truth: joint speeds).
