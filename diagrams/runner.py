@@ -158,11 +158,13 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
 
 
 def _push_arm(loop: ServoLoop, context, offsets: np.ndarray) -> float:
-    """Displaces the arm's joints by ``offsets`` now (a push), at rest; returns the time."""
+    """Displaces the arm's joints by ``offsets`` now (a push, no further than the joints'
+    limits: a real arm cannot be pushed through its end stops), at rest; returns the time."""
     sim = loop.simulation
     sim_context = sim.diagram.GetMyMutableContextFromRoot(context)
     q = np.array(sim.diagram.GetOutputPort("joint_state").Eval(sim_context)[: sim.num_joints])
-    sim.set_arm_positions(context, q + offsets)
+    lower, upper, _ = sim.joint_limits()
+    sim.set_arm_positions(context, np.clip(q + offsets, np.minimum(q, lower), np.maximum(q, upper)))
     return float(context.get_time())
 
 

@@ -414,6 +414,23 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         ):
             # Off the plan (a push, a slip): a new plan from where the arm is beats catching up.
             return self._replan(state, t, f"{inp.error_rms_px:.1f} px off the plan", hold=True)
+        if (
+            cfg.replan_border_px > 0
+            and status is not None
+            and status.active
+            and status.request >= state.plan_request
+            and not t - state.last_plan_time < cfg.replan_min_interval_s
+        ):
+            f = inp.features
+            valid = np.flatnonzero(np.asarray(f.point_valid, dtype=bool))
+            margin = _border_margin(f.points[valid], f.image_size)
+            near = valid[margin < cfg.replan_border_px]
+            if near.size:
+                # Predicted to stay in view, found near the border: a plan from here keeps it in.
+                worst = int(valid[np.argmin(margin)])
+                return self._replan(state, t, f"{_names(near)} nearer the image border than "
+                                              f"{cfg.replan_border_px:g} px (P{worst} at {float(np.min(margin)):.1f} px)",
+                                    hold=True)
         if status is not None and status.finished and status.request >= state.plan_request:
             return self._enter(state, Phase.SETTLE, t)
         if (

@@ -65,7 +65,12 @@ class SupervisorConfig:
             planned image above this means the arm is off its plan (pushed,
             slipped, held): re-plan from the current image (at most once per
             ``replan_min_interval_s``); 0 disables it.
-        replan_min_interval_s: see ``replan_error_px``.
+        replan_border_px: while tracking a plan, a plane mark seen nearer the
+            image border than this (the plan predicted it further in, but its
+            H, H_inf and hand-eye estimates are estimates) re-plans from the
+            current image, which keeps it at least as far in (at most once per
+            ``replan_min_interval_s``); 0 disables it.
+        replan_min_interval_s: see ``replan_error_px`` and ``replan_border_px``.
         settle_enter_px: IBUVS switches from track to settle below this RMS error.
         converged_rms_px: settle ends (done) once the RMS feature error stays
             below this for ``settle_hold_s`` with the arm at rest.
@@ -122,6 +127,7 @@ class SupervisorConfig:
     max_frozen_s: float = 1.0
     frozen_motion_px: float = 0.5
     replan_error_px: float = 5.0
+    replan_border_px: float = 5.0
     replan_min_interval_s: float = 1.0
     settle_enter_px: float = 2.0
     converged_rms_px: float = 0.15
@@ -169,6 +175,7 @@ class SupervisorConfig:
         need(self.frozen_motion_px > 0, "frozen_motion_px", "must be positive")
         need(self.replan_error_px >= 0, "replan_error_px", "must be >= 0 (0 disables it)")
         need(self.replan_min_interval_s >= 0, "replan_min_interval_s", "must be >= 0")
+        need(0 <= self.replan_border_px < 100, "replan_border_px", "must be in [0, 100) (0 disables it)")
         need(self.max_condition > 1, "max_condition", "must be > 1")
         need(self.replan_period_s >= 0, "replan_period_s", "must be >= 0")
         need(self.refine_cycles >= 0, "refine_cycles", "must be >= 0")

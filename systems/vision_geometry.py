@@ -1150,6 +1150,10 @@ def make_visible_trajectory_plan(
     ``retreat``, the principal point guessed at the image centre). When none
     keeps it, the plan with the largest margin (the caller may refuse it).
 
+    A point that starts nearer the border than ``margin_px`` (a re-plan while
+    tracking, from an image where a feature drifted outwards) asks for no more
+    than it has: the margin kept is the smaller of ``margin_px`` and the start's.
+
     Args:
         H, H_inf, p_desired, x, kwargs: as for ``make_trajectory_plan``.
         image_size: (width, height) in px.
@@ -1157,6 +1161,11 @@ def make_visible_trajectory_plan(
     """
     shortest = make_trajectory_plan(H, H_inf, p_desired, x, **kwargs)
     m0 = plan_view_margin(shortest, image_size)
+    start = shortest.evaluate_at(0.0)
+    width, height = image_size
+    m_start = float(np.min(np.minimum(np.minimum(start[:, 0], width - start[:, 0]),
+                                      np.minimum(start[:, 1], height - start[:, 1]))))
+    margin_px = min(margin_px, m_start - 1e-6)  # (the plans evaluate s = 0 to within 1e-12 px)
     if m0 >= margin_px:
         return VisiblePlan(shortest, "shortest", m0, m0)
     centre = (image_size[0] / 2.0, image_size[1] / 2.0)

@@ -224,13 +224,19 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "name, method, frame, max_error_m",
-    # The 7-DOF arm (measured, uvs demo: camera 1.005-1.010, tool 1.012, 0.09-0.13 mm; its
-    # IBUVS-C runs in fast mode, and rendered in the README's example with Drake's renderer).
-    [("case2_iiwa7", "ibuvs-r", "ee", 0.5e-3)],
+    # The 7-DOF arm (measured, uvs demo at supersampling 2: camera 1.005-1.010, tool 1.012,
+    # 0.09-0.13 mm; here at supersampling 1, whose coarser detections leave 0.87 mm, as a
+    # user's unsupersampled camera does (README); its IBUVS-C runs in fast mode, and
+    # rendered in the README's example with Drake's renderer).
+    [("case2_iiwa7", "ibuvs-r", "ee", 1.0e-3)],
     ids=["case2_iiwa7-ibuvs-r"],
 )
 def test_rendered_camera_reaches_the_taught_pose_along_a_short_path(name, method, frame, max_error_m) -> None:
-    _, result = rendered_run(name, method)
+    """Rendered at supersampling 1 (a quarter of the pixels: the arm, not the renderer, is
+    the question here); Case I IBUVS-R above runs at the product's supersampling 2."""
+    data = load_scenario(name).to_mapping()
+    data["camera"]["supersampling"] = 1
+    result = run_servo_task(scenario_from_mapping(data, name=name), method, camera="rendered")
     r = result.report
     assert r["failure"] is None and r["phase"] == "done", r["failure"]
     assert r["final_translation_error_m"] <= max_error_m and r["final_rotation_error_deg"] <= 0.05

@@ -575,3 +575,18 @@ def _plan_status(request: int):
 
     return replace(PlanStatus.none(), plan_id=max(request, 1), request=float(request), start_time=0.0, duration=10.0,
                    active=True)
+
+
+def test_a_mark_found_near_the_border_while_tracking_re_plans_from_the_current_image(world, poses):
+    q = poses[0]
+    logic = SupervisorLogic("ibuvs-r", world.kinematics, SupervisorConfig(replan_border_px=5.0), DT)
+    state = replace(_servoing_state(logic, world, q), last_plan_time=0.0)
+    status = _plan_status(request=state.plan_request)
+    f = world.features(q)
+    inside = logic.step(state, _inputs(world, q, 1.5, error=0.5, plan_status=status, features=f))
+    assert inside.plan_request == state.plan_request  # every mark well inside: the plan goes on
+    near = f.points.copy()
+    near[3] = [f.image_size[0] - 3.0, near[3, 1]]  # P3 drifted to 3 px from the right border
+    state = logic.step(state, _inputs(world, q, 1.5, error=0.5, plan_status=status, features=replace(f, points=near)))
+    assert state.plan_request == status.request + 1 and state.hold  # holds still until the new plan is in
+    assert any("P3 nearer the image border than 5 px (P3 at 3.0 px)" in e for e in state.events), state.events

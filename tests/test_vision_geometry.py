@@ -976,3 +976,24 @@ def test_the_geometry_memory_grows_with_the_point_count_not_its_square():
     twin[2999] = twin[17]
     with pytest.raises(ValueError, match="p_from: points 17 and 2999 coincide"):
         vg.fit_homography(twin, q[:, :2] / q[:, 2:])
+
+
+def test_a_start_near_the_border_asks_the_visible_plan_for_no_more_margin_than_it_has() -> None:
+    """A re-plan from an image where a point is nearer the border than the margin asked
+    for: no plan can give that margin at s = 0, so the plan keeps the start's margin
+    instead: never nearer the border than the point is now (a retreat when the
+    shortest path would go nearer), rather than giving up on visibility."""
+    case = LARGE[1]  # 150 deg: the shortest path swings points outwards
+    H, H_inf, v0, v1 = estimate(case)
+    size = (640, 480)
+    shortest = vg.make_trajectory_plan(H, H_inf, v1.points)
+    start = shortest.evaluate_at(0.0)
+    m_start = float(np.min(np.minimum(np.minimum(start[:, 0], 640 - start[:, 0]), np.minimum(start[:, 1], 480 - start[:, 1]))))
+    m0 = vg.plan_view_margin(shortest, size)
+    assert m0 < m_start  # the shortest path goes nearer the border than the start
+    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=m_start + 20.0)
+    assert chosen.kind == "visibility" and chosen.margin_px == pytest.approx(m_start, abs=1e-5)
+    np.testing.assert_allclose(chosen.plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+    # The least retreat that keeps it (not the largest detour on offer): 10 % less does not.
+    less = vg.make_trajectory_plan(H, H_inf, v1.points, retreat=0.9 * chosen.plan.retreat, principal_guess=(320, 240))
+    assert vg.plan_view_margin(less, size) < m_start - 1e-6
