@@ -335,9 +335,16 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         return self._start_probe(self._enter(state, Phase.PROBE, inp.t), 0, inp.t)
 
     def _start_probe(self, state: SupervisorState, joint: int, t: float) -> SupervisorState:
+        # Out and back towards the side with room: a joint near its upper limit probes downwards.
+        amplitude = math.radians(self.config.probe_step_deg)
+        k = self.kinematics
+        room_up = k.q_upper[joint] - state.q_start[joint]
+        room_down = state.q_start[joint] - k.q_lower[joint]
+        if room_up < amplitude and room_down > room_up:
+            amplitude = -amplitude
         motion = Motion(
             kind="probe", q_ref=state.q_start, joint=joint, t0=t, duration=self.config.probe_leg_s,
-            amplitude=np.radians(self.config.probe_step_deg),
+            amplitude=amplitude,
         )
         return replace(state, index=joint, motion=motion, step="probe", step_started=t)
 

@@ -104,6 +104,24 @@ def test_probe_moves_each_joint_out_and_back(world, poses):
     assert 6 * 0.5 <= t <= 6 * 0.5 + 1.0  # six legs, then the return to rest
 
 
+def test_a_joint_near_its_upper_limit_probes_downwards_and_stays_within_its_limits(world, poses):
+    """Defect: probes always went up, into a limit 0.5 deg away (the motion pinned there)."""
+    import copy
+
+    config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.5)
+    q0 = poses[0].copy()
+    k = copy.copy(world.kinematics)  # the same arm with joint 2's upper limit 0.5 deg above the start
+    k.q_upper = k.q_upper.copy()
+    k.q_upper[2] = q0[2] + np.radians(0.5)
+    logic = SupervisorLogic("ibuvs", k, config, DT)
+    state, q, t, trace = _run_until(logic, logic.initial_state(), world, q0, 0.0, lambda s: s.phase != Phase.PROBE
+                                    and s.phase != Phase.TEACH)
+    qs = np.array([x[2] for x in trace])
+    assert np.all(qs[:, 2] <= k.q_upper[2]) and np.all(qs >= k.q_lower) and np.all(qs <= k.q_upper)
+    assert np.min(qs[:, 2] - q0[2]) == pytest.approx(-np.radians(1.5), rel=0.1)  # out downwards by the step
+    np.testing.assert_allclose(np.max(np.abs(qs - q0), axis=0), np.radians(1.5), rtol=0.1)  # every joint probed
+
+
 def test_calibration_recovers_the_true_hand_eye_term(world, poses):
     """Two pure tool rotations (about tool z and x) give x_i to numerical precision in an ideal world."""
     config = SupervisorConfig(probe_step_deg=1.0, probe_leg_s=0.3)
