@@ -62,12 +62,17 @@ def homography_outliers(
 
     Coplanar marks obey one homography taught -> current exactly (up to detection
     noise). When the least-squares homography of all valid marks reprojects every
-    one within ``outlier_px``, none is an outlier (the common case, one fit).
-    Otherwise the outliers are the fewest marks (at most ``max_outliers``) whose
-    removal leaves the others within ``outlier_px`` of their least-squares
-    homography (OpenCV's ``findHomography``), the tightest such fit when several
-    do; at least 5 marks must remain (else nothing is rejected: no consensus to
-    judge by). Residuals (NaN for marks not valid) are against the final fit.
+    one within ``outlier_px`` and their RMS within a quarter of it, none is an
+    outlier (the common case, one fit). Otherwise the outliers are marks (at most
+    ``max_outliers``) whose removal leaves the others within ``outlier_px`` of
+    their least-squares homography (OpenCV's ``findHomography``): of the sets of
+    one size, the tightest fit; a set is taken only when its fit is at least
+    twice as tight (RMS) as the best with fewer marks dropped (none dropped
+    included). Two marks displaced alike bend the fit of all eight (18 px shifts
+    can leave every residual under 3 px) and can let dropping one innocent mark
+    pass; dropping the two displaced ones leaves an exact fit, which wins. At
+    least 5 marks must remain (else nothing is rejected: no consensus to judge
+    by). Residuals (NaN for marks not valid) are against the final fit.
     """
     points = np.asarray(points, dtype=float)
     taught = np.asarray(taught, dtype=float)
@@ -81,10 +86,13 @@ def homography_outliers(
     if H is None:
         return outlier, nan
     r = _residuals(H, taught, points)
-    if np.all(r[idx] <= outlier_px):
+    rms_all = float(np.sqrt(np.mean(r[idx] ** 2)))
+    if np.all(r[idx] <= outlier_px) and rms_all <= 0.25 * outlier_px:
         return outlier, np.where(valid, r, np.nan)
-    # The fewest marks whose removal leaves the rest on one homography (within outlier_px),
-    # the tightest such fit among those: exhaustive, k = 1 .. max_outliers (<= 36 small fits for 8 marks).
+    # Exhaustive, k = 1 .. max_outliers (<= 36 small fits for 8 marks): per k the tightest
+    # fit that keeps the rest within outlier_px; taken only if it halves the RMS of the
+    # best with fewer dropped (all kept: only when every mark is within outlier_px).
+    chosen, chosen_rms = None, (rms_all if np.all(r[idx] <= outlier_px) else math.inf)
     for k in range(1, min(max_outliers, idx.size - 5) + 1):
         best, best_rms = None, math.inf
         for drop in itertools.combinations(range(idx.size), k):
@@ -97,9 +105,11 @@ def homography_outliers(
                 rms = float(np.sqrt(np.mean(rk[keep] ** 2)))
                 if rms < best_rms:
                     best, best_rms = (idx[list(drop)], rk), rms
-        if best is not None:
-            outlier[best[0]] = True
-            return outlier, np.where(valid, best[1], np.nan)
+        if best is not None and best_rms < 0.5 * chosen_rms:
+            chosen, chosen_rms = best, best_rms
+    if chosen is not None:
+        outlier[chosen[0]] = True
+        return outlier, np.where(valid, chosen[1], np.nan)
     return outlier, np.where(valid, r, np.nan)
 
 

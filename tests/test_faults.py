@@ -67,6 +67,30 @@ def test_one_or_two_outliers_of_10_to_50_px_are_found_and_noise_is_not(seed):
     assert np.all(residual[bad] > 8.0)
 
 
+@pytest.mark.parametrize("name", ["case1", "case2"])
+@pytest.mark.parametrize("seed", range(6))
+def test_two_marks_displaced_alike_are_the_outliers_not_an_innocent_one(name, seed):
+    """Found by the faults study (faults_0058): P3 and P4 shifted by the same 16 px bent the
+    fit of the others so that dropping P7 alone passed; P7 was rejected, P3 and P4 kept.
+    The target's own marks, seen from the start and the taught pose of a case, 0.3 px
+    noise, two of them shifted alike by 10-20 px."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from kinematic_world import KinematicWorld
+
+    world = KinematicWorld.of(name)
+    rng = np.random.default_rng(seed)
+    taught = world.features(world.desired_q).points
+    current = world.features(world.start_q).points + rng.normal(0, 0.3, (8, 2))
+    pair = rng.choice(8, size=2, replace=False)
+    angle = rng.uniform(0, 2 * np.pi)
+    current[pair] += rng.uniform(10, 20) * np.array([np.cos(angle), np.sin(angle)])
+    outlier, residual = homography_outliers(current, np.ones(8, bool), taught, 4.0, 2)
+    assert set(np.flatnonzero(outlier)) == set(pair)
+
+
 def test_with_no_consensus_nothing_is_rejected():
     taught, current, _ = _plane(3)
     broken = current.copy()
