@@ -41,7 +41,7 @@ METRIC_COLUMNS = (
     "final_translation_error_m", "final_rotation_error_deg", "ee_path_length_m", "straight_line_m",
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
     "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "plan", "plan_retreat",
-    "plan_margin_px", "plan_shortest_margin_px", "sim_time_s", "wall_time_s",
+    "plan_margin_px", "plan_shortest_margin_px", "faults_acted", "sim_time_s", "wall_time_s",
     "build_time_s", "worker", "after_run_error",
 )
 STATUSES = ("converged", "failed", "refused")
@@ -85,6 +85,8 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
     except Exception as err:  # noqa: BLE001 - a run that raises is a failed row, never a dead sweep
         return dict(row, status="failed", failure=f"{type(err).__name__}: {err}", wall_time_s=time.perf_counter() - wall0)
     row.update({k: report.get(k) for k in METRIC_COLUMNS if k in report})
+    if report.get("faults"):  # how many of the injected faults acted (a fault whose phase ended first did not)
+        row["faults_acted"] = sum(1 for f in report["faults"] if f.get("start_s") is not None)
     row["status"] = "converged" if report.get("converged") else "failed"
     row["failure"] = report.get("failure")
     row["note"] = report.get("note")

@@ -231,3 +231,4 @@ def test_a_sweep_varies_faults_and_each_row_says_what_was_injected():
         assert row["status"] == "converged", row["failure"]
         assert row["final_translation_error_m"] <= 0.5e-3
         assert row["vary.fault0_features"] in [f"dot_{i}" for i in range(8)] and 20 <= row["vary.fault0_offset_px"] <= 40
+        assert row["faults_acted"] == 1
