@@ -157,15 +157,18 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
     return out
 
 
-def _push_arm(loop: ServoLoop, context, offsets: np.ndarray) -> float:
+def _push_arm(loop: ServoLoop, context, offsets: np.ndarray) -> tuple[float, np.ndarray]:
     """Displaces the arm's joints by ``offsets`` now (a push, no further than the joints'
-    limits: a real arm cannot be pushed through its end stops), at rest; returns the time."""
+    limits: a real arm cannot be pushed through its end stops), at rest; returns the time
+    and the offsets applied."""
     sim = loop.simulation
     sim_context = sim.diagram.GetMyMutableContextFromRoot(context)
     q = np.array(sim.diagram.GetOutputPort("joint_state").Eval(sim_context)[: sim.num_joints])
     lower, upper, _ = sim.joint_limits()
-    sim.set_arm_positions(context, np.clip(q + offsets, np.minimum(q, lower), np.maximum(q, upper)))
-    return float(context.get_time())
+    margin = np.radians(0.5)  # stops short of the end stop (at the stop the servo fails: "joint limit reached")
+    q_new = np.clip(q + offsets, np.minimum(q, lower + margin), np.maximum(q, upper - margin))
+    sim.set_arm_positions(context, q_new)
+    return float(context.get_time()), q_new - q
 
 
 def _merged_events(supervisor_events, loop: ServoLoop, context) -> list[str]:
@@ -184,19 +187,25 @@ def _merged_events(supervisor_events, loop: ServoLoop, context) -> list[str]:
     return sorted(events, key=when)
 
 
-def _fault_report(loop: ServoLoop, context, scenario: Scenario, push_times: dict[int, float]) -> list[dict]:
-    """Each injected fault and when it acted (None: its phase never came)."""
+def _fault_report(loop: ServoLoop, context, scenario: Scenario,
+                  push_times: dict[int, tuple[float, np.ndarray]]) -> list[dict]:
+    """Each injected fault and when it acted (None: it never did: its phase never came, or
+    the run stopped before its delay ran out)."""
     injector = loop.fault_injector
     windows = iter(injector.windows(injector.GetMyContextFromRoot(context))) if injector is not None else iter(())
     out = []
     for i, fault in enumerate(scenario.faults):
         entry = {"kind": fault.kind, "features": list(fault.features), "phase": fault.phase}
         if fault.kind == "push":
-            t = push_times.get(i)
-            entry.update(joint_offsets_deg=list(fault.joint_offsets_deg), start_s=t, end_s=t)
+            t, applied = push_times.get(i, (None, None))
+            entry.update(joint_offsets_deg=list(fault.joint_offsets_deg), start_s=t, end_s=t,
+                         applied_offsets_deg=None if applied is None else [float(v) for v in np.degrees(applied)])
         else:
             w = next(windows)
-            entry.update(start_s=_finite(w.start), end_s=_finite(min(w.end, float(context.get_time()))))
+            end = float(context.get_time())
+            acted = math.isfinite(w.start) and w.start <= end - 1e-9  # the run may stop before it starts
+            entry.update(start_s=_finite(w.start) if acted else None,
+                         end_s=_finite(min(w.end, end)) if acted else None)
             if fault.kind == "outlier":
                 entry["offset_px"] = list(fault.offset_px)
         out.append(entry)
@@ -262,7 +271,7 @@ def run_servo_task(
     build_s = time.perf_counter() - wall0
     run_wall0 = time.perf_counter()
     pushes = {i: f for i, f in enumerate(scenario.faults) if f.kind == "push"}
-    push_times: dict[int, float] = {}
+    push_times: dict[int, tuple[float, np.ndarray]] = {}
     period = loop.config.period_s
     try:
         simulator.Initialize()

@@ -32,7 +32,7 @@ A SPEC (YAML) reads like the study's description::
           after_s: {uniform: [0.5, 3.0]}
           duration_s: 2.0        # omit: to the end
         - kind: push
-          joint_offsets_deg: [2, 4]          # the push's size (norm over the joints), direction drawn
+          joint_offsets_deg: {uniform: [2, 4]}   # the push's size (norm over the joints), direction drawn
           phase: track
           after_s: 2.0
 

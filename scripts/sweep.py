@@ -62,7 +62,7 @@ SPEC (YAML), errors name the field:
         after_s: {uniform: [0.5, 3.0]}
         duration_s: 2.0           # omit: to the end
       - kind: push
-        joint_offsets_deg: [2, 4] # its size (norm over the joints), direction drawn
+        joint_offsets_deg: {uniform: [2, 4]}   # its size (norm over the joints), direction drawn
         after_s: 2.0
 
 A value is a number (fixed), a list (grid), {uniform: [lo, hi]},

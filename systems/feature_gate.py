@@ -68,7 +68,8 @@ def homography_outliers(
     their least-squares homography (OpenCV's ``findHomography``): of the sets of
     one size, the tightest fit; a set is taken only when its fit is at least
     twice as tight (RMS) as the best with fewer marks dropped (none dropped
-    included). Two marks displaced alike bend the fit of all eight (18 px shifts
+    included), and no more are dropped once the rest fit within a quarter of
+    ``outlier_px`` RMS (as clean marks do: more would only fit the noise). Two marks displaced alike bend the fit of all eight (18 px shifts
     can leave every residual under 3 px) and can let dropping one innocent mark
     pass; dropping the two displaced ones leaves an exact fit, which wins. At
     least 5 marks must remain (else nothing is rejected: no consensus to judge
@@ -107,6 +108,8 @@ def homography_outliers(
                     best, best_rms = (idx[list(drop)], rk), rms
         if best is not None and best_rms < 0.5 * chosen_rms:
             chosen, chosen_rms = best, best_rms
+        if chosen_rms <= 0.25 * outlier_px:
+            break  # the rest fit as well as clean marks do: dropping more would only fit the noise
     if chosen is not None:
         outlier[chosen[0]] = True
         return outlier, np.where(valid, chosen[1], np.nan)

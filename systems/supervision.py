@@ -86,7 +86,7 @@ def _names(indices) -> str:
 _GO_ON_PHASES = (Phase.TRACK, Phase.SETTLE, Phase.REFINE)
 #: Phases where the servo law drives the arm, which may hold still (too few marks, stale frames).
 _HOLD_PHASES = (Phase.TRACK, Phase.SETTLE)
-#: The hold while a re-plan comes into effect (one control period).
+#: The hold while a re-plan comes into effect (two control ticks: the request, then the plan).
 _AWAIT_PLAN = "waiting for the new plan"
 
 
@@ -131,7 +131,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
 
     def _fail(self, state: SupervisorState, t: float, reason: str) -> SupervisorState:
         return self._enter(
-            state, Phase.FAILED, t, reason=reason, motion=Motion(), events=state.events + (f"{t:.2f}s failed: {reason}",)
+            state, Phase.FAILED, t, reason=reason, motion=Motion(), hold="", hold_since=math.nan,
+            events=state.events + (f"{t:.2f}s failed: {reason}",),
         )
 
     def _event(self, state: SupervisorState, t: float, text: str) -> SupervisorState:
@@ -219,6 +220,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
     def _check_frames(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str, str]:
         """Stale camera frames: (state, failure reason, why to hold still)."""
         cfg, t, f = self.config, inp.t, inp.features
+        if not np.any(f.point_valid):
+            return state, "", ""  # nothing seen (occluded): not a frozen camera; the marks' own rule acts
         if not same_frame(f, state.frame):
             if state.stale_said:
                 state = self._event(state, t, f"a new camera frame after {t - state.frame_time:.2f} s")
@@ -409,13 +412,16 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if inp.error_rms_px < self.config.settle_enter_px:
                 return self._enter(state, Phase.SETTLE, t)
             return state
-        if status is not None and not status.ok and status.request >= state.plan_request:
-            state = self._event(state, t, f"re-plan refused ({status.reason}); keeping the current plan")
+        if status is not None and not status.ok and status.request >= state.plan_request \
+                and state.refusal_said < state.plan_request:
+            state = replace(self._event(state, t, f"re-plan refused ({status.reason}); keeping the current plan"),
+                            refusal_said=state.plan_request)
         cfg = self.config
         if (
             cfg.replan_error_px > 0
             and status is not None
             and status.request >= state.plan_request
+            and status.ok  # after a refusal the current plan goes on (no request every interval)
             and inp.error_rms_px > cfg.replan_error_px
             and not t - state.last_plan_time < cfg.replan_min_interval_s
         ):
@@ -428,10 +434,15 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             and status.request >= state.plan_request
             and not t - state.last_plan_time < cfg.replan_min_interval_s
         ):
-            f = inp.features
+            f, d = inp.features, inp.desired
             valid = np.flatnonzero(np.asarray(f.point_valid, dtype=bool))
             margin = _border_margin(f.points[valid], f.image_size)
-            near = valid[margin < cfg.replan_border_px]
+            taught = _border_margin(d.points[valid], d.image_size)
+            predicted = getattr(status, "view_margin_px", math.nan)
+            # Near the border, and nearer than the plan predicted and than it is at the taught
+            # pose (a taught mark at the border stays there; a plan that kept it there is kept).
+            near = valid[(margin < cfg.replan_border_px) & (margin < taught - 1.0)
+                         & ~(margin >= np.nan_to_num(predicted, nan=math.inf) - 1.0)]
             if near.size:
                 # Predicted to stay in view, found near the border: a plan from here keeps it in.
                 worst = int(valid[np.argmin(margin)])

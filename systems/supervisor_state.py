@@ -66,10 +66,11 @@ class SupervisorConfig:
             slipped, held): re-plan from the current image (at most once per
             ``replan_min_interval_s``); 0 disables it.
         replan_border_px: while tracking a plan, a plane mark seen nearer the
-            image border than this (the plan predicted it further in, but its
-            H, H_inf and hand-eye estimates are estimates) re-plans from the
-            current image, which keeps it at least as far in (at most once per
-            ``replan_min_interval_s``); 0 disables it.
+            image border than this, and nearer than the plan predicted (its H,
+            H_inf and hand-eye estimates are estimates) and than the mark is in
+            the taught image, re-plans from the current image, which keeps it at
+            least as far in (at most once per ``replan_min_interval_s``); 0
+            disables it.
         replan_min_interval_s: see ``replan_error_px`` and ``replan_border_px``.
         settle_enter_px: IBUVS switches from track to settle below this RMS error.
         converged_rms_px: settle ends (done) once the RMS feature error stays
@@ -249,6 +250,7 @@ class SupervisorState(Immutable):
     frame_q: np.ndarray | None = None  # the joints when the image was last seen to change
     frame_time: float = math.nan  # when the last frame was new (or consistent with a still arm)
     stale_said: bool = False  # the stale frames were said (an event)
+    refusal_said: int = 0  # the last plan request whose refusal was said
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,19 @@ def test_two_marks_displaced_alike_are_the_outliers_not_an_innocent_one(name, se
     assert set(np.flatnonzero(outlier)) == set(pair)
 
 
+@pytest.mark.parametrize("seed", range(30))
+def test_one_outlier_among_noisy_marks_costs_no_innocent_mark(seed):
+    """Review finding: with one real outlier dropped, the best 2-mark drop could halve the
+    noise-level RMS by chance and reject an innocent mark too (36-45 of 150 frames)."""
+    taught, current, rng = _plane(seed)
+    noisy = current + rng.normal(0, rng.choice([0.02, 0.1, 0.5]), current.shape)
+    bad = int(rng.integers(8))
+    angle = rng.uniform(0, 2 * np.pi)
+    noisy[bad] += rng.uniform(6, 50) * np.array([np.cos(angle), np.sin(angle)])
+    outlier, _ = homography_outliers(noisy, np.ones(8, bool), taught, 4.0, 2)
+    assert list(np.flatnonzero(outlier)) == [bad]
+
+
 def test_with_no_consensus_nothing_is_rejected():
     taught, current, _ = _plane(3)
     broken = current.copy()
