@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from kinematic_world import KinematicWorld
 from uvs.diagrams.config_io import ConfigError
 from uvs.diagrams.fault_injector import apply_faults
 from uvs.diagrams.runner import run_servo_task
@@ -74,12 +75,6 @@ def test_two_marks_displaced_alike_are_the_outliers_not_an_innocent_one(name, se
     fit of the others so that dropping P7 alone passed; P7 was rejected, P3 and P4 kept.
     The target's own marks, seen from the start and the taught pose of a case, 0.3 px
     noise, two of them shifted alike by 10-20 px."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from kinematic_world import KinematicWorld
-
     world = KinematicWorld.of(name)
     rng = np.random.default_rng(seed)
     taught = world.features(world.desired_q).points
