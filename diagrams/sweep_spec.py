@@ -235,11 +235,6 @@ def parse_fault_template(data: Any, path: str) -> FaultTemplate:
     return FaultTemplate(kind=kind, phase=data.get("phase", "track"), features=tuple(features), choose=choose, **drawn)
 
 
-def _unit_in(n: int, rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=n)
-    return v / np.linalg.norm(v)
-
-
 @dataclass(frozen=True)
 class Vary:
     """The parsed ``vary:`` section (None: that parameter is the base's)."""
@@ -449,9 +444,10 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _random_unit(rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=3)
-    return _unit(v) if np.linalg.norm(v) > 1e-9 else np.array([0.0, 0.0, 1.0])
+def _random_unit(rng: np.random.Generator, n: int = 3) -> np.ndarray:
+    """A direction drawn uniformly in n dimensions."""
+    v = rng.normal(size=n)
+    return _unit(v) if np.linalg.norm(v) > 1e-9 else np.eye(n)[-1]
 
 
 def _across(axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -551,7 +547,7 @@ def _draw_fault(template: FaultTemplate, prefix: str, base: Scenario, rng: np.ra
     size = get(f"{prefix}_joint_offsets_deg", template.joint_offsets_deg)
     if size is not None:
         n = base.robot.kinematics().num_joints
-        fault["joint_offsets_deg"] = [round(float(v), 4) for v in size * _unit_in(n, rng)]
+        fault["joint_offsets_deg"] = [round(float(v), 4) for v in size * _random_unit(rng, n)]
     return fault
 
 

@@ -45,7 +45,7 @@ def _mark_faults(ax, faults: list[dict], t_end: float, label: bool) -> None:
     for f in faults:
         start, end = f.get("start_s"), f.get("end_s")
         if start is None:
-            continue  # its phase never came
+            continue  # it never acted (its phase never came, or the run stopped first)
         end = t_end if end is None or not np.isfinite(end) else min(end, t_end)
         name = f["kind"] + (f" {', '.join(f['features'])}" if f.get("features") else "")
         if end - start > 1e-9:

@@ -69,9 +69,9 @@ def homography_outliers(
     one size, the tightest fit; a set is taken only when its fit is at least
     twice as tight (RMS) as the best with fewer marks dropped (none dropped
     included), and no more are dropped once the rest fit within a quarter of
-    ``outlier_px`` RMS (as clean marks do: more would only fit the noise). Two marks displaced alike bend the fit of all eight (18 px shifts
-    can leave every residual under 3 px) and can let dropping one innocent mark
-    pass; dropping the two displaced ones leaves an exact fit, which wins. At
+    ``outlier_px`` RMS (as clean marks do: more would only fit the noise). Two
+    marks displaced alike bend the fit of all eight (18 px shifts can leave every
+    residual under 3 px) and can let dropping one innocent mark pass; dropping the two displaced ones leaves an exact fit, which wins. At
     least 5 marks must remain (else nothing is rejected: no consensus to judge
     by). Residuals (NaN for marks not valid) are against the final fit.
     """
@@ -88,12 +88,13 @@ def homography_outliers(
         return outlier, nan
     r = _residuals(H, taught, points)
     rms_all = float(np.sqrt(np.mean(r[idx] ** 2)))
-    if np.all(r[idx] <= outlier_px) and rms_all <= 0.25 * outlier_px:
+    all_within = bool(np.all(r[idx] <= outlier_px))
+    if all_within and rms_all <= 0.25 * outlier_px:
         return outlier, np.where(valid, r, np.nan)
     # Exhaustive, k = 1 .. max_outliers (<= 36 small fits for 8 marks): per k the tightest
     # fit that keeps the rest within outlier_px; taken only if it halves the RMS of the
     # best with fewer dropped (all kept: only when every mark is within outlier_px).
-    chosen, chosen_rms = None, (rms_all if np.all(r[idx] <= outlier_px) else math.inf)
+    chosen, chosen_rms = None, (rms_all if all_within else math.inf)
     for k in range(1, min(max_outliers, idx.size - 5) + 1):
         best, best_rms = None, math.inf
         for drop in itertools.combinations(range(idx.size), k):

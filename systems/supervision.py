@@ -257,9 +257,12 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if why and state.hold in ("", _AWAIT_PLAN):
             return replace(self._event(state, t, f"holding still: {why}"), hold=why, hold_since=t)
         if not why and state.hold:
-            state = self._event(state, t, f"resuming after holding still for {t - state.hold_since:.2f} s")
+            held = t - state.hold_since
+            state = self._event(state, t, f"resuming after holding still for {held:.2f} s")
             state = replace(state, hold="", hold_since=math.nan, best_error=math.inf, diverge_since=math.nan,
                             settle_window=())
+            if state.phase == Phase.SETTLE:  # the settle timeout does not count the hold
+                state = replace(state, phase_started=state.phase_started + held)
             if state.phase == Phase.TRACK and self.method != "ibuvs":
                 state = self._replan(state, t, "the plan went on while the arm held still", hold=True)
         return state
@@ -412,15 +415,14 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if inp.error_rms_px < self.config.settle_enter_px:
                 return self._enter(state, Phase.SETTLE, t)
             return state
-        if status is not None and not status.ok and status.request >= state.plan_request \
-                and state.refusal_said < state.plan_request:
+        answered = status is not None and status.request >= state.plan_request  # the last request is in
+        if answered and not status.ok and state.refusal_said < state.plan_request:
             state = replace(self._event(state, t, f"re-plan refused ({status.reason}); keeping the current plan"),
                             refusal_said=state.plan_request)
         cfg = self.config
         if (
             cfg.replan_error_px > 0
-            and status is not None
-            and status.request >= state.plan_request
+            and answered
             and status.ok  # after a refusal the current plan goes on (no request every interval)
             and inp.error_rms_px > cfg.replan_error_px
             and not t - state.last_plan_time < cfg.replan_min_interval_s
@@ -429,27 +431,25 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             return self._replan(state, t, f"{inp.error_rms_px:.1f} px off the plan", hold=True)
         if (
             cfg.replan_border_px > 0
-            and status is not None
+            and answered
             and status.active
-            and status.request >= state.plan_request
             and not t - state.last_plan_time < cfg.replan_min_interval_s
         ):
             f, d = inp.features, inp.desired
             valid = np.flatnonzero(np.asarray(f.point_valid, dtype=bool))
             margin = _border_margin(f.points[valid], f.image_size)
             taught = _border_margin(d.points[valid], d.image_size)
-            predicted = getattr(status, "view_margin_px", math.nan)
+            predicted = status.view_margin_px if math.isfinite(status.view_margin_px) else math.inf
             # Near the border, and nearer than the plan predicted and than it is at the taught
             # pose (a taught mark at the border stays there; a plan that kept it there is kept).
-            near = valid[(margin < cfg.replan_border_px) & (margin < taught - 1.0)
-                         & ~(margin >= np.nan_to_num(predicted, nan=math.inf) - 1.0)]
+            near = valid[(margin < cfg.replan_border_px) & (margin < taught - 1.0) & (margin < predicted - 1.0)]
             if near.size:
                 # Predicted to stay in view, found near the border: a plan from here keeps it in.
                 worst = int(valid[np.argmin(margin)])
                 return self._replan(state, t, f"{_names(near)} nearer the image border than "
                                               f"{cfg.replan_border_px:g} px (P{worst} at {float(np.min(margin)):.1f} px)",
                                     hold=True)
-        if status is not None and status.finished and status.request >= state.plan_request:
+        if answered and status.finished:
             return self._enter(state, Phase.SETTLE, t)
         if (
             cfg.replan_period_s > 0
@@ -465,7 +465,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         t = inp.t
         cfg = self.config
         if state.hold:
-            return replace(state, phase_started=state.phase_started + self.period_s)  # the timeout waits too
+            return state  # the settle timeout waits too (resuming moves its start on)
         state, reason = self._servo_checks(state, inp)
         if reason:
             return self._fail(state, t, reason)

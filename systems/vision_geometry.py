@@ -1161,10 +1161,7 @@ def make_visible_trajectory_plan(
     """
     shortest = make_trajectory_plan(H, H_inf, p_desired, x, **kwargs)
     m0 = plan_view_margin(shortest, image_size)
-    start = shortest.evaluate_at(0.0)
-    width, height = image_size
-    m_start = float(np.min(np.minimum(np.minimum(start[:, 0], width - start[:, 0]),
-                                      np.minimum(start[:, 1], height - start[:, 1]))))
+    m_start = plan_view_margin(shortest, image_size, num_samples=1)  # s = 0: the image seen now
     margin_px = min(margin_px, m_start - 1e-6)  # (the plans evaluate s = 0 to within 1e-12 px)
     if m0 >= margin_px:
         return VisiblePlan(shortest, "shortest", m0, m0)

@@ -608,3 +608,23 @@ def test_a_mark_found_near_the_border_while_tracking_re_plans_from_the_current_i
     state = logic.step(state, _inputs(world, q, 1.5, error=0.5, plan_status=status, features=replace(f, points=near)))
     assert state.plan_request == status.request + 1 and state.hold  # holds still until the new plan is in
     assert any("P3 nearer the image border than 5 px (P3 at 3.0 px)" in e for e in state.events), state.events
+
+
+def test_a_hold_while_settling_does_not_count_against_the_settle_timeout(world, poses):
+    q = poses[0]
+    config = SupervisorConfig(lost_feature_steps=1, lost_hold_s=3.0, settle_timeout_s=1.0)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    state = logic._enter(_servoing_state(logic, world, q), Phase.SETTLE, 0.0)
+    hidden = _hide(world.features(q), range(4))
+    t = 0.0
+    for _ in range(40):  # 2 s held, twice the settle timeout
+        t += DT
+        state = logic.step(state, _inputs(world, q, t, error=3.0, features=hidden))
+    assert state.phase == Phase.SETTLE and state.hold
+    t += DT
+    state = logic.step(state, _inputs(world, q, t, error=3.0))
+    assert state.phase == Phase.SETTLE and not state.hold, state.reason  # the timeout waited
+    for _ in range(25):  # ... and then runs: 1 s more without settling fails it
+        t += DT
+        state = logic.step(state, _inputs(world, q, t, error=3.0))
+    assert state.phase == Phase.FAILED and state.reason.startswith("did not settle in 1 s")
