@@ -1,4 +1,4 @@
-"""JointVelocityIntegrator: joint-velocity commands to a desired joint state."""
+"""JointVelocityIntegrator: joint-velocity commands to a desired joint trajectory."""
 
 from __future__ import annotations
 
@@ -14,21 +14,86 @@ def integrate_velocity_command(
     q_lower: np.ndarray,
     q_upper: np.ndarray,
     v_limit: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """One zero-order-hold step: clips the command and stops joints at their limits.
+    v_start: np.ndarray | None = None,
+    ramp_s: float = 0.0,
+    a_limit: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One control step: clips the command and stops joints at their limits.
+
+    Without ``v_start`` (or with neither a ramp nor an acceleration limit) the velocity
+    steps to the command at once and is held over the step. With ``v_start``, it goes
+    from ``v_start`` to the clipped command linearly, all joints together (the change of
+    velocity keeps its direction), over ``ramp_s`` or, where that would accelerate a joint
+    faster than ``a_limit``, over the longer time the limit allows (which may last past
+    the step: the next step goes on from the velocity reached). The desired velocity is
+    then continuous and its acceleration bounded, as on an arm's speed interface with an
+    acceleration setting; with an acceleration limit a joint also slows down toward a
+    position limit in time to stop there (at its own pace, out of step with the others). A joint that would still pass a position limit
+    stops exactly at it (the desired position is clipped there, see
+    :class:`JointVelocityIntegrator`).
+
+    Args:
+        q: the positions at the start of the step.
+        v_command: the commanded velocities (NaN: hold the joint).
+        dt: the step's length (s).
+        q_lower, q_upper, v_limit: the joints' limits.
+        v_start: the velocities at the start of the step (None: step at once).
+        ramp_s: the shortest time a change of velocity takes (s).
+        a_limit: the joints' acceleration limits (rad/s^2; None or inf: none).
 
     Returns:
-        (v_held, q_next): the velocity actually held over the step and the
-        position it reaches.
+        (v_target, q_next, ramp): the velocity ramped to, the position reached at the end
+        of the step (within the position limits) and each joint's ramp time (0: a step;
+        see :func:`velocity_ramp_state`).
     """
     v = np.clip(np.nan_to_num(v_command, nan=0.0), -v_limit, v_limit)
-    q_next = np.clip(q + v * dt, q_lower, q_upper)
-    v_held = (q_next - q) / dt
-    return v_held, q_next
+    q_step = np.clip(q + v * dt, q_lower, q_upper)
+    v_step = (q_step - q) / dt
+    if v_start is None:
+        return v_step, q_step, np.zeros_like(v)
+    v0 = np.asarray(v_start, dtype=float)
+    r = float(ramp_s)
+    if a_limit is not None:
+        a = np.asarray(a_limit, dtype=float)
+        # No faster toward a position limit than a speed u from which two whole steps (this
+        # one, and the one a stop may take to begin) and then a stop at the acceleration
+        # limit end there: 2 u dt + u^2 / 2a = room.
+        v_up = np.sqrt((a * 2 * dt) ** 2 + 2.0 * a * np.maximum(q_upper - q, 0.0)) - a * 2 * dt
+        v_down = np.sqrt((a * 2 * dt) ** 2 + 2.0 * a * np.maximum(q - q_lower, 0.0)) - a * 2 * dt
+        # A joint braking for a position limit (by its command's clip, or because it is
+        # already faster toward the limit than the stop allows) brakes at its own pace.
+        braking = (v > v_up) | (v < -v_down) | (v0 > v_up) | (v0 < -v_down)
+        v = np.clip(v, -v_down, v_up)
+        q_step = np.clip(q + v * dt, q_lower, q_upper)
+        v_step = (q_step - q) / dt
+        own = np.maximum(ramp_s, np.abs(v - v0) / a)
+        r = max(r, float(np.max(own)))
+    if r <= 0.0:
+        return v_step, q_step, np.zeros_like(v)
+    ramp = np.full_like(v, r)
+    if a_limit is not None:
+        ramp[braking] = own[braking]
+    q_end, _, _ = velocity_ramp_state(q, v0, v, ramp, dt)
+    return v, np.clip(q_end, q_lower, q_upper), ramp
+
+
+def velocity_ramp_state(
+    q_k: np.ndarray, v_k: np.ndarray, v_held: np.ndarray, ramp: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The desired position, velocity and acceleration ``dt`` into a step that starts at
+    (``q_k``, ``v_k``) and ramps linearly to ``v_held`` over ``ramp`` (per joint, s; 0: a
+    step; longer than the step: the ramp is cut where the step ends)."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        f = np.where(ramp > 0.0, np.minimum(dt / ramp, 1.0), 1.0)
+        a = np.where((ramp > 0.0) & (dt < ramp), (v_held - v_k) / ramp, 0.0)
+    tr = np.minimum(dt, ramp)  # time spent on the ramp so far
+    q = q_k + v_k * tr + (v_held - v_k) * f * tr / 2 + v_held * (dt - tr)
+    v = v_k + (v_held - v_k) * f
+    return q, v, a
 
 
 class JointVelocityIntegrator(LeafSystem):
-    """Integrates a held joint-velocity command into a desired state for the actuators.
+    """Integrates a held joint-velocity command into a desired trajectory for the actuators.
 
     .. pydrake_system::
 
@@ -37,72 +102,122 @@ class JointVelocityIntegrator(LeafSystem):
         - velocity_command
         output_ports:
         - desired_state
+        - desired_acceleration
 
     The command is expected to be held between control ticks (the servo block's
-    output is): over [t_k, t_k + period) the desired position ramps from q_k at
-    the command's speed, clipped to the velocity limits; a joint stops at its
-    position limit. Every ``period_s`` the position reached becomes q_k. Reading
-    the command in the output (not sampling it at t_k) takes the command of the
-    tick that has just been computed, with no extra period of delay.
+    output is). From t_k the desired velocity goes from the one reached at t_k to the
+    command, clipped to the velocity limits, linearly and all joints together, over
+    ``ramp_s`` or the longer time that keeps every joint within its acceleration limit
+    (0 and no limit: at once), and is held; the desired position is its integral; a
+    joint stops at its position limit. Every ``period_s`` the state reached becomes
+    (q_k, v_k). Reading the command in the output (not sampling it at t_k) takes the
+    command of the tick that has just been computed, with no extra period of delay.
 
-    Input ``velocity_command`` (n); output ``desired_state`` ([q_d, v_d], 2n).
-    Discrete state [q_k, t_k]; set q_k with :meth:`set_position`.
+    With a ramp, the desired trajectory is continuously differentiable and
+    ``desired_acceleration`` is its acceleration: fed forward to an inverse-dynamics
+    controller, a model-exact arm follows it without overshooting the commanded
+    speed (a velocity step through a PD controller overshoots by up to 13.5 % of the
+    step at critical damping), and an acceleration limit within what the actuators'
+    efforts give keeps it from falling behind and catching up faster than the limit.
+
+    Input ``velocity_command`` (n); outputs ``desired_state`` ([q_d, v_d], 2n) and
+    ``desired_acceleration`` (n). Discrete state [q_k, v_k, t_k]; set q_k (at rest)
+    with :meth:`set_position`.
 
     Args:
         q_lower, q_upper: joint position limits (rad).
         v_limit: joint speed limits (rad/s).
         period_s: the control period.
+        ramp_s: the shortest time a change of command takes to reach full effect (s, >= 0).
+        a_limit: the joints' acceleration limits (rad/s^2, > 0; None: none).
     """
 
-    def __init__(self, q_lower: np.ndarray, q_upper: np.ndarray, v_limit: np.ndarray, period_s: float) -> None:
+    def __init__(
+        self,
+        q_lower: np.ndarray,
+        q_upper: np.ndarray,
+        v_limit: np.ndarray,
+        period_s: float,
+        ramp_s: float = 0.0,
+        a_limit: np.ndarray | None = None,
+    ) -> None:
         super().__init__()
+        if not ramp_s >= 0.0:
+            raise ValueError(f"ramp_s: must be >= 0, got {ramp_s}")
         n = len(q_lower)
+        if a_limit is not None:
+            a_limit = np.broadcast_to(np.asarray(a_limit, dtype=float), (n,)).copy()
+            if not np.all(a_limit > 0.0):
+                raise ValueError(f"a_limit: must be > 0, got {a_limit}")
+        self._a_limit = a_limit
         self._n = n
         self._q_lower = np.asarray(q_lower, dtype=float)
         self._q_upper = np.asarray(q_upper, dtype=float)
         self._v_limit = np.asarray(v_limit, dtype=float)
         self._period = float(period_s)
+        self._ramp = float(ramp_s)
         self._command = self.DeclareVectorInputPort("velocity_command", n)
-        self._state = self.DeclareDiscreteState(n + 1)
+        self._state = self.DeclareDiscreteState(2 * n + 1)
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
-        # The velocity held over the period: computed once per command and tick, not at
-        # every evaluation of the output by the actuators' integrator.
+        # The velocity held over the period and the joints' ramps: computed once per
+        # command and tick, not at every evaluation of the output by the actuators.
         self._held = self.DeclareCacheEntry(
             "held_velocity",
-            ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(n)), calc=self._calc_held),
+            ValueProducer(allocate=lambda: AbstractValue.Make((np.zeros(n), np.zeros(n))), calc=self._calc_held),
             prerequisites_of_calc={self.discrete_state_ticket(self._state), self._command.ticket()},
         )
-        self.DeclareVectorOutputPort(
-            "desired_state", 2 * n, self._calc,
-            {self.discrete_state_ticket(self._state), self.time_ticket(), self._held.ticket()},
-        )
+        prerequisites = {self.discrete_state_ticket(self._state), self.time_ticket(), self._held.ticket()}
+        self.DeclareVectorOutputPort("desired_state", 2 * n, self._calc, prerequisites)
+        self.DeclareVectorOutputPort("desired_acceleration", n, self._calc_acceleration, prerequisites)
 
     @property
     def period_s(self) -> float:
         return self._period
 
+    @property
+    def ramp_s(self) -> float:
+        return self._ramp
+
+    def get_desired_state_output_port(self):
+        return self.GetOutputPort("desired_state")
+
+    def get_desired_acceleration_output_port(self):
+        return self.GetOutputPort("desired_acceleration")
+
     def set_position(self, context, q: np.ndarray) -> None:
-        """Holds the arm at ``q`` from the context's time on (until the command moves it)."""
-        context.SetDiscreteState(self._state, np.concatenate([np.asarray(q, dtype=float), [context.get_time()]]))
+        """Holds the arm at rest at ``q`` from the context's time on (until the command moves it)."""
+        context.SetDiscreteState(
+            self._state, np.concatenate([np.asarray(q, dtype=float), np.zeros(self._n), [context.get_time()]])
+        )
+
+    def _split(self, context) -> tuple[np.ndarray, np.ndarray, float]:
+        x = context.get_discrete_state(self._state).get_value()
+        return x[: self._n], x[self._n : 2 * self._n], x[-1]
 
     def _calc_held(self, context, value) -> None:
-        q_k = context.get_discrete_state(self._state).get_value()[: self._n]
-        v_held, _ = integrate_velocity_command(
-            q_k, self._command.Eval(context), self._period, self._q_lower, self._q_upper, self._v_limit
+        q_k, v_k, _ = self._split(context)
+        v_held, _, ramp = integrate_velocity_command(
+            q_k, self._command.Eval(context), self._period, self._q_lower, self._q_upper, self._v_limit,
+            v_start=v_k, ramp_s=self._ramp, a_limit=self._a_limit,
         )
-        value.set_value(v_held)
+        value.set_value((v_held, ramp))
 
-    def _desired(self, context) -> tuple[np.ndarray, np.ndarray]:
-        x = context.get_discrete_state(self._state).get_value()
-        q_k, t_k = x[: self._n], x[-1]
-        v_held = self._held.Eval(context)
+    def _desired(self, context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        q_k, v_k, t_k = self._split(context)
+        v_held, ramp = self._held.Eval(context)
         dt = min(max(0.0, context.get_time() - t_k), self._period)
-        return np.clip(q_k + v_held * dt, self._q_lower, self._q_upper), v_held
+        q, v, a = velocity_ramp_state(q_k, v_k, v_held, ramp, dt)
+        q_clipped = np.clip(q, self._q_lower, self._q_upper)
+        at_limit = q_clipped != q
+        return q_clipped, np.where(at_limit, 0.0, v), np.where(at_limit, 0.0, a)
 
     def _update(self, context, discrete_state) -> None:
-        q, _ = self._desired(context)
-        discrete_state.set_value(self._state, np.concatenate([q, [context.get_time()]]))
+        q, v, _ = self._desired(context)
+        discrete_state.set_value(self._state, np.concatenate([q, v, [context.get_time()]]))
 
     def _calc(self, context, output: BasicVector) -> None:
-        q, v = self._desired(context)
+        q, v, _ = self._desired(context)
         output.SetFromVector(np.concatenate([q, v]))
+
+    def _calc_acceleration(self, context, output: BasicVector) -> None:
+        output.SetFromVector(self._desired(context)[2])

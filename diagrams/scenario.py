@@ -184,11 +184,25 @@ class SimulationConfig:
     time_step_s: float = 1e-3
     position_gain: float = 400.0  # InverseDynamicsController kp (1/s^2)
     velocity_gain: float = 40.0  # kd (1/s)
+    command_ramp_s: float = 0.02  # a new joint-velocity command is reached over this time
+    acceleration_limit: float = 10.0  # rad/s^2, every joint: the commanded speed changes no faster
+    speed_limit_fraction: float = 0.97  # the joints are driven at most at this fraction of their limits
 
     def __post_init__(self) -> None:
         require(1e-5 <= self.time_step_s <= 0.01, "time_step_s", f"must be in [1e-5, 0.01], got {self.time_step_s}")
         require(self.position_gain > 0, "position_gain", f"must be positive, got {self.position_gain}")
         require(self.velocity_gain > 0, "velocity_gain", f"must be positive, got {self.velocity_gain}")
+        require(
+            0.0 <= self.command_ramp_s <= 1.0, "command_ramp_s", f"must be in [0, 1] s, got {self.command_ramp_s}"
+        )
+        require(
+            0 < self.acceleration_limit < math.inf, "acceleration_limit",
+            f"must be positive and finite (rad/s^2), got {self.acceleration_limit}",
+        )
+        require(
+            0 < self.speed_limit_fraction <= 1, "speed_limit_fraction",
+            f"must be in (0, 1], got {self.speed_limit_fraction}",
+        )
 
 
 FAULT_KINDS = ("occlude", "outlier", "freeze_frames", "push")

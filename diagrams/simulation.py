@@ -232,22 +232,30 @@ def build_simulation(
     q_lower = plant.GetPositionLowerLimits()
     q_upper = plant.GetPositionUpperLimits()
     v_limit = plant.GetVelocityUpperLimits()
-    integrator = builder.AddSystem(JointVelocityIntegrator(q_lower, q_upper, v_limit, control_period_s))
+    sim = scenario.simulation
+    integrator = builder.AddSystem(
+        JointVelocityIntegrator(
+            q_lower, q_upper, v_limit * sim.speed_limit_fraction, control_period_s, ramp_s=sim.command_ramp_s,
+            a_limit=sim.acceleration_limit,
+        )
+    )
     integrator.set_name("joint_velocity_integrator")
     n = plant.num_positions(arm)
-    sim = scenario.simulation
     controller = builder.AddSystem(
         InverseDynamicsController(
             _arm_control_plant(scenario),
             np.full(n, sim.position_gain),
             np.zeros(n),
             np.full(n, sim.velocity_gain),
-            False,
+            True,  # the desired acceleration is fed forward
         )
     )
     controller.set_name("inverse_dynamics_controller")
     builder.Connect(plant.get_state_output_port(arm), controller.get_input_port_estimated_state())
-    builder.Connect(integrator.get_output_port(), controller.get_input_port_desired_state())
+    builder.Connect(integrator.get_desired_state_output_port(), controller.get_input_port_desired_state())
+    builder.Connect(
+        integrator.get_desired_acceleration_output_port(), controller.get_input_port_desired_acceleration()
+    )
     builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(arm))
 
     color_camera, depth_camera = _render_camera(scenario)
@@ -301,19 +309,21 @@ def _build_kinematic_simulation(
     tool_body_frame = plant.GetFrameByName(scenario.robot.tool_frame, arm)
     camera_frame = plant.AddFrame(FixedOffsetFrame(CAMERA_FRAME, tool_body_frame, scenario.X_FC()))
     plant.Finalize()
+    sim = scenario.simulation
     builder = DiagramBuilder()
     integrator = builder.AddSystem(
         JointVelocityIntegrator(
-            plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits(), plant.GetVelocityUpperLimits(),
-            control_period_s,
+            plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits(),
+            plant.GetVelocityUpperLimits() * sim.speed_limit_fraction, control_period_s, ramp_s=sim.command_ramp_s,
+            a_limit=sim.acceleration_limit,
         )
     )
     integrator.set_name("joint_velocity_integrator")
     poses = builder.AddSystem(KinematicFramePoses(plant, arm, {"F": tool_body_frame, "C": camera_frame}))
     poses.set_name("ground_truth_poses (kinematic)")
-    builder.Connect(integrator.get_output_port(), poses.get_input_port())
+    builder.Connect(integrator.get_desired_state_output_port(), poses.get_input_port())
     builder.ExportInput(integrator.get_input_port(), "joint_velocity_command")
-    builder.ExportOutput(integrator.get_output_port(), "joint_state")
+    builder.ExportOutput(integrator.get_desired_state_output_port(), "joint_state")
     builder.ExportOutput(poses.GetOutputPort("X_WF"), "X_WF")
     builder.ExportOutput(poses.GetOutputPort("X_WC"), "X_WC")
     diagram = builder.Build()

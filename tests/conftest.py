@@ -20,9 +20,10 @@ import pytest  # noqa: E402
 @pytest.fixture(autouse=True)
 def _joint_speeds_within_limits(monkeypatch):
     """Every in-process servo run of the suite, whatever the test: the commanded joint
-    speeds never exceed the arm's limits, and in fast mode (the kinematic arm) neither do
-    the measured ones. The dynamic arm's PD tracking overshoots a saturated command (up
-    to 1.44x the limit, measured on classical IBUVS's Case II failure): not held yet."""
+    speeds never exceed the arm's limits, and neither do the measured ones, on the
+    kinematic arm and on the MultibodyPlant (whose desired trajectory is ramped, within
+    its acceleration limit and 97 % of the speed limits, with its acceleration fed
+    forward: before that, the PD tracking drove a classical IBUVS failure to 1.44x)."""
     from uvs.diagrams import runner
 
     read_log = runner._read_log
@@ -32,8 +33,7 @@ def _joint_speeds_within_limits(monkeypatch):
         v_limit = loop.simulation.plant.GetVelocityUpperLimits()
         command = log.command[np.isfinite(log.command).all(axis=1)]
         assert np.all(np.abs(command) <= v_limit * (1 + 1e-9)), "a commanded joint speed exceeds its limit"
-        if loop.simulation.arm_model == "kinematic":
-            assert np.all(np.abs(log.v) <= v_limit * (1 + 1e-9)), "a measured joint speed exceeds its limit"
+        assert np.all(np.abs(log.v) <= v_limit * (1 + 1e-9)), "a measured joint speed exceeds its limit"
         return log
 
     monkeypatch.setattr(runner, "_read_log", checked)

@@ -9,7 +9,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydrake.systems.analysis import Simulator
 
-from uvs.diagrams.joint_velocity_integrator import JointVelocityIntegrator, integrate_velocity_command
+from uvs.diagrams.joint_velocity_integrator import (
+    JointVelocityIntegrator,
+    integrate_velocity_command,
+    velocity_ramp_state,
+)
 
 LOWER = np.array([-1.0, -2.0, -0.5])
 UPPER = np.array([1.0, 2.0, 0.5])
@@ -20,31 +24,31 @@ PERIOD = 0.05
 def test_a_command_within_the_limits_is_held_exactly() -> None:
     q = np.array([0.1, -0.2, 0.0])
     v = np.array([0.5, -1.0, 0.2])
-    v_held, q_next = integrate_velocity_command(q, v, 0.05, LOWER, UPPER, V_LIMIT)
+    v_held, q_next, _ = integrate_velocity_command(q, v, 0.05, LOWER, UPPER, V_LIMIT)
     np.testing.assert_allclose(v_held, v, atol=1e-12)
     np.testing.assert_allclose(q_next, q + v * 0.05, atol=1e-15)
 
 
 def test_commands_are_clipped_to_the_velocity_limits() -> None:
-    v_held, q_next = integrate_velocity_command(np.zeros(3), np.array([10.0, -10.0, 0.5]), 0.01, LOWER, UPPER, V_LIMIT)
+    v_held, q_next, _ = integrate_velocity_command(np.zeros(3), np.array([10.0, -10.0, 0.5]), 0.01, LOWER, UPPER, V_LIMIT)
     np.testing.assert_allclose(v_held, [2.0, -3.0, 0.5], atol=1e-12)
     np.testing.assert_allclose(q_next, [0.02, -0.03, 0.005], atol=1e-15)
 
 
 def test_joints_stop_exactly_at_their_position_limits() -> None:
     q = np.array([UPPER[0] - 0.01, LOWER[1] + 0.02, 0.0])
-    v_held, q_next = integrate_velocity_command(q, np.array([1.0, -1.0, 0.0]), 0.05, LOWER, UPPER, V_LIMIT)
+    v_held, q_next, _ = integrate_velocity_command(q, np.array([1.0, -1.0, 0.0]), 0.05, LOWER, UPPER, V_LIMIT)
     np.testing.assert_allclose(q_next, [UPPER[0], LOWER[1], 0.0], atol=1e-15)
     np.testing.assert_allclose(v_held, [0.2, -0.4, 0.0], atol=1e-12)
     # At a limit, pushing on it holds the joint; pulling away moves it.
-    v_held, q_next = integrate_velocity_command(UPPER.copy(), np.array([1.0, -1.0, 0.5]), 0.05, LOWER, UPPER, V_LIMIT)
+    v_held, q_next, _ = integrate_velocity_command(UPPER.copy(), np.array([1.0, -1.0, 0.5]), 0.05, LOWER, UPPER, V_LIMIT)
     np.testing.assert_allclose(v_held, [0.0, -1.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(q_next, UPPER + np.array([0.0, -0.05, 0.0]), atol=1e-15)
 
 
 def test_a_nan_command_holds_the_joint() -> None:
     v = np.array([np.nan, 0.5, np.nan])
-    v_held, q_next = integrate_velocity_command(np.zeros(3), v, 0.05, LOWER, UPPER, V_LIMIT)
+    v_held, q_next, _ = integrate_velocity_command(np.zeros(3), v, 0.05, LOWER, UPPER, V_LIMIT)
     np.testing.assert_allclose(v_held, [0.0, 0.5, 0.0])
     np.testing.assert_allclose(q_next, [0.0, 0.025, 0.0])
 
@@ -61,7 +65,7 @@ finite = st.floats(-50.0, 50.0, allow_nan=False)
 def test_step_properties(q, v, dt) -> None:
     q = LOWER + np.array(q) * (UPPER - LOWER)
     v = np.array(v)
-    v_held, q_next = integrate_velocity_command(q, v, dt, LOWER, UPPER, V_LIMIT)
+    v_held, q_next, _ = integrate_velocity_command(q, v, dt, LOWER, UPPER, V_LIMIT)
     assert np.all(q_next >= LOWER) and np.all(q_next <= UPPER)
     assert np.all(np.abs(v_held) <= V_LIMIT * (1 + 1e-9))
     np.testing.assert_allclose(q + v_held * dt, q_next, atol=1e-12)
@@ -152,8 +156,116 @@ def test_one_discrete_update_by_evaluation() -> None:
     system.get_input_port(0).FixValue(context, np.array([0.5, 5.0, -0.2]))
     update = system.EvalUniquePeriodicDiscreteUpdate(context).get_vector().CopyToVector()
     np.testing.assert_allclose(update[:3], q0)  # no time has passed since set_position
-    assert update[3] == 0.0
+    assert update[6] == 0.0  # state [q_k, v_k, t_k]
     context.SetTime(0.02)
     update = system.EvalUniquePeriodicDiscreteUpdate(context).get_vector().CopyToVector()
     np.testing.assert_allclose(update[:3], q0 + np.array([0.5, 3.0, -0.2]) * 0.02)  # speed-clipped
-    assert update[3] == 0.02
+    np.testing.assert_allclose(update[3:6], [0.5, 3.0, -0.2])
+    assert update[6] == 0.02
+
+
+# ------------------------------------------- ramps and the acceleration limit (the station's)
+
+A_LIMIT = np.array([10.0, 10.0, 10.0])
+RAMP = 0.02
+
+
+def make_ramped(q0: np.ndarray, a_limit=A_LIMIT, ramp_s: float = RAMP):
+    system = JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, PERIOD, ramp_s=ramp_s, a_limit=a_limit)
+    simulator = Simulator(system)
+    context = simulator.get_mutable_context()
+    system.set_position(context, q0)
+    return system, simulator, context
+
+
+def sample(system, simulator, context, until: float, dt: float = 1e-3):
+    """(t, q, v, a) of the desired trajectory every ``dt`` up to ``until``."""
+    rows = []
+    for t in np.arange(context.get_time() + dt, until + 1e-12, dt):
+        simulator.AdvanceTo(t)
+        x = system.get_desired_state_output_port().Eval(context)
+        a = system.get_desired_acceleration_output_port().Eval(context)
+        rows.append(np.concatenate([[t], x, a]))
+    rows = np.array(rows)
+    return rows[:, 0], rows[:, 1:4], rows[:, 4:7], rows[:, 7:10]
+
+
+def test_a_change_of_command_ramps_all_joints_together_at_the_acceleration_limit() -> None:
+    q0 = np.array([0.0, 0.0, 0.0])
+    command = np.array([1.5, -0.6, 0.3])  # the first joint leads: 1.5 / 10 = 0.15 s
+    system, simulator, context = make_ramped(q0)
+    system.get_input_port(0).FixValue(context, command)
+    t, q, v, a = sample(system, simulator, context, 0.3)
+    r = 0.15
+    expected_v = command * np.minimum(t / r, 1.0)[:, None]
+    np.testing.assert_allclose(v, expected_v, atol=1e-9)  # the velocity keeps its direction
+    expected_q = command * np.where(t < r, t**2 / (2 * r), t - r / 2)[:, None]
+    np.testing.assert_allclose(q, expected_q, atol=1e-9)
+    on_ramp = t < r - 1e-9
+    np.testing.assert_allclose(a[on_ramp], np.tile(command / r, (on_ramp.sum(), 1)), atol=1e-9)
+    assert np.all(a[t > r + 1e-9] == 0.0)
+    assert np.max(np.abs(a)) <= A_LIMIT[0] * (1 + 1e-9)
+
+
+def test_a_small_change_takes_the_ramp_time_and_the_acceleration_is_the_velocity_s_slope() -> None:
+    system, simulator, context = make_ramped(np.zeros(3), a_limit=None)
+    system.get_input_port(0).FixValue(context, np.array([0.1, -0.2, 0.05]))
+    simulator.AdvanceTo(0.1)
+    system.get_input_port(0).FixValue(context, np.array([-0.3, 0.2, 0.05]))  # as the hold changes at a tick
+    t, q, v, a = sample(system, simulator, context, 0.3)
+    slope = np.gradient(v, t, axis=0)
+    smooth = np.all(np.abs(t[:, None] - np.array([0.1, 0.12])[None, :]) > 2e-3, axis=1)  # off the corners
+    np.testing.assert_allclose(a[smooth], slope[smooth], atol=1e-6)
+    np.testing.assert_allclose(v[t >= 0.12 + 1e-9], np.tile([-0.3, 0.2, 0.05], ((t >= 0.12 + 1e-9).sum(), 1)))
+    assert np.max(np.abs(np.diff(v, axis=0))) <= 0.4 / RAMP * 1e-3 + 1e-9  # no step in velocity
+    np.testing.assert_allclose(np.gradient(q, t, axis=0)[5:-5], v[5:-5], atol=1e-6)
+
+
+def test_a_joint_slows_down_for_its_position_limit_and_stops_there_with_no_velocity_step() -> None:
+    q0 = np.array([0.0, 0.0, 0.0])
+    system, simulator, context = make_ramped(q0)
+    system.get_input_port(0).FixValue(context, np.array([2.0, 0.0, 0.0]))  # toward UPPER[0] = 1
+    t, q, v, a = sample(system, simulator, context, 2.0)
+    assert np.all(q[:, 0] <= UPPER[0] + 1e-12)
+    assert q[-1, 0] == pytest.approx(UPPER[0], abs=0.03) and v[-1, 0] == pytest.approx(0.0, abs=1e-9)
+    assert np.max(v[:, 0]) == pytest.approx(V_LIMIT[0])  # it did run at full speed first
+    # The velocity changes no faster than the acceleration limit, braking included.
+    assert np.max(np.abs(np.diff(v[:, 0]))) <= A_LIMIT[0] * 1e-3 * (1 + 1e-6)
+
+
+finite_speed = st.floats(-1.0, 1.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    q=st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3),
+    v0=st.lists(finite_speed, min_size=3, max_size=3),
+    v=st.lists(finite, min_size=3, max_size=3),
+    ramp_s=st.floats(0.0, 0.1),
+)
+def test_ramped_step_properties(q, v0, v, ramp_s) -> None:
+    q = LOWER + np.array(q) * (UPPER - LOWER)
+    v0, v = np.array(v0) * V_LIMIT, np.array(v)
+    v_target, q_next, ramp = integrate_velocity_command(
+        q, v, PERIOD, LOWER, UPPER, V_LIMIT, v_start=v0, ramp_s=ramp_s, a_limit=A_LIMIT
+    )
+    assert np.all(q_next >= LOWER) and np.all(q_next <= UPPER)
+    assert np.all(np.abs(v_target) <= V_LIMIT * (1 + 1e-12))
+    assert np.all(ramp >= ramp_s - 1e-12)
+    moving = ramp > 0
+    assert np.all(np.abs(v_target - v0)[moving] <= A_LIMIT[moving] * ramp[moving] * (1 + 1e-9))
+    for dt in np.linspace(0.0, PERIOD, 6):
+        qt, vt, at = velocity_ramp_state(q, v0, v_target, ramp, dt)
+        assert np.all(np.abs(vt) <= V_LIMIT * (1 + 1e-12)) and np.all(np.abs(at) <= A_LIMIT * (1 + 1e-9))
+    q_end, _, _ = velocity_ramp_state(q, v0, v_target, ramp, PERIOD)
+    np.testing.assert_allclose(np.clip(q_end, LOWER, UPPER), q_next, atol=1e-12)
+    # Never the other way than commanded once the ramp is done, and no faster.
+    assert np.all(np.abs(v_target) <= np.abs(np.clip(v, -V_LIMIT, V_LIMIT)) + 1e-12)
+    assert np.all(v_target * v >= -1e-12)
+
+
+def test_bad_ramp_and_acceleration_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="ramp_s"):
+        JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, PERIOD, ramp_s=-0.1)
+    with pytest.raises(ValueError, match="a_limit"):
+        JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, PERIOD, a_limit=[1.0, 0.0, 1.0])

@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import LogVectorOutput, TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
 from scipy.spatial.transform import Rotation
 
 from uvs.diagrams.scenario import Scenario, load_scenario
@@ -161,25 +164,67 @@ def test_constant_velocity_command_moves_the_joints_by_v_t(sim) -> None:
     q0 = sim.desired_positions()
     v = np.array([0.05, -0.04, 0.03, 0.06, -0.05, 0.08])
     (x_early, x_late), _ = run_with_command(sim, q0, v, [0.3, 1.0])
-    # Computed torque + PD (kp = w^2, kd = 2w) tracking a ramp from rest: the lag is
-    # e(t) = v t exp(-w t), the critically damped transient (to 10%: the plant is
-    # discrete, 1 ms steps, and the light wrist 3 feels that most).
-    w = np.sqrt(sim.scenario.simulation.position_gain)
-    assert sim.scenario.simulation.velocity_gain == pytest.approx(2 * w)
+    # From rest the desired speed ramps up over command_ramp_s (here the acceleration limit
+    # asks for less), so the arm is v * ramp / 2 behind v t once at speed; the desired
+    # acceleration is fed forward to the inverse dynamics, so the arm itself follows the
+    # desired trajectory to a few microradians (1 ms plant steps).
+    ramp = sim.scenario.simulation.command_ramp_s
+    assert np.max(np.abs(v)) / sim.scenario.simulation.acceleration_limit < ramp
     for t, x in ((0.3, x_early), (1.0, x_late)):
-        lag = v * t * np.exp(-w * t)
-        np.testing.assert_allclose(q0 + v * t - x[:6], lag, rtol=0.1, atol=2e-7)
+        np.testing.assert_allclose(x[:6], q0 + v * (t - ramp / 2), rtol=0, atol=3e-5)
     np.testing.assert_allclose(x_late[6:], v, atol=1e-6)
 
 
-def test_commands_are_clipped_to_the_velocity_limits(sim) -> None:
+def test_commands_are_clipped_to_the_velocity_limits_and_reached_within_the_acceleration_limit(sim) -> None:
     q0 = sim.desired_positions()
     _, _, v_limit = sim.joint_limits()
     v = np.array([10.0, 0.0, 0.0, 0.0, 0.0, -10.0])
     ((x,), _) = run_with_command(sim, q0, v, [0.5])
-    held = np.clip(v, -v_limit, v_limit)
-    assert abs(held[0]) == pytest.approx(np.radians(120.0), rel=1e-4)
-    np.testing.assert_allclose(x[:6] - q0, held * 0.5 * (1 - np.exp(-20.0 * 0.5)), rtol=0.01, atol=1e-6)
+    assert v_limit[0] == pytest.approx(np.radians(120.0), rel=1e-4)
+    # Driven at 97 % of the limits (the tracking's room), all joints reaching their speeds
+    # together, the largest change (wrist 3, 0.97 x 180 deg/s) at the acceleration limit:
+    # the ramp lasts 3.05 / 10 s and costs half of it in position.
+    held = np.clip(v, -v_limit, v_limit) * sim.scenario.simulation.speed_limit_fraction
+    ramp = np.max(np.abs(held)) / sim.scenario.simulation.acceleration_limit
+    np.testing.assert_allclose(x[:6] - q0, held * (0.5 - ramp / 2), rtol=2e-3, atol=1e-5)
+    np.testing.assert_allclose(x[6:], held, rtol=5e-3, atol=3e-5)  # the light wrist 3: within 0.4 %
+
+
+def test_a_bang_bang_command_keeps_the_measured_speeds_and_torques_within_the_arm_limits() -> None:
+    """The worst a servo can ask: every joint at full speed one way then the other, then
+    reversed at every control tick.
+    Measured every millisecond on the MultibodyPlant: no joint faster than its limit (the
+    PD tracking's residual aside: 0.5 %), no actuator beyond its effort limit. (Before the
+    desired trajectory was ramped and its acceleration fed forward, a classical IBUVS
+    failure drove the elbow to 2.1x its speed limit.)"""
+    sim = build_simulation(load_scenario("case1"))  # its own: the Diagram below takes it
+    _, _, v_limit = sim.joint_limits()
+    period = sim.integrator.period_s
+    ticks = np.arange(0.0, 2.0, period)
+    signs = np.where(ticks < 0.6, 1.0, -1.0)  # 0.6 s each way, then every tick
+    signs[ticks >= 1.2] = np.where(np.arange(np.sum(ticks >= 1.2)) % 2 == 0, 1.0, -1.0)
+    commands = np.outer(signs, v_limit * 1.5)  # beyond the limits: clipped
+    builder = DiagramBuilder()
+    station = builder.AddSystem(sim.diagram)
+    # Held like the servo's ZeroOrderHold: the value computed at a tick acts after it.
+    source = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(
+        np.append(ticks, ticks[-1] + period) + 1e-9, np.vstack([commands, commands[-1:]]).T)))
+    builder.Connect(source.get_output_port(), station.GetInputPort("joint_velocity_command"))
+    state_log = LogVectorOutput(station.GetOutputPort("joint_state"), builder, 1e-3)
+    controller = sim.diagram.GetSubsystemByName("inverse_dynamics_controller")
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    sim.set_arm_positions(context, sim.desired_positions())
+    torque = []
+    for t in np.arange(1e-3, ticks[-1] + period, 1e-3):
+        simulator.AdvanceTo(t)
+        torque.append(controller.get_output_port_control().Eval(controller.GetMyContextFromRoot(context)))
+    v = state_log.FindLog(context).data()[sim.num_joints:].T
+    assert np.max(np.abs(v) / v_limit) <= 1.005
+    assert np.max(np.abs(v[:, 0])) >= 0.99 * sim.scenario.simulation.speed_limit_fraction * v_limit[0]  # full speed
+    effort = np.array([sim.plant.get_joint_actuator(i).effort_limit() for i in sim.plant.GetJointActuatorIndices()])
+    assert np.all(np.max(np.abs(torque), axis=0) <= effort)
 
 
 def test_joints_stop_at_their_position_limits(sim) -> None:
@@ -192,7 +237,7 @@ def test_joints_stop_at_their_position_limits(sim) -> None:
     np.testing.assert_allclose(x_end[2], lower[2], atol=1e-4)
     assert abs(x_end[8]) < 1e-3 and x_mid[2] >= lower[2] - 1e-3
     np.testing.assert_allclose(np.delete(x_end[:6], 2), np.delete(q0, 2), atol=1e-6)
-    desired_state = sim.integrator.get_output_port().Eval(sim.integrator.GetMyContextFromRoot(context))
+    desired_state = sim.integrator.get_desired_state_output_port().Eval(sim.integrator.GetMyContextFromRoot(context))
     assert desired_state[2] == pytest.approx(lower[2], abs=1e-12) and desired_state[8] == 0.0
 
 
