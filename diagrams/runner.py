@@ -123,6 +123,7 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
     t_err, r_err = pose_errors(log.X_WF[-1], X_WF1)
     ct_err, cr_err = pose_errors(log.X_WC[-1], X_WC1)
     start_t, start_r = pose_errors(scenario.X_WF_start(), X_WF1)
+    v_limit = loop.simulation.plant.GetVelocityUpperLimits()
     out.update(
         ee_path_length_m=_finite(tool.path_length_m),
         ee_rotation_traveled_deg=_finite(tool.rotation_traveled_deg),
@@ -143,6 +144,9 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
         final_camera_translation_error_m=ct_err,
         final_camera_rotation_error_deg=cr_err,
         final_feature_error_rms_px=_finite(float(log.error_rms_px[-1])),
+        # The fastest joint, measured and commanded, against its speed limit (1: at it).
+        max_joint_speed_ratio=_finite(float(np.max(np.abs(log.v) / v_limit))),
+        max_command_speed_ratio=_finite(float(np.nanmax(np.abs(log.command) / v_limit, initial=0.0))),
         preparation_motion={
             "ee_path_length_m": _finite(prep_tool.path_length_m),
             "ee_rotation_traveled_deg": _finite(prep_tool.rotation_traveled_deg),

@@ -41,7 +41,8 @@ METRIC_COLUMNS = (
     "final_translation_error_m", "final_rotation_error_deg", "ee_path_length_m", "straight_line_m",
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
     "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "plan", "plan_retreat",
-    "plan_margin_px", "plan_shortest_margin_px", "faults_acted", "sim_time_s", "wall_time_s",
+    "plan_margin_px", "plan_shortest_margin_px", "faults_acted", "max_joint_speed_ratio",
+    "max_command_speed_ratio", "sim_time_s", "wall_time_s",
     "build_time_s", "worker", "after_run_error",
 )
 STATUSES = ("converged", "failed", "refused")
@@ -272,6 +273,8 @@ def summarize(rows: list[dict], methods: tuple[str, ...] | list[str]) -> dict:
         errors = [float(r["final_translation_error_m"]) for r in converged if r.get("final_translation_error_m") is not None]
         entry["final_translation_error_mm_median"] = _quantile([1000 * e for e in errors], 0.5)
         entry["final_translation_error_mm_p95"] = _quantile([1000 * e for e in errors], 0.95)
+        speeds = [float(r["max_joint_speed_ratio"]) for r in mine if r.get("max_joint_speed_ratio") is not None]
+        entry["max_joint_speed_ratio"] = max(speeds) if speeds else None  # over every run: <= 1 is within limits
         walls = [float(r["wall_time_s"]) for r in mine if r.get("wall_time_s") is not None and r.get("status") != "refused"]
         entry["wall_time_s_median"] = statistics.median(walls) if walls else None
         out[method] = entry
@@ -336,6 +339,8 @@ def summary_markdown(summary: dict, meta: dict) -> str:
                 lines.append(f"- {method}: {n} × {why}")
     if not any(s["failed_by_reason"] for s in summary.values()):
         lines.append("- none")
+    speeds = [f"{m} {_fmt(s.get('max_joint_speed_ratio'))}" for m, s in summary.items()]
+    lines += ["", "Fastest measured joint of all runs, against its speed limit (<= 1: within): " + ", ".join(speeds)]
     return "\n".join(lines) + "\n"
 
 

@@ -139,11 +139,16 @@ def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
     assert r["converged"], r["failure"]
     assert r["camera_path_ratio"] > 1.3 and r["ee_path_ratio"] > 1.3
     # Case II (104 deg): the paper reports it failing; the run must stop safely and say why.
-    _, result = ideal_run("case2", "ibuvs")
+    # (On a knife-edge: with the station's acceleration limit at 12.5 rad/s^2 or more it
+    # converges along a 3x path; the README gives the measurement.)
+    scenario, result = ideal_run("case2", "ibuvs")
     r = result.report
     assert not r["converged"]
     assert r["failure"]
     assert np.all(result.final_command() == 0.0)  # stopped: zero command from then on
+    # It drove the arm as fast as the station lets a joint go (97 % of its limit), no faster.
+    assert r["max_command_speed_ratio"] == pytest.approx(1.0)
+    assert r["max_joint_speed_ratio"] == pytest.approx(scenario.simulation.speed_limit_fraction, abs=1e-9)
 
 
 @pytest.mark.parametrize("method", [pytest.param("ibuvs-c", marks=pytest.mark.slow), "ibuvs-r"])

@@ -173,8 +173,10 @@ def test_failures_group_by_cause_and_the_summary_counts_them():
          "camera_path_ratio": 1.5, "camera_rotation_ratio": 1.0, "final_translation_error_m": 1e-4, "wall_time_s": 1.0},
         {"method": "ibuvs", "status": "refused", "failure": "scenario: features out of view"},
     ]
+    rows[0]["max_joint_speed_ratio"], rows[2]["max_joint_speed_ratio"] = 0.97, 0.4
     s = summarize(rows, ["ibuvs"])["ibuvs"]
     assert (s["runs"], s["converged"], s["failed"], s["refused"]) == (4, 1, 2, 1)
+    assert s["max_joint_speed_ratio"] == 0.97  # the fastest joint of every run, failed ones included
     assert s["failed_by_reason"] == {"Jacobian singular": 2}
     assert s["convergence_rate"] == pytest.approx(1 / 3)
     assert failure_reason("feature left the image: P3 at t=3.2 s") == "feature left the image: P# at t=# s"
