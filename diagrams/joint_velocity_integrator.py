@@ -55,11 +55,7 @@ def integrate_velocity_command(
     r = float(ramp_s)
     if a_limit is not None:
         a = np.asarray(a_limit, dtype=float)
-        # No faster toward a position limit than a speed u from which two whole steps (this
-        # one, and the one a stop may take to begin) and then a stop at the acceleration
-        # limit end there: 2 u dt + u^2 / 2a = room.
-        v_up = np.sqrt((a * 2 * dt) ** 2 + 2.0 * a * np.maximum(q_upper - q, 0.0)) - a * 2 * dt
-        v_down = np.sqrt((a * 2 * dt) ** 2 + 2.0 * a * np.maximum(q - q_lower, 0.0)) - a * 2 * dt
+        v_up, v_down = _stopping_speed(q_upper - q, a, dt), _stopping_speed(q - q_lower, a, dt)
         # A joint braking for a position limit (by its command's clip, or because it is
         # already faster toward the limit than the stop allows) brakes at its own pace.
         braking = (v > v_up) | (v < -v_down) | (v0 > v_up) | (v0 < -v_down)
@@ -75,6 +71,13 @@ def integrate_velocity_command(
         ramp[braking] = own[braking]
     q_end, _, _ = velocity_ramp_state(q, v0, v, ramp, dt)
     return v, np.clip(q_end, q_lower, q_upper), ramp
+
+
+def _stopping_speed(room: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
+    """The fastest speed toward a limit ``room`` away from which two whole steps (this one,
+    and the one a stop may take to begin) and then a stop at ``a`` end there:
+    2 u dt + u^2 / 2a = room."""
+    return np.sqrt((2.0 * a * dt) ** 2 + 2.0 * a * np.maximum(room, 0.0)) - 2.0 * a * dt
 
 
 def velocity_ramp_state(
