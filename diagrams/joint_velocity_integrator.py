@@ -21,11 +21,13 @@ def integrate_velocity_command(
     """One control step: clips the command and stops joints at their limits.
 
     Without ``v_start`` (or with neither a ramp nor an acceleration limit) the velocity
-    steps to the command at once and is held over the step. With ``v_start``, it goes
-    from ``v_start`` to the clipped command linearly, all joints together (the change of
-    velocity keeps its direction), over ``ramp_s`` or, where that would accelerate a joint
-    faster than ``a_limit``, over the longer time the limit allows (which may last past
-    the step: the next step goes on from the velocity reached). The desired velocity is
+    steps to the command at once and is held over the step. A command beyond the speed
+    limits is scaled down as a whole (its direction kept). With ``v_start``, the velocity
+    goes from ``v_start`` to the command linearly, all joints together (the change of
+    velocity keeps its direction), over ``ramp_s`` (at most the step) or, where that would
+    accelerate a joint faster than ``a_limit``, over the longer time the limit allows
+    (which may last past the step: the next step goes on from the velocity reached, at
+    the same rate). The desired velocity is
     then continuous and its acceleration bounded, as on an arm's speed interface with an
     acceleration setting; with an acceleration limit a joint also slows down toward a
     position limit in time to stop there (at its own pace, out of step with the others). A joint that would still pass a position limit
@@ -34,25 +36,25 @@ def integrate_velocity_command(
 
     Args:
         q: the positions at the start of the step.
-        v_command: the commanded velocities (NaN: hold the joint).
+        v_command: the commanded velocities (NaN: 0, the joint is brought to rest).
         dt: the step's length (s).
         q_lower, q_upper, v_limit: the joints' limits.
         v_start: the velocities at the start of the step (None: step at once).
-        ramp_s: the shortest time a change of velocity takes (s).
-        a_limit: the joints' acceleration limits (rad/s^2; None or inf: none).
+        ramp_s: the shortest time a change of velocity takes (s; longer than ``dt``: ``dt``).
+        a_limit: the joints' acceleration limits (rad/s^2, finite; None: none).
 
     Returns:
         (v_target, q_next, ramp): the velocity ramped to, the position reached at the end
         of the step (within the position limits) and each joint's ramp time (0: a step;
         see :func:`velocity_ramp_state`).
     """
-    v = np.clip(np.nan_to_num(v_command, nan=0.0), -v_limit, v_limit)
+    v = scale_to_speed_limits(np.nan_to_num(v_command, nan=0.0), v_limit)
     q_step = np.clip(q + v * dt, q_lower, q_upper)
     v_step = (q_step - q) / dt
     if v_start is None:
         return v_step, q_step, np.zeros_like(v)
     v0 = np.asarray(v_start, dtype=float)
-    r = float(ramp_s)
+    r = min(float(ramp_s), float(dt))
     if a_limit is not None:
         a = np.asarray(a_limit, dtype=float)
         v_up, v_down = _stopping_speed(q_upper - q, a, dt), _stopping_speed(q - q_lower, a, dt)
@@ -62,15 +64,25 @@ def integrate_velocity_command(
         v = np.clip(v, -v_down, v_up)
         q_step = np.clip(q + v * dt, q_lower, q_upper)
         v_step = (q_step - q) / dt
-        own = np.maximum(ramp_s, np.abs(v - v0) / a)
-        r = max(r, float(np.max(own)))
-    if r <= 0.0:
+        own = np.abs(v - v0) / a  # each joint's shortest ramp at the acceleration limit
+        if np.any(~braking):
+            r = max(r, float(np.max(own[~braking])))
+    else:
+        braking = np.zeros(v.shape, dtype=bool)
+    if r <= 0.0 and not np.any(braking):
         return v_step, q_step, np.zeros_like(v)
     ramp = np.full_like(v, r)
-    if a_limit is not None:
-        ramp[braking] = own[braking]
+    if np.any(braking):
+        ramp[braking] = own[braking]  # no ramp_s floor: the stop assumes the full acceleration
     q_end, _, _ = velocity_ramp_state(q, v0, v, ramp, dt)
     return v, np.clip(q_end, q_lower, q_upper), ramp
+
+
+def scale_to_speed_limits(v: np.ndarray, v_limit: np.ndarray) -> np.ndarray:
+    """``v`` scaled down as a whole (its direction kept) until no joint exceeds its limit."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        over = np.max(np.where(v_limit > 0, np.abs(v) / v_limit, np.where(v != 0, np.inf, 0.0)))
+    return v / over if over > 1.0 else v
 
 
 def _stopping_speed(room: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
@@ -107,21 +119,26 @@ class JointVelocityIntegrator(LeafSystem):
         - desired_state
         - desired_acceleration
 
-    The command is expected to be held between control ticks (the servo block's
-    output is). From t_k the desired velocity goes from the one reached at t_k to the
-    command, clipped to the velocity limits, linearly and all joints together, over
-    ``ramp_s`` or the longer time that keeps every joint within its acceleration limit
-    (0 and no limit: at once), and is held; the desired position is its integral; a
-    joint stops at its position limit. Every ``period_s`` the state reached becomes
-    (q_k, v_k). Reading the command in the output (not sampling it at t_k) takes the
-    command of the tick that has just been computed, with no extra period of delay.
+    The command is expected to be held between control ticks, changing only at
+    them (the servo block's ZeroOrderHold does): a command that changes within a
+    period re-plans that period from its start, and the desired state jumps. From t_k
+    the desired velocity goes from the one reached at t_k to the command (scaled down
+    as a whole to the speed limits), linearly and all joints together, over ``ramp_s``
+    (at most a period) or the longer time that keeps every joint within its
+    acceleration limit (0 and no limit: at once), and is held; the desired position is
+    its integral. With an acceleration limit a joint slows down toward a position limit
+    in time to stop there; a joint that would pass one stops exactly at it. Every
+    ``period_s`` the state reached becomes (q_k, v_k). Reading the command in the output
+    (not sampling it at t_k) takes the command of the tick that has just been
+    computed, with no extra period of delay.
 
-    With a ramp, the desired trajectory is continuously differentiable and
-    ``desired_acceleration`` is its acceleration: fed forward to an inverse-dynamics
-    controller, a model-exact arm follows it without overshooting the commanded
-    speed (a velocity step through a PD controller overshoots by up to 13.5 % of the
-    step at critical damping), and an acceleration limit within what the actuators'
-    efforts give keeps it from falling behind and catching up faster than the limit.
+    With a ramp, the desired trajectory is continuously differentiable (but where a
+    joint stops at a position limit) and ``desired_acceleration`` is its acceleration:
+    fed forward to an inverse-dynamics controller, a model-exact arm follows it without
+    overshooting the commanded speed (a velocity step through a PD controller overshoots
+    by up to 13.5 % of the step at critical damping), and an acceleration limit within
+    what the actuators' efforts give keeps it from falling behind and catching up
+    faster than the limit.
 
     Input ``velocity_command`` (n); outputs ``desired_state`` ([q_d, v_d], 2n) and
     ``desired_acceleration`` (n). Discrete state [q_k, v_k, t_k]; set q_k (at rest)
@@ -131,8 +148,9 @@ class JointVelocityIntegrator(LeafSystem):
         q_lower, q_upper: joint position limits (rad).
         v_limit: joint speed limits (rad/s).
         period_s: the control period.
-        ramp_s: the shortest time a change of command takes to reach full effect (s, >= 0).
-        a_limit: the joints' acceleration limits (rad/s^2, > 0; None: none).
+        ramp_s: the shortest time a change of command takes to reach full effect (s, >= 0;
+            longer than the period: the period).
+        a_limit: the joints' acceleration limits (rad/s^2, positive and finite; None: none).
     """
 
     def __init__(
@@ -148,10 +166,12 @@ class JointVelocityIntegrator(LeafSystem):
         if not ramp_s >= 0.0:
             raise ValueError(f"ramp_s: must be >= 0, got {ramp_s}")
         n = len(q_lower)
+        if not (period_s > 0.0 and np.isfinite(period_s)):
+            raise ValueError(f"period_s: must be positive and finite, got {period_s}")
         if a_limit is not None:
             a_limit = np.broadcast_to(np.asarray(a_limit, dtype=float), (n,)).copy()
-            if not np.all(a_limit > 0.0):
-                raise ValueError(f"a_limit: must be > 0, got {a_limit}")
+            if not np.all((a_limit > 0.0) & np.isfinite(a_limit)):
+                raise ValueError(f"a_limit: must be positive and finite (rad/s^2), got {a_limit}")
         self._a_limit = a_limit
         self._n = n
         self._q_lower = np.asarray(q_lower, dtype=float)
@@ -176,10 +196,6 @@ class JointVelocityIntegrator(LeafSystem):
     @property
     def period_s(self) -> float:
         return self._period
-
-    @property
-    def ramp_s(self) -> float:
-        return self._ramp
 
     def get_desired_state_output_port(self):
         return self.GetOutputPort("desired_state")

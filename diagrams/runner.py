@@ -144,7 +144,9 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
         final_camera_translation_error_m=ct_err,
         final_camera_rotation_error_deg=cr_err,
         final_feature_error_rms_px=_finite(float(log.error_rms_px[-1])),
-        # The fastest joint, measured and commanded, against its speed limit (1: at it).
+        # The fastest joint, measured and commanded, against its speed limit (1: at it), at
+        # the control ticks: exact on the kinematic arm (its speed is linear between ticks);
+        # the MultibodyPlant between ticks is checked every 1 ms by tests/test_simulation.py.
         max_joint_speed_ratio=_finite(float(np.max(np.abs(log.v) / v_limit))),
         max_command_speed_ratio=_finite(float(np.nanmax(np.abs(log.command) / v_limit, initial=0.0))),
         preparation_motion={

@@ -196,7 +196,7 @@ class SimulationConfig:
             0.0 <= self.command_ramp_s <= 1.0, "command_ramp_s", f"must be in [0, 1] s, got {self.command_ramp_s}"
         )
         require(
-            0 < self.acceleration_limit < math.inf, "acceleration_limit",
+            self.acceleration_limit > 0 and math.isfinite(self.acceleration_limit), "acceleration_limit",
             f"must be positive and finite (rad/s^2), got {self.acceleration_limit}",
         )
         require(

@@ -2,9 +2,10 @@
 
 Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
 
-  input  ``joint_velocity_command`` (n)  held between control ticks, integrated
-                                          into the desired state of an
-                                          InverseDynamicsController
+  input  ``joint_velocity_command`` (n)  held between control ticks, turned into a
+                                          desired joint trajectory (ramped within an
+                                          acceleration limit, 97 % of the speed limits)
+                                          for an InverseDynamicsController
   output ``color_image``   (ImageRgba8U)  what the camera sees (sensor resolution)
   output ``joint_state``   (2n)           [q, v] of the arm
   output ``X_WF``, ``X_WC`` (RigidTransform) true tool and camera poses, for metrics
@@ -13,10 +14,10 @@ Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
 Two arms stand behind those ports (``arm=``):
 
 - ``"dynamic"`` (the product): a MultibodyPlant stepped at ``simulation.time_step_s``,
-  torque-driven by an InverseDynamicsController tracking the integrated command,
-  rendered by RenderEngineVtk.
-- ``"kinematic"`` (a labelled stand-in for fast studies): the integrated command *is*
-  the joint state (perfect tracking, joint position and speed limits still applied),
+  torque-driven by an InverseDynamicsController tracking the desired trajectory (its
+  acceleration fed forward), rendered by RenderEngineVtk.
+- ``"kinematic"`` (a labelled stand-in for fast studies): the desired trajectory *is*
+  the joint state (perfect tracking, the same ramps and limits),
   the frames' poses are the plant's forward kinematics, and there is no scene and no
   ``color_image`` (use it with the ideal feature camera). The Diagram has discrete
   state only, so the Simulator steps from control tick to control tick.
@@ -86,6 +87,19 @@ def _arm_control_plant(scenario: Scenario) -> MultibodyPlant:
     _add_arm(plant, scenario)
     plant.Finalize()
     return plant
+
+
+def _joint_velocity_integrator(
+    plant: MultibodyPlant, scenario: Scenario, control_period_s: float
+) -> JointVelocityIntegrator:
+    """The station's desired joint trajectory (both arms): the plant's limits, 97 % of its
+    speed limits (``simulation.speed_limit_fraction``), ramps and acceleration limit."""
+    sim = scenario.simulation
+    return JointVelocityIntegrator(
+        plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits(),
+        plant.GetVelocityUpperLimits() * sim.speed_limit_fraction, control_period_s,
+        ramp_s=sim.command_ramp_s, a_limit=sim.acceleration_limit,
+    )
 
 
 def _render_camera(scenario: Scenario) -> tuple[ColorRenderCamera, DepthRenderCamera]:
@@ -229,16 +243,8 @@ def build_simulation(
         )
     plant.Finalize()
 
-    q_lower = plant.GetPositionLowerLimits()
-    q_upper = plant.GetPositionUpperLimits()
-    v_limit = plant.GetVelocityUpperLimits()
     sim = scenario.simulation
-    integrator = builder.AddSystem(
-        JointVelocityIntegrator(
-            q_lower, q_upper, v_limit * sim.speed_limit_fraction, control_period_s, ramp_s=sim.command_ramp_s,
-            a_limit=sim.acceleration_limit,
-        )
-    )
+    integrator = builder.AddSystem(_joint_velocity_integrator(plant, scenario, control_period_s))
     integrator.set_name("joint_velocity_integrator")
     n = plant.num_positions(arm)
     controller = builder.AddSystem(
@@ -309,15 +315,8 @@ def _build_kinematic_simulation(
     tool_body_frame = plant.GetFrameByName(scenario.robot.tool_frame, arm)
     camera_frame = plant.AddFrame(FixedOffsetFrame(CAMERA_FRAME, tool_body_frame, scenario.X_FC()))
     plant.Finalize()
-    sim = scenario.simulation
     builder = DiagramBuilder()
-    integrator = builder.AddSystem(
-        JointVelocityIntegrator(
-            plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits(),
-            plant.GetVelocityUpperLimits() * sim.speed_limit_fraction, control_period_s, ramp_s=sim.command_ramp_s,
-            a_limit=sim.acceleration_limit,
-        )
-    )
+    integrator = builder.AddSystem(_joint_velocity_integrator(plant, scenario, control_period_s))
     integrator.set_name("joint_velocity_integrator")
     poses = builder.AddSystem(KinematicFramePoses(plant, arm, {"F": tool_body_frame, "C": camera_frame}))
     poses.set_name("ground_truth_poses (kinematic)")

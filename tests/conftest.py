@@ -20,7 +20,8 @@ import pytest  # noqa: E402
 @pytest.fixture(autouse=True)
 def _joint_speeds_within_limits(monkeypatch):
     """Every in-process servo run of the suite, whatever the test: the commanded joint
-    speeds never exceed the arm's limits, and neither do the measured ones, on the
+    speeds never exceed the arm's limits, and neither do the measured ones (logged at the
+    control ticks; test_simulation.py checks the plant every 1 ms), on the
     kinematic arm and on the MultibodyPlant (whose desired trajectory is ramped, within
     its acceleration limit and 97 % of the speed limits, with its acceleration fed
     forward: before that, the PD tracking drove a classical IBUVS failure to 1.44x)."""

@@ -29,10 +29,12 @@ def test_a_command_within_the_limits_is_held_exactly() -> None:
     np.testing.assert_allclose(q_next, q + v * 0.05, atol=1e-15)
 
 
-def test_commands_are_clipped_to_the_velocity_limits() -> None:
+def test_commands_beyond_the_velocity_limits_are_scaled_down_as_a_whole() -> None:
+    # Joint 0 is 5x over its limit, the most: the whole command is divided by 5, so the
+    # motion keeps its direction (as the servo's own limit does).
     v_held, q_next, _ = integrate_velocity_command(np.zeros(3), np.array([10.0, -10.0, 0.5]), 0.01, LOWER, UPPER, V_LIMIT)
-    np.testing.assert_allclose(v_held, [2.0, -3.0, 0.5], atol=1e-12)
-    np.testing.assert_allclose(q_next, [0.02, -0.03, 0.005], atol=1e-15)
+    np.testing.assert_allclose(v_held, [2.0, -2.0, 0.1], atol=1e-12)
+    np.testing.assert_allclose(q_next, [0.02, -0.02, 0.001], atol=1e-15)
 
 
 def test_joints_stop_exactly_at_their_position_limits() -> None:
@@ -71,8 +73,9 @@ def test_step_properties(q, v, dt) -> None:
     np.testing.assert_allclose(q + v_held * dt, q_next, atol=1e-12)
     # Never faster than commanded, never the other way.
     assert np.all(np.abs(v_held) <= np.abs(v) + 1e-9) and np.all(v_held * v >= -1e-12)
-    free = (q + np.clip(v, -V_LIMIT, V_LIMIT) * dt > LOWER) & (q + np.clip(v, -V_LIMIT, V_LIMIT) * dt < UPPER)
-    np.testing.assert_allclose(v_held[free], np.clip(v, -V_LIMIT, V_LIMIT)[free], rtol=1e-9, atol=1e-9)
+    scaled = v / max(1.0, float(np.max(np.abs(v) / V_LIMIT)))  # the command, its direction kept
+    free = (q + scaled * dt > LOWER) & (q + scaled * dt < UPPER)
+    np.testing.assert_allclose(v_held[free], scaled[free], rtol=1e-9, atol=1e-9)
 
 
 # -------------------------------------------------------------------- the system
@@ -135,7 +138,7 @@ def test_a_held_command_drives_from_the_position_reached() -> None:
 def test_the_desired_state_stops_at_the_limit_and_respects_speed_limits() -> None:
     q0 = np.array([UPPER[0] - 0.01, 0.0, 0.0])
     system, simulator, context = make(q0)
-    system.get_input_port(0).FixValue(context, np.array([1.0, 100.0, 0.0]))
+    system.get_input_port(0).FixValue(context, np.array([1.0, 6.0, 0.0]))  # scaled by 1/2
     simulator.AdvanceTo(0.03)
     x = desired(system, context)
     assert x[0] == pytest.approx(q0[0] + 0.2 * 0.03) and x[3] == pytest.approx(0.2)  # reaches the limit at 0.05
@@ -153,14 +156,14 @@ def test_one_discrete_update_by_evaluation() -> None:
     # CalcDiscreteVariableUpdate is not bound in Python: EvalUniquePeriodicDiscreteUpdate is.
     q0 = np.array([0.1, 0.2, 0.3])
     system, _, context = make(q0)
-    system.get_input_port(0).FixValue(context, np.array([0.5, 5.0, -0.2]))
+    system.get_input_port(0).FixValue(context, np.array([0.5, 5.0, -0.2]))  # scaled by 3/5
     update = system.EvalUniquePeriodicDiscreteUpdate(context).get_vector().CopyToVector()
     np.testing.assert_allclose(update[:3], q0)  # no time has passed since set_position
     assert update[6] == 0.0  # state [q_k, v_k, t_k]
     context.SetTime(0.02)
     update = system.EvalUniquePeriodicDiscreteUpdate(context).get_vector().CopyToVector()
-    np.testing.assert_allclose(update[:3], q0 + np.array([0.5, 3.0, -0.2]) * 0.02)  # speed-clipped
-    np.testing.assert_allclose(update[3:6], [0.5, 3.0, -0.2])
+    np.testing.assert_allclose(update[:3], q0 + np.array([0.3, 3.0, -0.12]) * 0.02)
+    np.testing.assert_allclose(update[3:6], [0.3, 3.0, -0.12])
     assert update[6] == 0.02
 
 
@@ -208,29 +211,37 @@ def test_a_change_of_command_ramps_all_joints_together_at_the_acceleration_limit
 
 
 def test_a_small_change_takes_the_ramp_time_and_the_acceleration_is_the_velocity_s_slope() -> None:
+    v1, v2 = np.array([0.1, -0.2, 0.05]), np.array([-0.3, 0.2, 0.05])
     system, simulator, context = make_ramped(np.zeros(3), a_limit=None)
-    system.get_input_port(0).FixValue(context, np.array([0.1, -0.2, 0.05]))
-    simulator.AdvanceTo(0.1)
-    system.get_input_port(0).FixValue(context, np.array([-0.3, 0.2, 0.05]))  # as the hold changes at a tick
-    t, q, v, a = sample(system, simulator, context, 0.3)
-    slope = np.gradient(v, t, axis=0)
-    smooth = np.all(np.abs(t[:, None] - np.array([0.1, 0.12])[None, :]) > 2e-3, axis=1)  # off the corners
-    np.testing.assert_allclose(a[smooth], slope[smooth], atol=1e-6)
-    np.testing.assert_allclose(v[t >= 0.12 + 1e-9], np.tile([-0.3, 0.2, 0.05], ((t >= 0.12 + 1e-9).sum(), 1)))
-    assert np.max(np.abs(np.diff(v, axis=0))) <= 0.4 / RAMP * 1e-3 + 1e-9  # no step in velocity
-    np.testing.assert_allclose(np.gradient(q, t, axis=0)[5:-5], v[5:-5], atol=1e-6)
+    system.get_input_port(0).FixValue(context, v1)
+    simulator.AdvanceTo(0.1001)  # the tick at 0.1 is done with v1 ...
+    system.get_input_port(0).FixValue(context, v2)  # ... and v2 is held from it
+    t, q, v, a = sample(system, simulator, context, 0.3, dt=5e-4)
+    after = t >= 0.12 + 1e-9
+    np.testing.assert_allclose(v[after], np.tile(v2, (after.sum(), 1)), atol=1e-12)
+    on_ramp = t < 0.12 - 1e-9
+    # Linear from v1 (at the tick) to v2, all joints together.
+    expected = v1 + (v2 - v1) * ((t[on_ramp] - 0.1) / RAMP)[:, None]
+    np.testing.assert_allclose(v[on_ramp], expected, atol=1e-12)
+    np.testing.assert_allclose(a[on_ramp], np.tile((v2 - v1) / RAMP, (on_ramp.sum(), 1)), atol=1e-9)
+    np.testing.assert_allclose(a[~on_ramp], 0.0, atol=1e-9)
+    # The position is the velocity's integral (trapezoids between samples).
+    np.testing.assert_allclose(np.diff(q, axis=0), (v[1:] + v[:-1]) / 2 * np.diff(t)[:, None], atol=5e-7)  # kinks: h^2 a/8
 
 
-def test_a_joint_slows_down_for_its_position_limit_and_stops_there_with_no_velocity_step() -> None:
-    q0 = np.array([0.0, 0.0, 0.0])
-    system, simulator, context = make_ramped(q0)
-    system.get_input_port(0).FixValue(context, np.array([2.0, 0.0, 0.0]))  # toward UPPER[0] = 1
+@pytest.mark.parametrize("period", [0.005, 0.01, 0.05])
+@pytest.mark.parametrize("ramp_s", [0.0, 0.02, 0.2])
+def test_a_joint_brakes_for_its_position_limit_at_any_rate_and_ramp(period: float, ramp_s: float) -> None:
+    system = JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, period, ramp_s=ramp_s, a_limit=A_LIMIT)
+    simulator = Simulator(system)
+    context = simulator.get_mutable_context()
+    system.set_position(context, np.zeros(3))
+    system.get_input_port(0).FixValue(context, np.array([2.0, 0.0, 0.0]))  # full speed toward UPPER[0] = 1
     t, q, v, a = sample(system, simulator, context, 2.0)
-    assert np.all(q[:, 0] <= UPPER[0] + 1e-12)
-    assert q[-1, 0] == pytest.approx(UPPER[0], abs=0.03) and v[-1, 0] == pytest.approx(0.0, abs=1e-9)
-    assert np.max(v[:, 0]) == pytest.approx(V_LIMIT[0])  # it did run at full speed first
-    # The velocity changes no faster than the acceleration limit, braking included.
-    assert np.max(np.abs(np.diff(v[:, 0]))) <= A_LIMIT[0] * 1e-3 * (1 + 1e-6)
+    assert np.max(v[:, 0]) >= 0.99 * V_LIMIT[0]
+    assert np.all(q[:, 0] <= UPPER[0] + 1e-12) and abs(v[-1, 0]) < 1e-6
+    assert q[-1, 0] >= UPPER[0] - 0.05  # stopped near the limit, not far before it
+    assert np.max(np.abs(np.diff(v[:, 0]))) <= A_LIMIT[0] * 1e-3 * (1 + 1e-6)  # braking included
 
 
 finite_speed = st.floats(-1.0, 1.0, allow_nan=False)
@@ -251,7 +262,12 @@ def test_ramped_step_properties(q, v0, v, ramp_s) -> None:
     )
     assert np.all(q_next >= LOWER) and np.all(q_next <= UPPER)
     assert np.all(np.abs(v_target) <= V_LIMIT * (1 + 1e-12))
-    assert np.all(ramp >= ramp_s - 1e-12)
+    # Joints with room to stop anywhere (no limit within two steps and a stop) ramp together.
+    room = np.minimum(UPPER - q, q - LOWER)
+    ample = room > 2 * V_LIMIT * PERIOD + V_LIMIT**2 / (2 * A_LIMIT)
+    if ample.sum() > 1 and np.any(ramp[ample] > 0):
+        np.testing.assert_allclose(ramp[ample], ramp[ample][0], rtol=1e-12)
+        assert ramp[ample][0] >= min(ramp_s, PERIOD) - 1e-12
     moving = ramp > 0
     assert np.all(np.abs(v_target - v0)[moving] <= A_LIMIT[moving] * ramp[moving] * (1 + 1e-9))
     for dt in np.linspace(0.0, PERIOD, 6):
@@ -269,3 +285,7 @@ def test_bad_ramp_and_acceleration_settings_are_refused() -> None:
         JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, PERIOD, ramp_s=-0.1)
     with pytest.raises(ValueError, match="a_limit"):
         JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, PERIOD, a_limit=[1.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="a_limit"):
+        JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, PERIOD, a_limit=[1.0, np.inf, 1.0])
+    with pytest.raises(ValueError, match="period_s"):
+        JointVelocityIntegrator(LOWER, UPPER, V_LIMIT, 0.0)

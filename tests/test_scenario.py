@@ -234,6 +234,11 @@ def edit(data: dict, dotted: str, value) -> dict:
         ("feature_noise_px", -0.1, "feature_noise_px"),
         ("seed", -1, "seed"),
         ("simulation.time_step_s", 0.0, "simulation.time_step_s"),
+        ("simulation.command_ramp_s", -0.1, "simulation.command_ramp_s"),
+        ("simulation.acceleration_limit", 0.0, "simulation.acceleration_limit"),
+        ("simulation.acceleration_limit", float("inf"), "simulation.acceleration_limit"),
+        ("simulation.speed_limit_fraction", 1.1, "simulation.speed_limit_fraction"),
+        ("simulation.speed_limit_fraction", 0.0, "simulation.speed_limit_fraction"),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(tmp_path: Path, dotted: str, value, field: str) -> None:

@@ -175,35 +175,42 @@ def test_constant_velocity_command_moves_the_joints_by_v_t(sim) -> None:
     np.testing.assert_allclose(x_late[6:], v, atol=1e-6)
 
 
-def test_commands_are_clipped_to_the_velocity_limits_and_reached_within_the_acceleration_limit(sim) -> None:
+def test_commands_are_scaled_to_the_speed_limits_and_reached_within_the_acceleration_limit(sim) -> None:
     q0 = sim.desired_positions()
     _, _, v_limit = sim.joint_limits()
     v = np.array([10.0, 0.0, 0.0, 0.0, 0.0, -10.0])
-    ((x,), _) = run_with_command(sim, q0, v, [0.5])
+    ((x_mid, x), _) = run_with_command(sim, q0, v, [0.1, 0.5])
     assert v_limit[0] == pytest.approx(np.radians(120.0), rel=1e-4)
-    # Driven at 97 % of the limits (the tracking's room), all joints reaching their speeds
-    # together, the largest change (wrist 3, 0.97 x 180 deg/s) at the acceleration limit:
-    # the ramp lasts 3.05 / 10 s and costs half of it in position.
-    held = np.clip(v, -v_limit, v_limit) * sim.scenario.simulation.speed_limit_fraction
-    ramp = np.max(np.abs(held)) / sim.scenario.simulation.acceleration_limit
+    # Scaled down as a whole (joint 1 is the most over its limit, 120 deg/s) to 97 % of the
+    # limits (the tracking's room), both joints reaching their speeds together at the
+    # acceleration limit: the ramp lasts 0.97 x 2.09 / 10 = 0.20 s, half of it lost in position.
+    fraction, a_limit = sim.scenario.simulation.speed_limit_fraction, sim.scenario.simulation.acceleration_limit
+    held = v / np.max(np.abs(v) / v_limit) * fraction
+    ramp = np.max(np.abs(held)) / a_limit
     np.testing.assert_allclose(x[:6] - q0, held * (0.5 - ramp / 2), rtol=2e-3, atol=1e-5)
     np.testing.assert_allclose(x[6:], held, rtol=5e-3, atol=3e-5)  # the light wrist 3: within 0.4 %
+    # On the ramp the arm follows the ramp: its acceleration is fed forward (a PD alone
+    # would lag by a / kp = 0.025 rad here; measured 0.4 mrad on the shoulder, 3.7 on the
+    # light wrist 3).
+    np.testing.assert_allclose(x_mid[:6] - q0, held * 0.1**2 / (2 * ramp), rtol=0, atol=5e-3)
 
 
-def test_a_bang_bang_command_keeps_the_measured_speeds_and_torques_within_the_arm_limits() -> None:
+@pytest.mark.parametrize("scenario_name", ["case1", pytest.param("case2_iiwa7", marks=pytest.mark.slow)])
+def test_a_bang_bang_command_keeps_the_measured_speeds_and_torques_within_the_arm_limits(scenario_name) -> None:
     """The worst a servo can ask: every joint at full speed one way then the other, then
     reversed at every control tick.
-    Measured every millisecond on the MultibodyPlant: no joint faster than its limit (the
-    PD tracking's residual aside: 0.5 %), no actuator beyond its effort limit. (Before the
+    Measured every millisecond on the MultibodyPlant, on the UR10e and the 7-DOF iiwa: no
+    joint faster than its limit (measured: 0.985 and 0.987 of it), no actuator beyond its
+    effort limit. (Before the
     desired trajectory was ramped and its acceleration fed forward, a classical IBUVS
     failure drove the elbow to 2.1x its speed limit.)"""
-    sim = build_simulation(load_scenario("case1"))  # its own: the Diagram below takes it
+    sim = build_simulation(load_scenario(scenario_name))  # its own: the Diagram below takes it
     _, _, v_limit = sim.joint_limits()
     period = sim.integrator.period_s
     ticks = np.arange(0.0, 2.0, period)
     signs = np.where(ticks < 0.6, 1.0, -1.0)  # 0.6 s each way, then every tick
     signs[ticks >= 1.2] = np.where(np.arange(np.sum(ticks >= 1.2)) % 2 == 0, 1.0, -1.0)
-    commands = np.outer(signs, v_limit * 1.5)  # beyond the limits: clipped
+    commands = np.outer(signs, v_limit * 1.5)  # beyond the limits: scaled down
     builder = DiagramBuilder()
     station = builder.AddSystem(sim.diagram)
     # Held like the servo's ZeroOrderHold: the value computed at a tick acts after it.
@@ -221,7 +228,7 @@ def test_a_bang_bang_command_keeps_the_measured_speeds_and_torques_within_the_ar
         simulator.AdvanceTo(t)
         torque.append(controller.get_output_port_control().Eval(controller.GetMyContextFromRoot(context)))
     v = state_log.FindLog(context).data()[sim.num_joints:].T
-    assert np.max(np.abs(v) / v_limit) <= 1.005
+    assert np.max(np.abs(v) / v_limit) <= 1.0
     assert np.max(np.abs(v[:, 0])) >= 0.99 * sim.scenario.simulation.speed_limit_fraction * v_limit[0]  # full speed
     effort = np.array([sim.plant.get_joint_actuator(i).effort_limit() for i in sim.plant.GetJointActuatorIndices()])
     assert np.all(np.max(np.abs(torque), axis=0) <= effort)
@@ -238,7 +245,8 @@ def test_joints_stop_at_their_position_limits(sim) -> None:
     assert abs(x_end[8]) < 1e-3 and x_mid[2] >= lower[2] - 1e-3
     np.testing.assert_allclose(np.delete(x_end[:6], 2), np.delete(q0, 2), atol=1e-6)
     desired_state = sim.integrator.get_desired_state_output_port().Eval(sim.integrator.GetMyContextFromRoot(context))
-    assert desired_state[2] == pytest.approx(lower[2], abs=1e-12) and desired_state[8] == 0.0
+    # It braked for the limit (at the acceleration limit) and came to rest on it.
+    assert desired_state[2] == pytest.approx(lower[2], abs=1e-6) and abs(desired_state[8]) < 1e-6
 
 
 def test_X_WC_is_X_WF_times_X_FC_and_X_WF_is_the_dh_chain(sim) -> None:
