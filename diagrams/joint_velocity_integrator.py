@@ -189,9 +189,17 @@ class JointVelocityIntegrator(LeafSystem):
             ValueProducer(allocate=lambda: AbstractValue.Make((np.zeros(n), np.zeros(n))), calc=self._calc_held),
             prerequisites_of_calc={self.discrete_state_ticket(self._state), self._command.ticket()},
         )
-        prerequisites = {self.discrete_state_ticket(self._state), self.time_ticket(), self._held.ticket()}
-        self.DeclareVectorOutputPort("desired_state", 2 * n, self._calc, prerequisites)
-        self.DeclareVectorOutputPort("desired_acceleration", n, self._calc_acceleration, prerequisites)
+        # The desired (q, v, a) now: computed once per time and tick for both outputs.
+        self._now = self.DeclareCacheEntry(
+            "desired_now",
+            ValueProducer(
+                allocate=lambda: AbstractValue.Make((np.zeros(n), np.zeros(n), np.zeros(n))),
+                calc=lambda context, value: value.set_value(self._desired(context)),
+            ),
+            prerequisites_of_calc={self.discrete_state_ticket(self._state), self.time_ticket(), self._held.ticket()},
+        )
+        self.DeclareVectorOutputPort("desired_state", 2 * n, self._calc, {self._now.ticket()})
+        self.DeclareVectorOutputPort("desired_acceleration", n, self._calc_acceleration, {self._now.ticket()})
 
     @property
     def period_s(self) -> float:
@@ -235,8 +243,8 @@ class JointVelocityIntegrator(LeafSystem):
         discrete_state.set_value(self._state, np.concatenate([q, v, [context.get_time()]]))
 
     def _calc(self, context, output: BasicVector) -> None:
-        q, v, _ = self._desired(context)
+        q, v, _ = self._now.Eval(context)
         output.SetFromVector(np.concatenate([q, v]))
 
     def _calc_acceleration(self, context, output: BasicVector) -> None:
-        output.SetFromVector(self._desired(context)[2])
+        output.SetFromVector(self._now.Eval(context)[2])
