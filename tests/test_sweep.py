@@ -19,7 +19,7 @@ import pytest
 from uvs.diagrams.config_io import ConfigError
 from uvs.diagrams.runner import run_servo_task
 from uvs.diagrams.scenario import scenario_from_mapping
-from uvs.diagrams.sweep import WORKER_DIED, failure_reason, read_results, run_sweep, summarize
+from uvs.diagrams.sweep import WORKER_DIED, ResultsFile, failure_reason, read_results, run_sweep, summarize
 from uvs.diagrams.sweep_spec import spec_from_mapping, study_cases
 
 SPEC = {
@@ -217,3 +217,12 @@ def test_ctrl_c_keeps_the_finished_rows_and_says_interrupted(cluster, tmp_path):
     assert "INTERRUPTED" in (out / "summary.md").read_text()
     resumed = run_sweep(spec, out, scheduler=cluster.address, resume=True)
     assert resumed.interrupted is None and len(resumed.rows) == 3
+
+
+def test_resuming_a_folder_with_other_columns_names_them(tmp_path):
+    path = tmp_path / "results.csv"
+    path.write_text("scenario,method,status,wall_time_s\ns0,ibuvs,converged,1.0\n")
+    with pytest.raises(ConfigError, match="this study adds max_joint_speed_ratio.*another version of uvs"):
+        ResultsFile(path, ["scenario", "method", "status", "max_joint_speed_ratio", "wall_time_s"], resume=True)
+    resumed = ResultsFile(path, ["scenario", "method", "status", "wall_time_s"], resume=True)
+    assert list(resumed.done) == [("s0", "ibuvs")]
