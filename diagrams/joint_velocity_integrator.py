@@ -6,6 +6,8 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
+from uvs.systems.servo_controller import limit_joint_velocity
+
 
 def integrate_velocity_command(
     q: np.ndarray,
@@ -48,41 +50,28 @@ def integrate_velocity_command(
         of the step (within the position limits) and each joint's ramp time (0: a step;
         see :func:`velocity_ramp_state`).
     """
-    v = scale_to_speed_limits(np.nan_to_num(v_command, nan=0.0), v_limit)
-    q_step = np.clip(q + v * dt, q_lower, q_upper)
-    v_step = (q_step - q) / dt
-    if v_start is None:
-        return v_step, q_step, np.zeros_like(v)
-    v0 = np.asarray(v_start, dtype=float)
-    r = min(float(ramp_s), float(dt))
-    if a_limit is not None:
+    v = limit_joint_velocity(np.nan_to_num(v_command, nan=0.0), v_limit)
+    v0 = None if v_start is None else np.asarray(v_start, dtype=float)
+    braking = np.zeros(v.shape, dtype=bool)
+    if v0 is not None and a_limit is not None:
         a = np.asarray(a_limit, dtype=float)
         v_up, v_down = _stopping_speed(q_upper - q, a, dt), _stopping_speed(q - q_lower, a, dt)
         # A joint braking for a position limit (by its command's clip, or because it is
         # already faster toward the limit than the stop allows) brakes at its own pace.
         braking = (v > v_up) | (v < -v_down) | (v0 > v_up) | (v0 < -v_down)
         v = np.clip(v, -v_down, v_up)
-        q_step = np.clip(q + v * dt, q_lower, q_upper)
-        v_step = (q_step - q) / dt
         own = np.abs(v - v0) / a  # each joint's shortest ramp at the acceleration limit
-        if np.any(~braking):
-            r = max(r, float(np.max(own[~braking])))
-    else:
-        braking = np.zeros(v.shape, dtype=bool)
+    q_step = np.clip(q + v * dt, q_lower, q_upper)
+    r = 0.0 if v0 is None else min(float(ramp_s), float(dt))
+    if v0 is not None and a_limit is not None and np.any(~braking):
+        r = max(r, float(np.max(own[~braking])))
     if r <= 0.0 and not np.any(braking):
-        return v_step, q_step, np.zeros_like(v)
+        return (q_step - q) / dt, q_step, np.zeros_like(v)
     ramp = np.full_like(v, r)
     if np.any(braking):
         ramp[braking] = own[braking]  # no ramp_s floor: the stop assumes the full acceleration
     q_end, _, _ = velocity_ramp_state(q, v0, v, ramp, dt)
     return v, np.clip(q_end, q_lower, q_upper), ramp
-
-
-def scale_to_speed_limits(v: np.ndarray, v_limit: np.ndarray) -> np.ndarray:
-    """``v`` scaled down as a whole (its direction kept) until no joint exceeds its limit."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        over = np.max(np.where(v_limit > 0, np.abs(v) / v_limit, np.where(v != 0, np.inf, 0.0)))
-    return v / over if over > 1.0 else v
 
 
 def _stopping_speed(room: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
@@ -239,7 +228,7 @@ class JointVelocityIntegrator(LeafSystem):
         return q_clipped, np.where(at_limit, 0.0, v), np.where(at_limit, 0.0, a)
 
     def _update(self, context, discrete_state) -> None:
-        q, v, _ = self._desired(context)
+        q, v, _ = self._now.Eval(context)
         discrete_state.set_value(self._state, np.concatenate([q, v, [context.get_time()]]))
 
     def _calc(self, context, output: BasicVector) -> None:

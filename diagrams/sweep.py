@@ -150,10 +150,9 @@ class ResultsFile:
             if header != columns:
                 missing = [c for c in columns if c not in header]
                 extra = [c for c in header if c not in columns]
-                differ = "; ".join(
-                    part for part in (f"this study adds {', '.join(missing)}" if missing else "",
-                                      f"the folder has {', '.join(extra)}" if extra else "") if part
-                ) or "in another order"
+                parts = ([f"this study adds {', '.join(missing)}"] if missing else []) + (
+                    [f"the folder has {', '.join(extra)}"] if extra else [])
+                differ = "; ".join(parts) or "in another order"
                 raise ConfigError(
                     f"{path}: its columns are not this study's ({differ}: another spec, or a folder written by "
                     "another version of uvs); resume with the same spec and version or use another --out"

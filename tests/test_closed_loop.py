@@ -275,8 +275,7 @@ def test_rendered_faults_on_another_camera_and_mount_are_rejected_ridden_through
     events = r["events"]
     assert any("outlier rejected: P3" in e for e in events), events
     assert any("P6 not seen: going on with" in e for e in events) and any("P6 seen again" in e for e in events)
-    v_limit = result.loop.simulation.plant.GetVelocityUpperLimits()
-    assert np.all(np.abs(result.log.v) <= v_limit * 1.001)
+    # Joint speeds (commanded and measured) within the limits: tests/conftest.py, every run.
 
 
 def test_the_7dof_arm_takes_the_shortest_tool_path_and_keeps_its_joints_centred() -> None:

@@ -123,11 +123,9 @@ def test_occlusion_and_outlier_act_on_the_named_marks_only():
 
 
 def _run(name: str, method: str, faults: list[dict]):
+    # At no time does the arm move faster than its limits, commanded or measured: checked on
+    # this run's log by tests/conftest.py (as on every run of the suite).
     result = run_servo_task(with_faults(name, faults), method, camera="ideal", arm="kinematic")
-    v_limit = result.loop.simulation.plant.GetVelocityUpperLimits()
-    # At no time does the arm move faster than its limits (commanded or measured).
-    assert np.all(np.abs(result.log.v) <= v_limit * (1 + 1e-9))
-    assert np.all(np.abs(result.log.command[np.isfinite(result.log.command).all(axis=1)]) <= v_limit * (1 + 1e-9))
     return result.report
 
 
