@@ -539,9 +539,13 @@ class _Problem:
 
 
 
-def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float, max_iterations: int):
+def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float, max_iterations: int,
+                                free: np.ndarray | None = None):
     """Levenberg-Marquardt on the soft-L1 robust cost, by iteratively reweighted
     Gauss-Newton steps on the (few) normal equations.
+
+    ``free`` (a mask over the parameters; None: all) limits the steps to those
+    parameters, the others keep their value in ``x0``.
 
     A pixel pair's weight follows its 2-D error: 1 / sqrt(1 + |e|^2 / c^2).
     Marquardt's scaling (damping proportional to the normal matrix's
@@ -565,13 +569,16 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
     if not math.isfinite(cost):
         return x, nfev, None, "the initial residuals are not finite"
     lam = 1e-3
+    free = np.ones(x.size, dtype=bool) if free is None else np.asarray(free, dtype=bool)
     A, g = problem.normal_equations(*problem.jacobian(x), r, w)
     for _ in range(max_iterations):
-        d = np.maximum(np.diag(A), 1e-300)
+        Af, gf = A[np.ix_(free, free)], g[free]
+        d = np.maximum(np.diag(Af), 1e-300)
         improved = False
         while lam < 1e8:
             try:
-                step = -np.linalg.solve(A + lam * np.diag(d), g)
+                step = np.zeros(x.size)
+                step[free] = -np.linalg.solve(Af + lam * np.diag(d), gf)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
@@ -614,6 +621,7 @@ def fit_camera_model(
     max_rms_px: float = 2.0,
     max_iterations: int = 50,
     min_observations: int = 3,
+    rigid: np.ndarray | None = None,
 ) -> CameraModelFit:
     """Refines a camera model by robust nonlinear least squares on the reprojections.
 
@@ -627,6 +635,16 @@ def fit_camera_model(
     The samples' first pose anchors the point parameters, so it should be one
     where the points are seen (the probe's start).
 
+    Only the ``rigid`` points (fixed points of the scene, e.g. a plate's mark
+    centres) determine the intrinsics and X_FC. The others (e.g. the image
+    midpoint of an edge: the projected midpoint of a segment is not the
+    projection of its 3-D midpoint, so it slides along the edge as the view
+    changes, by a fraction of a pixel) are then fitted each on its own with
+    those held: a model that let them pull the shared parameters was off by
+    6 mm in X_FC and 0.6 % in the focal length with exact features (its residual
+    only 0.04 px), which bowed IBUVS-R's tool path. Their fitted positions give
+    the Jacobian rows of those points.
+
     Args:
         samples: tool poses and pixels; the only data the fit reads.
         initial: starting point (e.g. :func:`initial_camera_model` or the last fit).
@@ -635,11 +653,15 @@ def fit_camera_model(
         max_iterations: Levenberg-Marquardt iterations at most (a warm start
             needs few).
         min_observations: fewest samples a point must be seen in.
+        rigid: (N,) the points that are fixed in the scene; None: all of them.
 
     Returns:
         The fit; ``ok`` False (with a reason) when it failed or is poor.
     """
     N = samples.num_points
+    rigid = np.ones(N, dtype=bool) if rigid is None else np.asarray(rigid, dtype=bool).reshape(-1)
+    if rigid.shape != (N,):
+        raise ValueError(f"rigid must have one entry per point ({N}), got {rigid.shape[0]}")
 
     def failed(reason: str, model=None, rms=math.nan, mx=math.nan, obs=0, cond=math.nan, nfev=0) -> CameraModelFit:
         return CameraModelFit(model, False, reason, rms, mx, samples.num_samples, obs, cond, nfev)
@@ -649,16 +671,38 @@ def fit_camera_model(
     points = initial.point_ok & (samples.valid.sum(axis=0) >= min_observations) & np.all(np.isfinite(initial.p_W), axis=1)
     if points.sum() < 4:
         return failed(f"only {int(points.sum())} points seen often enough (need 4)")
-    problem = _Problem(samples, points, initial.X_FC[:3, :3])
-    x0 = problem.pack(initial)
+    if (points & rigid).sum() < 4:
+        return failed(f"only {int((points & rigid).sum())} fixed points seen often enough (need 4)")
+    shared = _Problem(samples, points & rigid, initial.X_FC[:3, :3])
+    x0 = shared.pack(initial)
     if x0 is None or not np.all(np.isfinite(x0)):
         return failed("the initial model puts a point behind the camera")
-    obs = int(problem.mask.sum()) // 2
+    obs = int(shared.mask.sum()) // 2
     if 2 * obs < x0.size:
         return failed(f"{obs} observations cannot fit {x0.size} parameters")
-    x, nfev, normal, solver_error = _robust_levenberg_marquardt(problem, x0, loss_scale_px, max_iterations)
+    x, nfev, normal, solver_error = _robust_levenberg_marquardt(shared, x0, loss_scale_px, max_iterations)
     if solver_error:
         return failed(f"the solver failed: {solver_error}", obs=obs, nfev=nfev)
+    problem = shared
+    if (points & ~rigid).any() and np.all(np.isfinite(x)):
+        # The other points, each alone, with the shared parameters and the fixed points held.
+        fitted = shared.model(x, N)
+        start = CameraModel(fitted.intrinsics, fitted.X_FC, np.where(rigid[:, None], fitted.p_W, initial.p_W),
+                            points)
+        problem = _Problem(samples, points, start.X_FC[:3, :3])
+        x1 = problem.pack(start)
+        if x1 is None or not np.all(np.isfinite(x1)):
+            return failed("the fit puts a point behind the camera", obs=obs, nfev=nfev)
+        P = problem.P
+        own = np.zeros(x1.size, dtype=bool)
+        loose = ~rigid[points]
+        for c in range(3):
+            own[11 + c * P:11 + (c + 1) * P] = loose
+        x, more, _, solver_error = _robust_levenberg_marquardt(problem, x1, loss_scale_px, max_iterations, free=own)
+        nfev += more
+        if solver_error:
+            return failed(f"the solver failed: {solver_error}", obs=obs, nfev=nfev)
+        obs = int(problem.mask.sum()) // 2
     r = problem.residuals(x)
     _, z = problem.predict(x)
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(r))):

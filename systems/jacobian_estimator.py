@@ -525,6 +525,11 @@ class JacobianEstimator(LeafSystem):
         num_points: N, the number of point features.
         config: estimator settings.
         period_s: update period in s.
+        rigid_points: method "model": how many of the features, from the first,
+            are fixed points of the scene (e.g. the plate's marks, with the rig
+            edges' image midpoints after them); only those determine the camera
+            model's intrinsics and mount, the others are fitted each on its own
+            (see :func:`~uvs.systems.camera_model.fit_camera_model`). None: all N.
     """
 
     def __init__(
@@ -533,10 +538,14 @@ class JacobianEstimator(LeafSystem):
         num_points: int,
         config: JacobianEstimatorConfig | None = None,
         period_s: float = 0.01,
+        rigid_points: int | None = None,
     ) -> None:
         super().__init__()
         if int(num_points) < 1:
             raise ValueError("num_points must be at least 1")
+        if rigid_points is not None and not 4 <= int(rigid_points) <= int(num_points):
+            raise ValueError(f"rigid_points: must be between 4 and num_points ({num_points}), got {rigid_points}")
+        self._rigid = np.arange(int(num_points)) < (int(num_points) if rigid_points is None else int(rigid_points))
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"period_s: must be positive and finite, got {period_s}")
         self._kinematics = kinematics
@@ -780,7 +789,7 @@ class JacobianEstimator(LeafSystem):
         c = self._config
         fit = fit_camera_model(
             ms.samples, initial, loss_scale_px=c.model_loss_scale_px, max_rms_px=c.model_max_rms_px,
-            max_iterations=iterations,
+            max_iterations=iterations, rigid=self._rigid,
         )
         # Warm-start the next refit from the last good model when this one is poor.
         model = fit.model if (fit.ok or not ms.ok) and fit.model is not None else ms.model

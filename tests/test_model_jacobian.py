@@ -583,3 +583,49 @@ def test_estimator_model_contexts_are_independent(world):
 def test_config_rejects_bad_model_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         JacobianEstimatorConfig(method="model", **{field: value})
+
+
+def test_points_that_slide_on_the_scene_do_not_bend_the_shared_parameters(world, kinematics):
+    """The image midpoint of an edge is not the image of a fixed point (the midpoint of the
+    projected ends slides along the edge as the perspective changes). Fitted as if it were,
+    such points pulled the intrinsics and the mount off by mm with exact features; with
+    ``rigid`` only the fixed points set K and X_FC (exact here) and each sliding point is fitted
+    on its own, close to its pixels."""
+    rng = np.random.default_rng(11)
+    ends = world.p_W[:NUM_PLANE, None, :] + rng.normal(scale=0.15, size=(NUM_PLANE, 2, 3))[:, :, :] * [1, 1, 0.3]
+    qs = probe_path() + rotation_path(kinematics, Q0, np.array([0.0, 0.0, 1.0]), 25.0) + rotation_path(
+        kinematics, Q0, np.array([1.0, 0.0, 0.0]), 12.0)
+
+    def pixels(q):
+        X = world.pose_WC(q)
+        mid = np.mean(syn.project(world.K, X, ends.reshape(-1, 3))[0].reshape(NUM_PLANE, 2, 2), axis=1)
+        return np.vstack([syn.project(world.K, X, world.p_W[:NUM_PLANE])[0], mid])
+
+    uv = np.array([pixels(q) for q in qs])
+    samples = ModelSamples(np.array([kinematics.tool_pose(q).GetAsMatrix4() for q in qs]), uv,
+                           np.ones(uv.shape[:2], dtype=bool))
+    n_probe = len(probe_path())
+    L, ok = probe_jacobian(kinematics, ModelSamples(samples.X_WF[:n_probe], uv[:n_probe], samples.valid[:n_probe]))
+    initial, reason = initial_camera_model(L, uv[0], ok, samples.X_WF[0], syn.IMAGE_SIZE)
+    assert initial is not None, reason
+    rigid = np.arange(2 * NUM_PLANE) < NUM_PLANE
+    K = world.K
+    k_true = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]])
+
+    def errors(fit):
+        return (np.abs(fit.model.intrinsics - k_true).max(),
+                np.linalg.norm(fit.model.X_FC[:3, 3] - world.X_FC.p))
+
+    mixed = fit_camera_model(samples, initial)
+    split = fit_camera_model(samples, initial, rigid=rigid)
+    assert mixed.ok and split.ok, (mixed.reason, split.reason)
+    k_split, t_split = errors(split)
+    k_mixed, t_mixed = errors(mixed)
+    assert k_split < 1e-4 and t_split < 1e-6, (k_split, t_split)
+    assert t_mixed > 1e-3 and k_mixed > 0.1  # the cause, kept in view (measured: 12 mm, 3.7 px)
+    # The sliding points are still modelled (their Jacobian rows), close to their pixels.
+    assert split.model.point_ok.all()
+    predicted, _ = split.model.project(samples.X_WF[-1])
+    assert np.abs(predicted[NUM_PLANE:] - uv[-1, NUM_PLANE:]).max() < 0.5
+    with pytest.raises(ValueError, match="rigid"):
+        fit_camera_model(samples, initial, rigid=rigid[:5])
