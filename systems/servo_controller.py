@@ -305,7 +305,9 @@ class ServoController(LeafSystem):
 
     Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate, J at
     the current q), ``reference_features`` y*(t) and ``reference_velocity``
-    ẏ*(t) (2N each; an unconnected velocity reads as zero), ``phase`` (1) and
+    ẏ*, the feedforward in px/s (2N each; an unconnected velocity reads as zero;
+    for a command held over the control period, the plan's direction at the
+    pace it keeps over that period, as TrajectoryGenerator gives it), ``phase`` (1) and
     ``override_velocity`` (n, the Supervisor's own motion command) and
     ``joint_state`` ([q; v], 2n; read only for a redundant arm, whose
     ``kinematics`` is given: in TRACK the joint-centring motion of

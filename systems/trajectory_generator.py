@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -33,6 +33,7 @@ __all__ = [
     "TrajectoryGenerator",
     "TrajectoryGeneratorConfig",
     "plan_duration",
+    "reference_velocity",
     "time_scaling",
     "time_scaling_peak_rate",
 ]
@@ -79,6 +80,18 @@ class TrajectoryGeneratorConfig:
             shortest detour that does (the planned frame backs away along its
             optical axis while it turns; ``make_visible_trajectory_plan``).
         visibility: False plans the shortest path always (the paper's method).
+        velocity: what ``reference_velocity`` gives. "period" (default): the
+            plan's direction now, dy*/ds at s(t), at the pace the plan keeps over
+            the coming control period T, (s(t + T) - s(t)) / T: the feedforward of
+            a command held over the period (a zero-order hold). "instant": dy*/dt
+            at t, for a continuous-time controller; held over a period it falls
+            behind while the plan accelerates (half a period of lag), which the
+            feedback then turned into an overshoot past the end of the line
+            (4.6 mm, 1.5 %, on a 0.29 m IBUVS-C move at 20 Hz with exact
+            features). Not the pixels' chord (y*(t + T) - y*(t)) / T: over a turn
+            the points move on arcs whose chords point inwards, and the pseudo-
+            inverse of J reads that as a move along the optical axis (IBUVS-R's tool
+            path 1.10 x its line on a 167 deg turn).
     """
 
     max_image_speed_px_per_s: float = 60.0
@@ -87,6 +100,7 @@ class TrajectoryGeneratorConfig:
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
     keep_in_view_px: float = 10.0
     visibility: bool = True
+    velocity: Literal["period", "instant"] = "period"
 
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
@@ -101,6 +115,33 @@ class TrajectoryGeneratorConfig:
             raise ValueError(f"keep_in_view_px: must lie in [0, 100), got {self.keep_in_view_px}")
         if not isinstance(self.visibility, bool):
             raise ValueError(f"visibility: must be true or false, got {self.visibility!r}")
+        if self.velocity not in ("period", "instant"):
+            raise ValueError(f"velocity: must be 'period' or 'instant', got {self.velocity!r}")
+
+
+def reference_velocity(
+    plan: ImageTrajectoryPlan,
+    s_of_t: Callable[[float], tuple[float, float]],
+    t: float,
+    period_s: float,
+    kind: Literal["period", "instant"] = "period",
+) -> np.ndarray:
+    """The feedforward image velocity (N, 2) of a plan at time t, in px/s.
+
+    Args:
+        plan: the frozen plan, y*(s).
+        s_of_t: t -> (s, ds/dt) of its playback (s held at 0 before and at 1 after it).
+        t: now.
+        period_s: T, the control period.
+        kind: "period": dy*/ds at s(t) times (s(t + T) - s(t)) / T, the plan's
+            direction now at the pace it keeps over the coming period; "instant":
+            dy*/ds ds/dt at t (see :class:`TrajectoryGeneratorConfig`).
+    """
+    s0, ds_dt = s_of_t(t)
+    if kind == "instant":
+        return plan.derivative_at(s0) * ds_dt
+    s1, _ = s_of_t(t + period_s)
+    return plan.derivative_at(s0) * ((s1 - s0) / period_s)
 
 
 def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:
@@ -216,9 +257,12 @@ class TrajectoryGenerator(LeafSystem):
     180 deg, point behind the camera, missing hand-eye term...) does not raise:
     the previous plan (if any) keeps playing and ``plan_status`` says why.
 
-    Outputs: ``reference_features`` y*(t) = [u0, v0, u1, v1, ...] (2N) and
-    ``reference_velocity`` ydot*(t) in px/s, from s(t) = time_scaling((t -
-    start) / duration); ``plan_status`` (PlanStatus). Before the first plan
+    Outputs: ``reference_features`` y*(t) = [u0, v0, u1, v1, ...] (2N), from
+    s(t) = time_scaling((t - start) / duration), and ``reference_velocity``
+    in px/s, the feedforward: by default the plan's direction at s(t) at the
+    pace it keeps over the coming control period, for a command held over the
+    period (dy*/dt with ``config.velocity = "instant"``; see
+    :func:`reference_velocity`); ``plan_status`` (PlanStatus). Before the first plan
     both hold the desired features with zero velocity; after a plan ends they
     hold its end point (the desired features) with zero velocity. Note the
     plan starts at H P1, which equals the current image up to H's residual.
@@ -437,9 +481,9 @@ class TrajectoryGenerator(LeafSystem):
         st = self._state(context)
         ydot = np.zeros((self._n, 2))
         if st.plan is not None:
-            s, ds_dt = self._s(st, context.get_time())
             ydot = np.full((self._n, 2), np.nan)
-            ydot[st.rows] = st.plan.derivative_at(s) * ds_dt
+            ydot[st.rows] = reference_velocity(st.plan, lambda t: self._s(st, t), context.get_time(),
+                                               self._period_s, self._config.velocity)
         output.SetFromVector(ydot.reshape(-1))
 
     def _status(self, st: _GeneratorState, t: float) -> PlanStatus:

@@ -90,6 +90,8 @@ def test_config_is_validated() -> None:
         TrajectoryGeneratorConfig(min_duration_s=-1.0)
     with pytest.raises(ValueError, match="time_scaling"):
         TrajectoryGeneratorConfig(time_scaling="linear")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="velocity"):
+        TrajectoryGeneratorConfig(velocity="chord")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="frame"):
         TrajectoryGenerator(8, "world")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="unknown time scaling"):
@@ -137,10 +139,14 @@ def test_holds_the_desired_features_before_the_first_plan(truth) -> None:
     assert status.plan_id == 0 and not status.active and not status.finished and math.isnan(status.start_time)
 
 
-@pytest.mark.parametrize("kind", ["quintic", "cubic"])
-def test_camera_plan_plays_the_true_camera_motion(case, truth, kind) -> None:
+@pytest.mark.parametrize("kind,velocity", [("quintic", "period"), ("cubic", "period"), ("quintic", "instant")])
+def test_camera_plan_plays_the_true_camera_motion(case, truth, kind, velocity) -> None:
+    """y*(t) is the image of the true camera motion; the feedforward is its direction at s(t)
+    at the pace of the coming control period (for a command held over the period), or with
+    velocity="instant" its derivative."""
     H, H_inf, v0, v1 = truth
-    config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, time_scaling=kind)
+    config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, time_scaling=kind,
+                                       velocity=velocity)
     system, simulator, context = build(config=config)
     fix(system, context, H, H_inf, desired_features(v1), request=1.0)
     simulator.Initialize()  # the request is already up: planned at t = 0
@@ -158,7 +164,11 @@ def test_camera_plan_plays_the_true_camera_motion(case, truth, kind) -> None:
         lo, hi = max(s - h, 0.0), min(s + h, 1.0)
         P_lo, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([lo]))
         P_hi, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([hi]))
-        ydot_true = (P_hi[0] - P_lo[0]) / (hi - lo) * ds_dtau / T
+        if velocity == "instant":
+            ydot_true = (P_hi[0] - P_lo[0]) / (hi - lo) * ds_dtau / T
+        else:
+            s_next, _ = time_scaling(kind, (t + PERIOD_S) / T)
+            ydot_true = (P_hi[0] - P_lo[0]) / (hi - lo) * (s_next - s) / PERIOD_S
         assert np.abs(ydot - ydot_true).max() <= 1e-4 * max(1.0, np.abs(ydot_true).max())
     y, ydot, status = outputs(system, context, T + 0.5)
     assert np.abs(y - v1.points).max() <= 1e-9 and not ydot.any()
