@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from uvs.diagrams.metrics import servo_segment
 from uvs.diagrams.runner import run_servo_task
 from uvs.diagrams.scenario import load_scenario, scenario_from_mapping
 from uvs.diagrams.servo_diagram import build_servo_loop
@@ -104,6 +105,42 @@ def test_planned_methods_take_the_shortest_path_with_ideal_features(name: str, m
     if frame == "ee":
         assert r["straight_line_m"] == pytest.approx(r["scenario_straight_line_m"], abs=1e-3)
         assert r["geodesic_deg"] == pytest.approx(r["scenario_geodesic_deg"], abs=0.05)
+
+
+def _line_excursions(poses, goal) -> tuple[float, float]:
+    """(largest distance off the straight line to the goal, farthest past its end), in m."""
+    p = np.array([X.translation() for X in poses])
+    line = goal.translation() - p[0]
+    length = float(np.linalg.norm(line))
+    s = (p - p[0]) @ (line / length)
+    off = np.linalg.norm((p - p[0]) - np.outer(s, line / length), axis=1)
+    return float(off.max()), float(s.max() - length)
+
+
+@pytest.mark.parametrize(
+    "name, method",
+    [("long_translation", "ibuvs-c"), ("large_rotation_short_line", "ibuvs-r")],
+)
+def test_random_starts_stay_on_the_line_to_its_end(name: str, method: str) -> None:
+    """Two random starts of the domain study, other cameras and mounts, exact features.
+
+    long_translation (0.29 m): the camera passed the end of its line by 4.6 mm and came
+    back when the feedforward was the plan's derivative at the tick (held for a period, it
+    lags while the plan accelerates) and the station reached each command over 20 ms;
+    measured now 0.64 mm past the end, 0.54 mm off the line. large_rotation_short_line (167
+    deg, 10 mm): the tool bowed 3.0 mm off its line while the camera model let the rig
+    edges' image midpoints pull its mount estimate; measured now 0.23 mm.
+    """
+    scenario, result = ideal_run(str(HERE / "scenarios" / f"{name}.yaml"), method)
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    frame = "camera" if method == "ibuvs-c" else "ee"
+    assert r[f"{frame}_path_ratio"] <= 1.01 and r[f"{frame}_rotation_ratio"] <= 1.01
+    seg = servo_segment(result.log.phase)
+    poses = result.log.X_WC if method == "ibuvs-c" else result.log.X_WF
+    goal = scenario.X_WC_desired() if method == "ibuvs-c" else scenario.X_WF_desired()
+    off, past = _line_excursions([poses[i] for i in seg], goal)
+    assert off <= 1.0e-3 and past <= 1.0e-3, (off, past)
 
 
 @pytest.mark.slow  # the default source ("auto" -> model) runs in the fast planned-method test

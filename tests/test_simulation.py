@@ -164,12 +164,14 @@ def test_constant_velocity_command_moves_the_joints_by_v_t(sim) -> None:
     q0 = sim.desired_positions()
     v = np.array([0.05, -0.04, 0.03, 0.06, -0.05, 0.08])
     (x_early, x_late), _ = run_with_command(sim, q0, v, [0.3, 1.0])
-    # From rest the desired speed ramps up over command_ramp_s (here the acceleration limit
-    # asks for less), so the arm is v * ramp / 2 behind v t once at speed; the desired
-    # acceleration is fed forward to the inverse dynamics, so the arm itself follows the
-    # desired trajectory to a few microradians (1 ms plant steps).
-    ramp = sim.scenario.simulation.command_ramp_s
-    assert np.max(np.abs(v)) / sim.scenario.simulation.acceleration_limit < ramp
+    # From rest the desired speed ramps up, all joints together, over command_ramp_s or the
+    # time the fastest joint needs at the acceleration limit, whichever is longer, so the
+    # arm is v * ramp / 2 behind v t once at speed; the desired acceleration is fed forward
+    # to the inverse dynamics, so the arm itself follows the desired trajectory to a few
+    # microradians (1 ms plant steps).
+    config = sim.scenario.simulation
+    ramp = max(config.command_ramp_s, np.max(np.abs(v)) / config.acceleration_limit)
+    assert ramp > 0.0
     for t, x in ((0.3, x_early), (1.0, x_late)):
         np.testing.assert_allclose(x[:6], q0 + v * (t - ramp / 2), rtol=0, atol=3e-5)
     np.testing.assert_allclose(x_late[6:], v, atol=1e-6)
