@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
@@ -200,3 +202,11 @@ def test_drawn_faults_follow_their_templates():
         assert a.scenario["initial_offset"] == b.scenario["initial_offset"]
         assert a.scenario["faults"][0] == b.scenario["faults"][0]
     assert len(chosen) > 1 and np.ptp(directions) > 1.0  # drawn, not fixed
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "models" / "studies").glob("*.yaml")),
+                         ids=lambda p: p.name)
+def test_the_published_studies_load(path: Path) -> None:
+    """Every study the README quotes is a valid SPEC (its errors would name the field)."""
+    spec = load_spec(path)
+    assert spec.methods and spec.name == path.stem
