@@ -29,6 +29,7 @@ from .trajectory_generator import (
     TrajectoryGenerator,
     TrajectoryGeneratorConfig,
     plan_duration,
+    reference_velocity,
     time_scaling,
     time_scaling_peak_rate,
 )

@@ -264,7 +264,10 @@ class CalibrationPhase:
             status = getattr(inp.jacobian, "model_status", "")
             return None, status or "the Jacobian estimator has no camera model"
         desired = servo_features(inp.desired)
-        X_WF, rms, why = solve_tool_pose(model, desired.points, desired.point_valid)
+        # The marks only: the rig edges' image midpoints slide along their edges as the view
+        # changes, so the model holds only an effective position for them.
+        marks = np.arange(desired.num_points) < inp.desired.num_points
+        X_WF, rms, why = solve_tool_pose(model, desired.points, desired.point_valid & marks)
         if X_WF is None:
             return None, f"taught pose: {why}"
         if not rms <= self.config.hand_eye_model_max_rms_px:

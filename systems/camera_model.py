@@ -228,12 +228,14 @@ class CameraModelFit:
         ok: the fit converged to a usable model (finite, points in front,
             reprojection RMS at most the threshold).
         reason: why it is not ok ("" when ok).
-        rms_px: reprojection RMS over the valid observations.
+        rms_px: reprojection RMS over the valid observations of every
+            modelled point.
         max_px: largest reprojection error.
         num_samples: samples used.
-        num_observations: valid (sample, point) pairs used.
+        num_observations: valid (sample, point) pairs used (every modelled point).
         condition_number: of the fit's Jacobian with unit-norm columns at the
-            solution (how well the samples determine the parameters).
+            solution (how well the samples determine the parameters), for the
+            shared parameters and the rigid points (the fit that sets K and X_FC).
         nfev: residual evaluations.
     """
 
@@ -639,11 +641,13 @@ def fit_camera_model(
     centres) determine the intrinsics and X_FC. The others (e.g. the image
     midpoint of an edge: the projected midpoint of a segment is not the
     projection of its 3-D midpoint, so it slides along the edge as the view
-    changes, by a fraction of a pixel) are then fitted each on its own with
-    those held: a model that let them pull the shared parameters was off by
-    6 mm in X_FC and 0.6 % in the focal length with exact features (its residual
-    only 0.04 px), which bowed IBUVS-R's tool path. Their fitted positions give
-    the Jacobian rows of those points.
+    changes, by a fraction of a pixel) are then fitted with the shared
+    parameters and the rigid points held (each depends on its own three
+    parameters only): a model that let them pull the shared parameters was off
+    by 6 mm in X_FC and 0.6 % in the focal length with exact features (its
+    residual only 0.04 px), which bowed IBUVS-R's tool path. Their fitted
+    positions give the Jacobian rows of those points; one that the fitted
+    camera puts behind it is left out of the model.
 
     Args:
         samples: tool poses and pixels; the only data the fit reads.
@@ -659,9 +663,13 @@ def fit_camera_model(
         The fit; ``ok`` False (with a reason) when it failed or is poor.
     """
     N = samples.num_points
-    rigid = np.ones(N, dtype=bool) if rigid is None else np.asarray(rigid, dtype=bool).reshape(-1)
-    if rigid.shape != (N,):
-        raise ValueError(f"rigid must have one entry per point ({N}), got {rigid.shape[0]}")
+    if rigid is None:
+        rigid = np.ones(N, dtype=bool)
+    else:
+        rigid = np.asarray(rigid)
+        if rigid.dtype != bool or rigid.shape != (N,):
+            raise ValueError(f"rigid: must be a boolean mask with one entry per point ({N}), "
+                             f"got {rigid.dtype} of shape {rigid.shape}")
 
     def failed(reason: str, model=None, rms=math.nan, mx=math.nan, obs=0, cond=math.nan, nfev=0) -> CameraModelFit:
         return CameraModelFit(model, False, reason, rms, mx, samples.num_samples, obs, cond, nfev)
@@ -687,12 +695,14 @@ def fit_camera_model(
     if (points & ~rigid).any() and np.all(np.isfinite(x)):
         # The other points, each alone, with the shared parameters and the fixed points held.
         fitted = shared.model(x, N)
-        start = CameraModel(fitted.intrinsics, fitted.X_FC, np.where(rigid[:, None], fitted.p_W, initial.p_W),
-                            points)
+        p_W = np.where(rigid[:, None], fitted.p_W, initial.p_W)
+        X_CW = _invert(samples.X_WF[0] @ fitted.X_FC)
+        points = points & (rigid | (p_W @ X_CW[2, :3] + X_CW[2, 3] > 0))  # in front of the fitted camera
+        start = CameraModel(fitted.intrinsics, fitted.X_FC, p_W, points)
         problem = _Problem(samples, points, start.X_FC[:3, :3])
         x1 = problem.pack(start)
         if x1 is None or not np.all(np.isfinite(x1)):
-            return failed("the fit puts a point behind the camera", obs=obs, nfev=nfev)
+            return failed("the fitted camera puts a fixed point behind it", obs=obs, nfev=nfev)
         P = problem.P
         own = np.zeros(x1.size, dtype=bool)
         loose = ~rigid[points]

@@ -525,7 +525,7 @@ class JacobianEstimator(LeafSystem):
         num_points: N, the number of point features.
         config: estimator settings.
         period_s: update period in s.
-        rigid_points: method "model": how many of the features, from the first,
+        num_rigid_points: method "model": how many of the features, from the first,
             are fixed points of the scene (e.g. the plate's marks, with the rig
             edges' image midpoints after them); only those determine the camera
             model's intrinsics and mount, the others are fitted each on its own
@@ -538,14 +538,19 @@ class JacobianEstimator(LeafSystem):
         num_points: int,
         config: JacobianEstimatorConfig | None = None,
         period_s: float = 0.01,
-        rigid_points: int | None = None,
+        num_rigid_points: int | None = None,
     ) -> None:
         super().__init__()
         if int(num_points) < 1:
             raise ValueError("num_points must be at least 1")
-        if rigid_points is not None and not 4 <= int(rigid_points) <= int(num_points):
-            raise ValueError(f"rigid_points: must be between 4 and num_points ({num_points}), got {rigid_points}")
-        self._rigid = np.arange(int(num_points)) < (int(num_points) if rigid_points is None else int(rigid_points))
+        if num_rigid_points is not None and not (
+            int(num_rigid_points) == num_rigid_points and 4 <= int(num_rigid_points) <= int(num_points)
+        ):
+            raise ValueError(
+                f"num_rigid_points: must be an integer from 4 to num_points ({num_points}), got {num_rigid_points}"
+            )
+        rigid = int(num_points) if num_rigid_points is None else int(num_rigid_points)
+        self._rigid = np.arange(int(num_points)) < rigid
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"period_s: must be positive and finite, got {period_s}")
         self._kinematics = kinematics

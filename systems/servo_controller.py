@@ -2,7 +2,8 @@
 estimated image Jacobian.
 
 Classical regulation q̇ = -λ J⁺ (y - y*) for IBUVS and trajectory tracking
-q̇ = J⁺ (ẏ*(t) - λ (y - y*(t))) for IBUVS-C/R, with a damped least-squares
+q̇ = J⁺ (ẏ* - λ (y - y*(t))) for IBUVS-C/R (ẏ* the plan's feedforward, by
+default its velocity over the coming control period), with a damped least-squares
 pseudoinverse near singularities, an optional image-speed cap and the joint
 speed limits. The Supervisor's phase decides who commands the arm; in every
 doubtful case the command is exactly zero (the arm stops).
@@ -144,7 +145,8 @@ def servo_law(
     Args:
         y: (2N,) current features [u0, v0, u1, v1, ...] in px.
         y_ref: (2N,) reference y*(t).
-        ydot_ref: (2N,) reference velocity ẏ*(t) in px/s.
+        ydot_ref: (2N,) feedforward image velocity ẏ* in px/s (e.g. the plan's
+            velocity over the coming control period).
         row_valid: (2N,) rows to use.
         J: (2N, n) joint-space image Jacobian.
         gain: lambda in 1/s.

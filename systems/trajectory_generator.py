@@ -137,6 +137,10 @@ def reference_velocity(
             direction now at the pace it keeps over the coming period; "instant":
             dy*/ds ds/dt at t (see :class:`TrajectoryGeneratorConfig`).
     """
+    if kind not in ("period", "instant"):
+        raise ValueError(f"kind: must be 'period' or 'instant', got {kind!r}")
+    if not (period_s > 0 and math.isfinite(period_s)):
+        raise ValueError(f"period_s: must be positive and finite, got {period_s}")
     s0, ds_dt = s_of_t(t)
     if kind == "instant":
         return plan.derivative_at(s0) * ds_dt
@@ -295,8 +299,11 @@ class TrajectoryGenerator(LeafSystem):
             plan_off_plane: False leaves the off-plane references NaN while a plan
                 plays (the servo then tracks the plane marks only) and holds them at
                 the desired midpoints once it has ended (for settling).
-            period_s: how often the plan request input is checked (the plan
-                starts at the first check after the request): the control period.
+            period_s: the control period: how often the plan request input is
+                checked (the plan starts at the first check after the request),
+                and the period T over which the default feedforward keeps the
+                plan's pace (``config.velocity = "period"``): it must be the
+                period of the controller's held command.
         """
         super().__init__()
         if frame not in ("camera", "tool"):

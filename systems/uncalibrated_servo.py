@@ -298,7 +298,7 @@ class UncalibratedServo(Diagram):
         taught_source = builder.AddNamedSystem("taught_features", ConstantValueSource(AbstractValue.Make(taught)))
         refined_source = builder.AddNamedSystem("taught_refine_reference", ConstantVectorSource(refined))
         estimator = builder.AddNamedSystem(
-            "jacobian_estimator", JacobianEstimator(kinematics, num_servo, config.jacobian, period, rigid_points=num_points)
+            "jacobian_estimator", JacobianEstimator(kinematics, num_servo, config.jacobian, period, num_rigid_points=num_points)
         )
         controller = builder.AddNamedSystem(
             "servo_controller",

@@ -612,20 +612,35 @@ def test_points_that_slide_on_the_scene_do_not_bend_the_shared_parameters(world,
     K = world.K
     k_true = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]])
 
-    def errors(fit):
-        return (np.abs(fit.model.intrinsics - k_true).max(),
-                np.linalg.norm(fit.model.X_FC[:3, 3] - world.X_FC.p))
-
-    mixed = fit_camera_model(samples, initial)
     split = fit_camera_model(samples, initial, rigid=rigid)
-    assert mixed.ok and split.ok, (mixed.reason, split.reason)
-    k_split, t_split = errors(split)
-    k_mixed, t_mixed = errors(mixed)
-    assert k_split < 1e-4 and t_split < 1e-6, (k_split, t_split)
-    assert t_mixed > 1e-3 and k_mixed > 0.1  # the cause, kept in view (measured: 12 mm, 3.7 px)
+    assert split.ok, split.reason
+    m = split.model
+    # Ground truth: K, the mount (position and rotation) and the marks, exactly (measured
+    # with all 16 points setting them: 3.7 px and 12 mm off).
+    assert np.abs(m.intrinsics - k_true).max() < 1e-4
+    assert np.linalg.norm(m.X_FC[:3, 3] - world.X_FC.p) < 1e-6
+    assert np.degrees(np.linalg.norm(Rotation.from_matrix(m.X_FC[:3, :3].T @ world.X_FC.R).as_rotvec())) < 1e-6
+    assert np.abs(m.p_W[:NUM_PLANE] - world.p_W[:NUM_PLANE]).max() < 1e-6
     # The sliding points are still modelled (their Jacobian rows), close to their pixels.
     assert split.model.point_ok.all()
     predicted, _ = split.model.project(samples.X_WF[-1])
     assert np.abs(predicted[NUM_PLANE:] - uv[-1, NUM_PLANE:]).max() < 0.5
     with pytest.raises(ValueError, match="rigid"):
         fit_camera_model(samples, initial, rigid=rigid[:5])
+    with pytest.raises(ValueError, match="rigid"):
+        fit_camera_model(samples, initial, rigid=np.arange(NUM_PLANE))  # indices, not a mask
+    # A sliding point whose first guess lies behind the fitted camera is left out, not the fit.
+    X_WC0 = world.pose_WC(Q0)  # the first sample's camera
+    p_W = np.array(initial.p_W, dtype=float)
+    p_W[NUM_PLANE] = X_WC0.p - 0.5 * X_WC0.R[:, 2]  # half a metre behind it
+    behind = CameraModel(initial.intrinsics, initial.X_FC, p_W, initial.point_ok)
+    fit = fit_camera_model(samples, behind, rigid=rigid)
+    assert fit.ok, fit.reason
+    assert not fit.model.point_ok[NUM_PLANE] and fit.model.point_ok[NUM_PLANE + 1:].all()
+    assert np.linalg.norm(fit.model.X_FC[:3, 3] - world.X_FC.p) < 1e-6
+
+
+@pytest.mark.parametrize("bad", [3, 21, 4.5])
+def test_the_estimator_names_a_bad_number_of_rigid_points(kinematics, bad):
+    with pytest.raises(ValueError, match="num_rigid_points"):
+        JacobianEstimator(kinematics, 20, JacobianEstimatorConfig(), 0.05, num_rigid_points=bad)

@@ -171,7 +171,7 @@ def test_constant_velocity_command_moves_the_joints_by_v_t(sim) -> None:
     # microradians (1 ms plant steps).
     config = sim.scenario.simulation
     ramp = max(config.command_ramp_s, np.max(np.abs(v)) / config.acceleration_limit)
-    assert ramp > 0.0
+    assert config.command_ramp_s < ramp  # the acceleration limit sets it here (8 ms)
     for t, x in ((0.3, x_early), (1.0, x_late)):
         np.testing.assert_allclose(x[:6], q0 + v * (t - ramp / 2), rtol=0, atol=3e-5)
     np.testing.assert_allclose(x_late[6:], v, atol=1e-6)

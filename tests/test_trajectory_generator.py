@@ -13,6 +13,7 @@ import synthetic as syn
 from uvs.systems import (
     TrajectoryGenerator,
     TrajectoryGeneratorConfig,
+    reference_velocity,
     time_scaling,
     time_scaling_peak_rate,
 )
@@ -92,6 +93,10 @@ def test_config_is_validated() -> None:
         TrajectoryGeneratorConfig(time_scaling="linear")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="velocity"):
         TrajectoryGeneratorConfig(velocity="chord")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="kind"):
+        reference_velocity(None, lambda t: (0.0, 0.0), 0.0, 0.05, "chord")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="period_s"):
+        reference_velocity(None, lambda t: (0.0, 0.0), 0.0, 0.0)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="frame"):
         TrajectoryGenerator(8, "world")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="unknown time scaling"):
@@ -154,7 +159,7 @@ def test_camera_plan_plays_the_true_camera_motion(case, truth, kind, velocity) -
     assert status.plan_id == 1 and status.start_time == 0.0 and status.ok and status.active
     T = status.duration
     assert T > config.min_duration_s  # the speed bound, not the minimum, set it here
-    for t in np.linspace(0.0, T, 13):
+    for t in list(np.linspace(0.0, T, 13)) + [T - PERIOD_S / 2]:  # the last: a period clipped by the end
         y, ydot, status = outputs(system, context, t)
         s, ds_dtau = time_scaling(kind, t / T)
         P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([s]))
