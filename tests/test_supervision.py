@@ -488,6 +488,38 @@ def test_a_calibration_axis_that_cannot_turn_is_replaced_by_one_that_can() -> No
     assert new.calibration_axes_used[-1] != (0.0, 0.0, 1.0)
 
 
+def test_a_calibration_rotation_that_creeps_stops_where_it_is_at_half_the_move_timeout() -> None:
+    """Near a stretched-out arm the rotation's joint speeds are cut and the arm creeps, never
+    at rest, never there (3 IBUVS-R failures of 300 in the domain study: "calibrate move did
+    not arrive in 10 s"). At half the move timeout it stops where it is and goes on with the
+    rotation it made (or the camera model), instead of failing at the timeout."""
+    config = SupervisorConfig(calibration_axes=((0.0, 0.0, 1.0), (1.0, 0.0, 0.0)), calibration_angle_deg=25.0)
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+    kin, rotating = _calibration_step(config, q0, {2: 50.0}, MARKS_CENTRED)
+    assert rotating.step == "rotate"
+    logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
+    features = rotating.y_start
+    q_part = q0.copy()
+    q_part[5] += np.radians(10.0)  # 10 of the 25 deg, still moving
+    v = np.zeros(6)
+    v[5] = np.radians(1.0)
+    sv = np.ones(6)
+    jac = JacobianEstimate(J=np.zeros((8, 6)), row_valid=np.ones(8, bool), initialized=True, singular_values=sv,
+                           condition_number=10.0, updates=0, space="tool", method="model")
+
+    def at(t: float):
+        return logic.step(rotating, SupervisorInputs(t=t, features=features, desired=features, q=q_part, v=v,
+                                                     jacobian=jac, error_rms_px=10.0))
+
+    assert at(1.0 + 0.5 * config.move_timeout_s - 0.1).step == "rotate"  # moving: keep going
+    stopped = at(1.0 + 0.5 * config.move_timeout_s + 0.1)
+    assert stopped.step == "hold_rotated" and stopped.phase == Phase.CALIBRATE
+    assert "stopped early: the arm is not there after 5 s" in stopped.events[-1]
+    # Held in joint space where it is, with a move timeout of its own.
+    assert stopped.motion.kind == "joint" and stopped.step_started == pytest.approx(1.0 + 0.5 * config.move_timeout_s + 0.1)
+    np.testing.assert_allclose(stopped.motion.q_ref, q_part, atol=0)
+
+
 def test_with_no_safe_rotation_the_camera_model_gives_the_hand_eye_term(world) -> None:
     """Every axis would take a mark out of view at once: with a camera model the
     rotations are skipped (said), without one the minimum rotation is tried."""
