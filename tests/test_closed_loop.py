@@ -98,8 +98,8 @@ def test_planned_methods_take_the_shortest_path_with_ideal_features(name: str, m
     r = result.report
     assert r["converged"], r["failure"] or r.get("note")
     # The planned frame travels its straight line and geodesic (1.0 is the physical limit).
-    assert r[f"{frame}_path_ratio"] <= 1.02
-    assert r[f"{frame}_rotation_ratio"] <= 1.02
+    assert r[f"{frame}_path_ratio"] <= 1.01
+    assert r[f"{frame}_rotation_ratio"] <= 1.01
     assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
     # The straight line is the paper's displacement (0.2872 m, 61.64 deg / 0.4153 m, 103.92 deg).
     if frame == "ee":
