@@ -183,20 +183,22 @@ class CalibrationPhase:
             # At rest short of the target for a second, or still not there at half the move
             # timeout (creeping near a stretched-out arm): the arm cannot go on (a singularity).
             stalled = (t - state.step_started > 1.0 and self._at_rest(inp) and not self._arrived(state, inp))
-            overdue = t - state.step_started > 0.5 * cfg.move_timeout_s and not self._arrived(state, inp)
-            if state.motion.kind == "tool" and (margin < floor or pinned.size or stalled or overdue):
+            blocked = bool(margin < floor or pinned.size or stalled)
+            creeping = (not blocked and t - state.step_started > 0.5 * cfg.move_timeout_s
+                        and not self._arrived(state, inp))
+            if state.motion.kind == "tool" and (blocked or creeping):
                 # Stop where we are: the features stay in view, the joints inside their limits.
-                here = self.kinematics.tool_pose(inp.q)
                 why = (f"a feature is {margin:.0f} px from the border" if margin < floor
                        else f"joint {', '.join(str(j) for j in pinned)} at its limit" if pinned.size
                        else "the arm stopped short of it (near a singularity)" if stalled
                        else f"the arm is not there after {0.5 * cfg.move_timeout_s:g} s (near a singularity)")
                 state = self._event(state, t, f"calibration rotation {state.index} stopped early: {why}")
-                if overdue and not (margin < floor or pinned.size or stalled):
+                if creeping:
                     # Hold the joints where they are (a tool-space hold near a singularity creeps on),
                     # with a move timeout of its own.
                     return replace(state, motion=Motion(kind="joint", q_ref=np.array(inp.q, dtype=float)),
                                    step="hold_rotated", step_started=t)
+                here = self.kinematics.tool_pose(inp.q)
                 state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
                 return state
             if not self._arrived(state, inp):

@@ -693,7 +693,8 @@ def fit_camera_model(
         return failed(f"the solver failed: {solver_error}", obs=obs, nfev=nfev)
     problem = shared
     if (points & ~rigid).any() and np.all(np.isfinite(x)):
-        # The other points, each alone, with the shared parameters and the fixed points held.
+        # The other points, with the shared parameters and the fixed points held (each sliding
+        # point then depends on its own three parameters only).
         fitted = shared.model(x, N)
         p_W = np.where(rigid[:, None], fitted.p_W, initial.p_W)
         X_CW = _invert(samples.X_WF[0] @ fitted.X_FC)
