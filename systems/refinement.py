@@ -6,6 +6,15 @@ averaged over a cycle, compared with the taught reference averaged over the same
 dither, average the detector's pixel quantization away; each cycle corrects the
 dither's centre by J+ of the averaged error, until it is below tolerance.
 
+Under detector noise a fixed gain would leave the centre jittering at the noise of
+one cycle's mean. Each cycle therefore also measures the noise per frame, from what
+the linear model y = y_c + J (q - q_c) leaves in its own samples; once a cycle's
+error is within ``refine_noise_ratio`` standard errors of its mean, the error is
+noise and the k-th such cycle applies 1/k of the gain: the centre becomes the mean
+of the cycles' estimates of the goal, whose noise falls as 1/sqrt(k). REFINE ends
+when that estimate's standard error is within ``refine_tolerance_px`` (at once
+without noise) or after ``refine_cycles``.
+
 With one taught image (no frames recorded around the taught pose) the reference
 carries the detector's quantization at the taught pose itself, and a dither would
 compare the two different averages (measured: 0.8 mm off in Case I). Then REFINE
@@ -16,7 +25,8 @@ drive it there.
 
 from __future__ import annotations
 
-from dataclasses import replace
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -63,20 +73,104 @@ class RefinePhase:
         J = np.asarray(inp.jacobian.J, dtype=float)
         ref = np.asarray(inp.refined_reference, dtype=float)
         rows &= np.isfinite(ref) & np.all(np.isfinite(J), axis=1)
-        # Intercept of y = y_c + J (q - centre) over the cycle: first-order exact even when
-        # the arm's lag makes the executed dither differ from the commanded one.
-        y_centre = Y.mean(axis=0) - J @ (Q.mean(axis=0) - m.q_ref)
+        y_centre, noise_px = cycle_intercept(Q, Y, J, m.q_ref)
         e = np.where(rows, y_centre - ref, 0.0)
         rms = float(np.sqrt(np.sum(e**2) / max(rows.sum() / 2, 1)))
         cycle = state.refine_cycle + 1
-        state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px")
+        step = refine_step(e[rows], noise_px, len(samples), state.refine_averaged, cfg.refine_gain,
+                           cfg.refine_noise_ratio)
+        what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
+                f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
+        state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px ({what})")
         # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
         # estimated J is noise, and inverting it would move the tool.
-        dq = (-cfg.refine_gain * damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF) @ e[rows]
+        dq = (-step.gain * damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF) @ e[rows]
               if rows.sum() >= 8 else 0.0 * Q[0])
         centre = m.q_ref + dq
-        if rms < cfg.refine_tolerance_px or cycle >= cfg.refine_cycles:
+        done = (rms < cfg.refine_tolerance_px or step.standard_error_px < cfg.refine_tolerance_px
+                or cycle >= cfg.refine_cycles)
+        if done:
             return replace(state, step="return", step_started=t, refine_cycle=cycle, refine_error_px=rms,
-                           motion=Motion(kind="joint", q_ref=centre))
+                           refine_averaged=step.averaged, motion=Motion(kind="joint", q_ref=centre))
         return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(),
-                       motion=replace(m, q_ref=centre))
+                       refine_averaged=step.averaged, motion=replace(m, q_ref=centre))
+
+
+def cycle_intercept(Q: np.ndarray, Y: np.ndarray, J: np.ndarray, q_centre: np.ndarray) -> tuple[np.ndarray, float]:
+    """The features at the dither's centre from one cycle's samples, and the noise per frame.
+
+    The samples obey y_i = y_c + J (q_i - q_c) + noise to first order, so the intercept
+    ``mean(Y) - J (mean(Q) - q_c)`` is exact even when the arm's lag makes the executed
+    dither differ from the commanded one. The noise is the RMS (over the finite
+    coordinates) of what the same model leaves in each sample, with one degree of
+    freedom per coordinate spent on the mean: the detector's noise per coordinate and
+    frame, estimated from the data (a deterministic detector's quantization, which
+    the dither varies, shows up as noise too).
+
+    Args:
+        Q: (n, dof) joint positions of the samples.
+        Y: (n, m) feature vectors of the samples (NaN where not seen).
+        J: (m, dof) image Jacobian at the centre.
+        q_centre: (dof,) the dither's centre.
+
+    Returns:
+        (y_c (m,), noise in px; 0 with fewer than 2 samples).
+    """
+    Q = np.asarray(Q, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    y_c = Y.mean(axis=0) - J @ (Q.mean(axis=0) - np.asarray(q_centre, dtype=float))
+    n = len(Y)
+    if n < 2:
+        return y_c, 0.0
+    residual = (Y - Y.mean(axis=0)) - (Q - Q.mean(axis=0)) @ J.T
+    finite = np.all(np.isfinite(residual), axis=0)
+    if not finite.any():
+        return y_c, 0.0
+    return y_c, float(np.sqrt(np.sum(residual[:, finite] ** 2) / ((n - 1) * finite.sum())))
+
+
+@dataclass(frozen=True)
+class RefineStep:
+    """What one REFINE cycle does with its averaged error.
+
+    Attributes:
+        gain: the fraction of the cycle's correction J+ e to apply.
+        averaged: the cycles averaged so far (0 while the error is above the noise).
+        standard_error_px: the expected RMS (per point, px) of what the noise leaves in
+            the averaged estimate of the centre (inf while not averaging).
+    """
+
+    gain: float
+    averaged: int
+    standard_error_px: float
+
+
+def refine_step(e: np.ndarray, noise_px: float, samples: int, averaged: int, gain: float,
+                noise_ratio: float) -> RefineStep:
+    """The gain of a REFINE cycle: fixed while its error is signal, falling as 1/k once noise.
+
+    While the cycle's averaged error ``e`` (per coordinate RMS) is more than
+    ``noise_ratio`` times what the noise alone gives a mean of ``samples`` frames
+    (``noise_px / sqrt(samples)``), each cycle applies ``gain`` of its correction, as a
+    noise-free refinement always has. Once it is not, the error is mostly noise and a
+    fixed gain would keep the centre jittering at that level: the k-th such cycle
+    applies ``gain / k``, so the centre becomes the running mean of the cycles'
+    estimates of the goal and its noise falls as 1 / sqrt(k) (a stochastic
+    approximation; with gain 1 exactly the mean). A cycle whose error is signal again
+    (the arm was pushed) restarts the count.
+
+    Args:
+        e: the cycle's averaged feature error on the rows it uses (px).
+        noise_px: the noise per coordinate and frame (:func:`cycle_intercept`).
+        samples: frames in the cycle.
+        averaged: the count so far (0 = not averaging).
+        gain: ``SupervisorConfig.refine_gain``.
+        noise_ratio: ``SupervisorConfig.refine_noise_ratio``.
+    """
+    e = np.asarray(e, dtype=float)
+    per_coordinate = float(np.sqrt(np.mean(e**2))) if e.size else 0.0
+    standard_error = noise_px / math.sqrt(max(samples, 1))
+    if e.size == 0 or per_coordinate > noise_ratio * standard_error:
+        return RefineStep(gain=gain, averaged=0, standard_error_px=math.inf)
+    k = averaged + 1
+    return RefineStep(gain=gain / k, averaged=k, standard_error_px=math.sqrt(2.0) * standard_error / math.sqrt(k))

@@ -89,12 +89,21 @@ class SupervisorConfig:
             track (receding horizon); 0 disables it.
         replan_min_remaining_s: do not re-plan when less than this is left.
         refine_cycles: after settling, at most this many dither cycles (REFINE)
-            average the detector's pixel quantization away; 0 ends at settle.
+            average the detector's pixel quantization and noise away; 0 ends at
+            settle. Without noise 1-2 cycles reach ``refine_tolerance_px``; under
+            noise the cycles' estimates are averaged until their standard error
+            is within it or this many ran (60 cycles of 16 samples: 48 s).
         refine_samples: samples per dither cycle (one per control period).
         refine_amplitude_deg: amplitude of the joint dither (a pixel or two).
-        refine_gain: fraction of each cycle's correction applied.
-        refine_tolerance_px: REFINE ends (done) when the cycle-averaged RMS error
-            is below this.
+        refine_gain: fraction of each cycle's correction applied while the
+            cycle's error is signal (see ``refine_noise_ratio``).
+        refine_tolerance_px: REFINE ends (done) when the cycle-averaged RMS error,
+            or the standard error of the averaged estimate under noise, is below this.
+        refine_noise_ratio: a cycle whose averaged error is within this many
+            times the standard error of its mean (the noise per frame measured
+            from its own samples, over sqrt(refine_samples)) is noise: from then
+            on the k-th such cycle applies refine_gain / k (the centre becomes the
+            mean of the cycles' estimates of the goal).
         hand_eye_source: IBUVS-R's hand-eye term x (eq. 20): "homography"
             (eq. 17-18 from the calibration rotations, the paper's way),
             "model" (from the JacobianEstimator's fitted camera model at the
@@ -142,11 +151,12 @@ class SupervisorConfig:
     max_condition: float = 1e4
     replan_period_s: float = 0.0
     replan_min_remaining_s: float = 1.0
-    refine_cycles: int = 5
+    refine_cycles: int = 60
     refine_samples: int = 16
     refine_amplitude_deg: float = 0.25
     refine_gain: float = 0.8
     refine_tolerance_px: float = 0.02
+    refine_noise_ratio: float = 3.0
     hand_eye_source: str = "auto"
     hand_eye_model_max_rms_px: float = 3.0
     plan_hold_s: float = 0.5
@@ -184,6 +194,8 @@ class SupervisorConfig:
         need(0 < self.refine_amplitude_deg <= 2.0, "refine_amplitude_deg", "must be in (0, 2]")
         need(0 < self.refine_gain <= 1.0, "refine_gain", "must be in (0, 1]")
         need(self.refine_tolerance_px > 0, "refine_tolerance_px", "must be positive")
+        need(self.refine_noise_ratio > 0 and math.isfinite(self.refine_noise_ratio), "refine_noise_ratio",
+             "must be positive and finite")
         need(self.hand_eye_source in ("auto", "model", "homography"), "hand_eye_source",
              "must be 'auto', 'model' or 'homography'")
         need(self.hand_eye_model_max_rms_px > 0, "hand_eye_model_max_rms_px", "must be positive")
@@ -241,6 +253,7 @@ class SupervisorState(Immutable):
     settle_window: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
+    refine_averaged: int = 0  # REFINE cycles averaged (their error was noise), 0: none
     refine_error_px: float = math.nan
     events: tuple[str, ...] = ()
     hold: str = ""  # why the arm holds still while tracking / settling ("" = it does not)

@@ -259,63 +259,159 @@ def test_dither_offsets_average_to_zero_and_move_every_joint() -> None:
         dither_phases(4)
 
 
-@pytest.mark.parametrize("dithered", [True, False], ids=["dithered-reference", "one-taught-image"])
-def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, dithered: bool):
-    """From a pose 1.5 mm / 0.1 deg off the goal, refinement with quantized features (rounded
-    to 1/8 px) ends at rest, close: dithered against a reference averaged over the same dither,
-    or, with one taught image, holding still (the error of the frames at rest is zero at the
-    taught pose; quantization leaves a dead zone of 1/16 px around it)."""
-    from uvs.systems.dither import dither_offsets, dither_phases
+def _servo_vector(features: ImageFeatures) -> np.ndarray:
+    from uvs.systems.features import servo_features
 
-    config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
+    return servo_features(features).points.reshape(-1)
+
+
+def _refine_from_offset(world, poses, config, measure, ref, dithered=True):
+    """Runs REFINE from a pose 1.5 mm / 0.1 deg off the goal with ``measure(q, t)`` as the
+    camera; returns (final state, final q, dither amplitudes seen)."""
     logic = SupervisorLogic("ibuvs", world.kinematics, config, DT, dithered_reference=dithered)
-
-    def quantized(q):
-        f = world.features(q)
-        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
-
-    def servo_vector(q):
-        from uvs.systems.features import servo_features
-
-        return servo_features(quantized(q)).points.reshape(-1)
-
-    a = np.radians(config.refine_amplitude_deg)
-    ref = (np.mean([servo_vector(poses[1] + dither_offsets(tau, a, 6)[0]) for tau in dither_phases(16)], axis=0)
-           if dithered else servo_vector(poses[1]))
     kin = world.kinematics
     offset = np.linalg.solve(kin.tool_jacobian(poses[1]), [0.0015, -0.001, 0.0, 0.001, 0.0008, -0.001])
     q = poses[1] + offset
     state = logic._enter(replace(logic.initial_state(), motion=Motion()), Phase.REFINE, 0.0)
     t = 0.0
-    from uvs.systems.features import servo_features
-
     jac = TrueJacobian(np.column_stack([
-        (servo_features(world.features(poses[1] + e)).points - servo_features(world.features(poses[1] - e)).points)
-        .reshape(-1) / 2e-6 for e in np.eye(6) * 1e-6
+        (_servo_vector(world.features(poses[1] + e)) - _servo_vector(world.features(poses[1] - e))) / 2e-6
+        for e in np.eye(6) * 1e-6
     ]))
     dither_amplitudes = set()
-    for _ in range(2000):
+    for _ in range(4000):
         qdot = motion_command(state.motion, q, t, kin, config)
         if state.motion.kind == "dither":
             dither_amplitudes.add(state.motion.amplitude)
-        inp = SupervisorInputs(t=t, features=quantized(q), desired=quantized(poses[1]), q=q, v=qdot,
+        inp = SupervisorInputs(t=t, features=measure(q, t), desired=world.features(poses[1]), q=q, v=qdot,
                                jacobian=jac, error_rms_px=0.1, refined_reference=ref)
         state = logic.step(state, inp)
         if state.phase != Phase.REFINE:
             break
         q = q + motion_command(state.motion, q, t, kin, config) * DT
         t += DT
+    return state, q, dither_amplitudes
+
+
+@pytest.mark.parametrize("dithered", [True, False], ids=["dithered-reference", "one-taught-image"])
+def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, dithered: bool):
+    """From a pose 1.5 mm / 0.1 deg off the goal, refinement with quantized features (rounded
+    to 1/8 px) ends at rest, close: dithered against a reference averaged over the same dither,
+    or, with one taught image, holding still (the error of the frames at rest is zero at the
+    taught pose; quantization leaves a dead zone of 1/16 px around it)."""
+    from uvs.diagrams.metrics import pose_errors
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
+
+    def quantized(q, t=0.0):
+        f = world.features(q)
+        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
+
+    a = np.radians(config.refine_amplitude_deg)
+    ref = (np.mean([_servo_vector(quantized(poses[1] + dither_offsets(tau, a, 6)[0])) for tau in dither_phases(16)],
+                   axis=0) if dithered else _servo_vector(quantized(poses[1])))
+    state, q, dither_amplitudes = _refine_from_offset(world, poses, config, quantized, ref, dithered)
     assert state.phase == Phase.DONE, state.reason
     assert 1 <= state.refine_cycle <= 6
-    from uvs.diagrams.metrics import pose_errors
-
+    kin = world.kinematics
     err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
     # Quantized to 1/8 px, one image leaves a dead zone: 0.33 mm measured, the issue's 0.5 mm bound.
     assert err_m < (0.3e-3 if dithered else 0.5e-3) and err_deg < 0.02, (err_m, err_deg, state.events)
     # It ends at rest on its last centre, not somewhere on the dither orbit.
-    assert np.max(np.abs(motion_command(state.motion, q, t, kin, config))) == 0.0
+    assert np.max(np.abs(motion_command(state.motion, q, 0.0, kin, config))) == 0.0
     # Dithered against a dithered reference; with one taught image it holds still (no dither).
     assert dither_amplitudes == ({np.radians(config.refine_amplitude_deg)} if dithered else {0.0})
+
+
+def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_good(world, poses):
+    """Under Gaussian detector noise (each frame drawn anew; an exact reference, to see REFINE's
+    own averaging), REFINE measures the noise from its samples and, once a cycle's error is
+    noise, switches from its fixed gain to one falling as 1/k: the centre becomes the mean of
+    the cycles' estimates. Over three noise draws at 0.5 px and 20 cycles the final pose error
+    is a third of what the fixed gain leaves (measured on five draws: 0.18-0.61 mm against
+    0.87-1.42 mm at 30 cycles). With little noise (0.05 px) it stops as soon as the averaged
+    estimate is within ``refine_tolerance_px``, as a noise-free refinement does."""
+    from uvs.diagrams.metrics import pose_errors
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
+                   for tau in dither_phases(16)], axis=0)
+    kin = world.kinematics
+
+    def noisy_camera(sigma: float, seed: int):
+        rng = np.random.default_rng(seed)
+
+        def measure(q, t=0.0):
+            f = world.features(q)
+            return replace(f, points=f.points + rng.normal(0.0, sigma, f.points.shape),
+                           segments=f.segments + rng.normal(0.0, sigma, f.segments.shape))
+
+        return measure
+
+    errors = {"averaging": [], "fixed gain": []}
+    for seed in (1, 2, 3):
+        for name, noise_ratio in (("averaging", 3.0), ("fixed gain", 1e-9)):
+            config = SupervisorConfig(refine_cycles=20, refine_noise_ratio=noise_ratio)
+            state, q, _ = _refine_from_offset(world, poses, config, noisy_camera(0.5, seed), ref)
+            assert state.phase == Phase.DONE and state.refine_cycle == 20, (state.reason, state.events)
+            errors[name].append(pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1])))
+            cycles = [e for e in state.events if "refine cycle" in e]
+            if name == "averaging":
+                # The noise it measured: the marks at 0.5 px, the rig edges' midpoints at 0.5 / sqrt(2).
+                noise = [float(e.split("noise ")[1].split(" px")[0]) for e in cycles]
+                assert 0.35 < np.median(noise) < 0.5, cycles
+                assert state.refine_averaged >= 15 and "averaging cycle" in cycles[-1], cycles
+            else:
+                assert state.refine_averaged == 0 and "averaging" not in " ".join(cycles)
+    averaged, fixed = (np.array(errors[k]) for k in ("averaging", "fixed gain"))
+    assert averaged[:, 0].sum() < 0.5 * fixed[:, 0].sum(), errors
+    assert np.all(averaged[:, 0] < 1.0e-3) and np.all(averaged[:, 1] < 0.05), errors
+    # Little noise: done once the averaged estimate is within tolerance, in a few cycles.
+    state, q, _ = _refine_from_offset(world, poses, SupervisorConfig(refine_cycles=20), noisy_camera(0.05, 4), ref)
+    assert state.phase == Phase.DONE and state.refine_cycle <= 4, state.events
+    err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
+    assert err_m < 0.2e-3 and err_deg < 0.02, (err_m, err_deg)
+
+
+def test_cycle_intercept_recovers_the_centre_and_the_noise_of_a_lagging_dither() -> None:
+    from uvs.systems.refinement import cycle_intercept
+
+    rng = np.random.default_rng(7)
+    n, dof, m, sigma = 16, 6, 40, 0.3
+    J = rng.normal(0.0, 300.0, (m, dof))
+    q_c = rng.normal(0.0, 1.0, dof)
+    y_c = rng.uniform(0, 600, m)
+    # The executed dither lags the commanded one: its mean is not the centre.
+    Q = q_c + 0.004 + rng.normal(0.0, 0.004, (n, dof))
+    Y = y_c + (Q - q_c) @ J.T + rng.normal(0.0, sigma, (n, m))
+    Y[:, 3] = np.nan  # a coordinate not seen is left out of the noise
+    est, noise = cycle_intercept(Q, Y, J, q_c)
+    ok = np.isfinite(est)
+    assert np.all(np.abs(est[ok] - y_c[ok]) < 5 * sigma / math.sqrt(n))
+    assert noise == pytest.approx(sigma, rel=0.15)
+    # Without noise the intercept is exact and the noise zero.
+    est, noise = cycle_intercept(Q, y_c + (Q - q_c) @ J.T, J, q_c)
+    np.testing.assert_allclose(est, y_c, atol=1e-9)
+    assert noise < 1e-9
+
+
+def test_refine_step_keeps_its_gain_on_signal_and_averages_on_noise() -> None:
+    from uvs.systems.refinement import refine_step
+
+    big = np.full(40, 0.5)  # 0.5 px against a cycle's standard error of 0.4 / 4 = 0.1 px
+    step = refine_step(big, 0.4, 16, 3, 0.8, 3.0)
+    assert (step.gain, step.averaged, step.standard_error_px) == (0.8, 0, math.inf)
+    small = np.full(40, 0.2)
+    steps = [refine_step(small, 0.4, 16, k, 0.8, 3.0) for k in range(4)]
+    assert [s_.averaged for s_ in steps] == [1, 2, 3, 4]
+    np.testing.assert_allclose([s_.gain for s_ in steps], [0.8, 0.4, 0.8 / 3, 0.2])
+    # The estimate's standard error (per point: sqrt(2) x per coordinate) falls as 1 / sqrt(k).
+    np.testing.assert_allclose([s_.standard_error_px for s_ in steps],
+                               [math.sqrt(2) * 0.1 / math.sqrt(k) for k in (1, 2, 3, 4)])
+    # Without noise, any error is signal (a noise-free refinement keeps its gain).
+    assert refine_step(np.full(40, 1e-4), 0.0, 16, 0, 0.8, 3.0).averaged == 0
 
 
 @dataclass(frozen=True)
