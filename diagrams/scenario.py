@@ -257,6 +257,12 @@ class Scenario:
     ``desired_camera`` is the camera pose in the target frame at the taught
     (desired) image, X_TC1; the desired tool pose follows from the hand-eye
     transform, and the start tool pose from ``initial_offset``.
+
+    ``teach_frames``: the station teaches by showing, holding the arm still at the
+    taught pose (and at each of REFINE's dither offsets around it) and averaging
+    this many camera frames there, as a user would record a few seconds of video;
+    under detector noise the taught reference is as good as the frames averaged
+    (identical frames, without noise, cost one).
     """
 
     name: str = "custom"
@@ -276,6 +282,7 @@ class Scenario:
     feature_noise_px: float = 0.0
     seed: int = 0
     visibility_margin_px: float = 3.0
+    teach_frames: int = 100
     faults: tuple[FaultConfig, ...] = ()
 
     def __post_init__(self) -> None:
@@ -300,6 +307,10 @@ class Scenario:
                     f"needs {n} offsets (one per joint), got {len(fault.joint_offsets_deg)}")
             unknown = [f for f in fault.features if f not in names]
             require(not unknown, f"faults[{i}].features", f"the target has no mark {', '.join(unknown)}")
+        require(
+            isinstance(self.teach_frames, int) and 1 <= self.teach_frames <= 1000, "teach_frames",
+            f"must be an integer in [1, 1000], got {self.teach_frames!r}",
+        )
         require(
             0.0 <= self.visibility_margin_px < min(self.camera.width, self.camera.height) / 4,
             "visibility_margin_px",

@@ -187,7 +187,7 @@ def build_servo_loop(
             simulation.target.appearance(), size, config.detector, scenario.feature_noise_px, scenario.seed
         )
         camera_system.set_name("noisy_feature_detector (simulated noise)")
-    frame_at = _frames_at(simulation, camera_system, config.averager.max_frames, period)
+    frame_at = _frames_at(simulation, camera_system, scenario.teach_frames, period)
     q_d = simulation.desired_positions()
     taught = frame_at(q_d)
     dither = None

@@ -154,6 +154,24 @@ def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(s
     assert r["ee_path_ratio"] <= 1.02 and r["ee_rotation_ratio"] <= 1.02
 
 
+@pytest.mark.parametrize("frames", [1, 100])
+def test_the_station_teaches_by_averaging_teach_frames_frames(frames: int) -> None:
+    """Under 0.5 px of detector noise the taught reference is as good as the frames the
+    station averaged at the taught pose: its error against the true projections is
+    0.5 px / sqrt(teach_frames) per coordinate (within the spread of a 40-coordinate RMS)."""
+    import ground_truth as gt
+    from uvs.models.target_model import load_target_model
+
+    scenario = dataclasses.replace(load_scenario("case1"), feature_noise_px=0.5, teach_frames=frames)
+    loop = build_servo_loop(scenario, "ibuvs", camera="ideal", arm="kinematic")
+    taught = loop.taught_features
+    true = gt.target_features(scenario.camera.intrinsics(), scenario.X_WC_desired(), scenario.X_WT(),
+                              load_target_model(scenario.target.model), (scenario.camera.width, scenario.camera.height))
+    d = np.concatenate([(taught.points - true.points).ravel(), (taught.segments - true.segments).ravel()])
+    rms = float(np.sqrt(np.mean(d[np.isfinite(d)] ** 2)))
+    assert rms == pytest.approx(0.5 / np.sqrt(frames), rel=0.35), rms
+
+
 @pytest.mark.slow
 def test_noisy_features_still_bring_the_arm_near_the_taught_pose() -> None:
     """0.5 px of noise on every feature: the task finishes (no false failure) within a few mm.

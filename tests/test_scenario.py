@@ -239,6 +239,9 @@ def edit(data: dict, dotted: str, value) -> dict:
         ("simulation.acceleration_limit", float("inf"), "simulation.acceleration_limit"),
         ("simulation.speed_limit_fraction", 1.1, "simulation.speed_limit_fraction"),
         ("simulation.speed_limit_fraction", 0.0, "simulation.speed_limit_fraction"),
+        ("teach_frames", 0, "teach_frames"),
+        ("teach_frames", 2.5, "teach_frames"),
+        ("teach_frames", 5000, "teach_frames"),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(tmp_path: Path, dotted: str, value, field: str) -> None:
