@@ -55,6 +55,52 @@ def _fit(taught: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     return H if H is not None and np.all(np.isfinite(H)) else None
 
 
+#: The chance that detection noise alone puts a mark beyond :func:`chance_residual`.
+FALSE_REJECTION = 1e-3
+
+
+def _projection_jacobian(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(2k, 8) derivative of the projections of taught points ``p`` (k, 2) by H (H[2, 2] = 1)
+    with respect to its other eight entries, row-major."""
+    H = H / H[2, 2]
+    x, y = p[:, 0], p[:, 1]
+    w = H[2, 0] * x + H[2, 1] * y + 1.0
+    u = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w
+    v = (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w
+    zero, one = np.zeros_like(x), np.ones_like(x)
+    du = np.column_stack([x, y, one, zero, zero, zero, -u * x, -u * y]) / w[:, None]
+    dv = np.column_stack([zero, zero, zero, x, y, one, -v * x, -v * y]) / w[:, None]
+    return np.stack([du, dv], axis=1).reshape(-1, 8)
+
+
+def chance_residual(H: np.ndarray, taught_kept: np.ndarray, residual_kept: np.ndarray,
+                    taught_dropped: np.ndarray) -> np.ndarray:
+    """How far from the kept marks' homography detection noise alone puts a dropped mark.
+
+    The noise is estimated from the kept marks themselves (their residual sum of squares
+    over its 2k - 8 degrees of freedom), and a dropped mark's distance to the fit, which
+    adds the fit's own error at that mark (its leverage, from the projection's
+    derivative), is then F(2, 2k - 8)-distributed: the distance exceeded with
+    probability :data:`FALSE_REJECTION`. With exact features it is 0; with few marks the
+    noise estimate is poor and the bound wide (6 marks, 0.5 px: ~6 px).
+
+    Returns:
+        (m,) distances in px (inf when the kept marks leave no degree of freedom).
+    """
+    k = len(taught_kept)
+    dof = 2 * k - 8
+    if dof <= 0:
+        return np.full(len(taught_dropped), np.inf)
+    sigma2 = float(np.sum(np.asarray(residual_kept, dtype=float) ** 2)) / dof
+    A = _projection_jacobian(H, taught_kept)
+    B = _projection_jacobian(H, taught_dropped)
+    cov = np.linalg.pinv(A.T @ A)
+    leverage = np.einsum("ij,jk,ik->i", B, cov, B).reshape(-1, 2).mean(axis=1)
+    # F(2, dof) exceeded with probability p: f = dof / 2 (p^(-2 / dof) - 1); |r|^2 = 2 f s^2.
+    f = dof / 2.0 * (FALSE_REJECTION ** (-2.0 / dof) - 1.0)
+    return np.sqrt(2.0 * f * sigma2 * (1.0 + leverage))
+
+
 def homography_outliers(
     points: np.ndarray, valid: np.ndarray, taught: np.ndarray, outlier_px: float, max_outliers: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -65,7 +111,11 @@ def homography_outliers(
     one within ``outlier_px`` and their RMS within a quarter of it, none is an
     outlier (the common case, one fit). Otherwise the outliers are marks (at most
     ``max_outliers``) whose removal leaves the others within ``outlier_px`` of
-    their least-squares homography (OpenCV's ``findHomography``): of the sets of
+    their least-squares homography (OpenCV's ``findHomography``) and each of which
+    that homography puts farther than ``outlier_px`` from where it was seen, and
+    farther than the kept marks' own scatter would by chance
+    (:func:`chance_residual`: under detection noise a fit of six marks bends
+    enough to put an innocent one 5-8 px off at 1 px of noise): of the sets of
     one size, the tightest fit; a set is taken only when its fit is at least
     twice as tight (RMS) as the best with fewer marks dropped (none dropped
     included), and no more are dropped once the rest fit within a quarter of
@@ -103,7 +153,12 @@ def homography_outliers(
             if Hk is None:
                 continue
             rk = _residuals(Hk, taught, points)
-            if np.all(rk[keep] <= outlier_px):
+            # The kept marks fit, and each dropped one is off where the kept ones put it, by more
+            # than outlier_px and than their own scatter would put it by chance.
+            dropped = idx[list(drop)]
+            if np.all(rk[keep] <= outlier_px) and np.all(
+                rk[dropped] > np.maximum(outlier_px, chance_residual(Hk, taught[keep], rk[keep], taught[dropped]))
+            ):
                 rms = float(np.sqrt(np.mean(rk[keep] ** 2)))
                 if rms < best_rms:
                     best, best_rms = (idx[list(drop)], rk), rms
