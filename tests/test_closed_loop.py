@@ -173,18 +173,20 @@ def test_the_station_teaches_by_averaging_teach_frames_frames(frames: int) -> No
 
 
 @pytest.mark.slow
-def test_noisy_features_still_bring_the_arm_near_the_taught_pose() -> None:
-    """0.5 px of noise on every feature: the task finishes (no false failure) within a few mm.
-
-    Measured (seeds 0-3): camera path 1.08-1.11 x the straight line with the feedback
-    low-pass (1.24-1.34 without), final error 1.4-4.5 mm (the REFINE dither averages 16
-    frames a cycle). Not "converged": that needs 0.5 mm.
-    """
-    scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=0.5)
+@pytest.mark.parametrize("noise_px", [0.5, 1.0])
+def test_noisy_features_still_bring_the_arm_near_the_taught_pose(noise_px: float) -> None:
+    """Gaussian noise on every feature (ideal camera): the task finishes (no false failure),
+    REFINE averages its cycles once their error is noise, and the arm ends near the taught
+    pose. Measured on Case II (IBUVS-C, this seed): 0.47 mm / 0.028 deg at 0.5 px, 0.88 mm /
+    0.051 deg at 1.0 px (the issue's bounds: 0.5 mm and 1 mm); path 1.08 and 1.45 x the
+    straight line. The error scales with the noise over the square root of the frames
+    averaged (the taught ones and REFINE's); it spreads by ~2x over noise draws."""
+    scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=noise_px)
     r = run_servo_task(scenario, "ibuvs-c", camera="ideal", arm="kinematic").report
     assert r["failure"] is None and r["phase"] == "done"
-    assert r["final_translation_error_m"] <= 6e-3 and r["final_rotation_error_deg"] <= 0.3
-    assert r["camera_path_ratio"] <= 1.2 and r["camera_rotation_ratio"] <= 1.05
+    assert any("averaging cycle" in e for e in r["events"]), r["events"][-5:]
+    assert r["final_translation_error_m"] <= 1.6e-3 * noise_px and r["final_rotation_error_deg"] <= 0.1 * noise_px
+    assert r["camera_path_ratio"] <= (1.15 if noise_px <= 0.5 else 1.6) and r["camera_rotation_ratio"] <= 1.05
 
 
 def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
