@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uvs.diagrams.baselines import BASELINE_METHODS
 from uvs.diagrams.config_io import ConfigError, writable_folder
 from uvs.diagrams.sweep_spec import SweepCase, SweepSpec, study_cases
 
@@ -42,7 +43,7 @@ METRIC_COLUMNS = (
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
     "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "plan", "plan_retreat",
     "plan_margin_px", "plan_shortest_margin_px", "faults_acted", "max_joint_speed_ratio",
-    "max_command_speed_ratio", "sim_time_s", "wall_time_s",
+    "max_command_speed_ratio", "min_margin_px", "sim_time_s", "wall_time_s",
     "build_time_s", "worker", "after_run_error",
 )
 STATUSES = ("converged", "failed", "refused")
@@ -74,6 +75,13 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
         from uvs.diagrams.scenario import scenario_from_mapping
 
         scenario = scenario_from_mapping(case.scenario, name=case.name)
+        if method in BASELINE_METHODS:  # a calibrated free camera: no servo, no arm
+            from uvs.diagrams.baselines import run_baseline
+
+            report = run_baseline(scenario, method)
+            row.update({k: report.get(k) for k in METRIC_COLUMNS if k in report})
+            return dict(row, status="converged" if report["converged"] else "failed", failure=report["failure"],
+                        wall_time_s=time.perf_counter() - wall0, worker=os.getpid())
         meshcat = None
         if after_run is not None and getattr(after_run, "wants_meshcat", False) and arm == "dynamic":
             from pydrake.geometry import Meshcat
@@ -255,7 +263,7 @@ def summarize(rows: list[dict], methods: tuple[str, ...] | list[str]) -> dict:
             entry[f"{key}_max"] = max(values) if values else None
         # The planned frame (camera for ibuvs-c, tool for ibuvs-r) by plan kind: where the
         # shortest path stayed in view, and where the visibility detour was needed.
-        planned = "camera_path_ratio" if method == "ibuvs-c" else "ee_path_ratio"
+        planned = "camera_path_ratio" if method in ("ibuvs-c",) + BASELINE_METHODS else "ee_path_ratio"
         for kind in ("shortest", "visibility"):
             values = [float(r[planned]) for r in converged if r.get("plan") == kind and _ratio_applies(r, planned)]
             entry[f"plans_{kind}"] = sum(r.get("plan") == kind for r in mine)
@@ -302,8 +310,9 @@ def summary_markdown(summary: dict, meta: dict) -> str:
         + f" on {meta.get('workers')} workers.",
         "",
         "| method | runs | converged | failed | refused | path ratio median | p95 | rotation ratio median | p95 "
-        "| camera path ratio median | p95 | final error mm median | wall s median |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| camera path ratio median | p95 | camera rotation ratio median | p95 | max | final error mm median "
+        "| wall s median |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method, s in summary.items():
         lines.append(
@@ -311,6 +320,8 @@ def summary_markdown(summary: dict, meta: dict) -> str:
             f"| {_fmt(s['ee_path_ratio_median'])} | {_fmt(s['ee_path_ratio_p95'])} "
             f"| {_fmt(s['ee_rotation_ratio_median'])} | {_fmt(s['ee_rotation_ratio_p95'])} "
             f"| {_fmt(s['camera_path_ratio_median'])} | {_fmt(s['camera_path_ratio_p95'])} "
+            f"| {_fmt(s['camera_rotation_ratio_median'])} | {_fmt(s['camera_rotation_ratio_p95'])} "
+            f"| {_fmt(s['camera_rotation_ratio_max'])} "
             f"| {_fmt(s['final_translation_error_mm_median'])} | {_fmt(s['wall_time_s_median'], 2)} |"
         )
     planned = [(m, s) for m, s in summary.items() if s.get("plans_shortest") or s.get("plans_visibility")]

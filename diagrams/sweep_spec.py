@@ -3,7 +3,7 @@
 A SPEC (YAML) reads like the study's description::
 
     name: domain                 # optional (default: the file's stem)
-    methods: [ibuvs, ibuvs-c, ibuvs-r]
+    methods: [ibuvs, ibuvs-c, ibuvs-r]   # and the calibrated baselines pbvs, 2.5d
     base: case1                  # a built-in scenario or a file: what is not varied
     samples: 300                 # random draws ...
     seed: 7                      # ... from this seed (the same seed, the same study)
@@ -61,7 +61,11 @@ from scipy.spatial.transform import Rotation
 
 from uvs.diagrams.config_io import ConfigError
 from uvs.diagrams.scenario import Scenario, load_scenario, read_yaml_mapping, scenario_from_mapping
+from uvs.diagrams.baselines import BASELINE_METHODS
 from uvs.systems.supervision import METHODS
+
+#: What a study may compare: the servo's methods and the calibrated baselines.
+STUDY_METHODS = tuple(METHODS) + BASELINE_METHODS
 
 #: The ``vary:`` keys: section -> its keys (None: a leaf value).
 VARY_KEYS: dict[str, tuple[str, ...] | None] = {
@@ -352,10 +356,10 @@ def spec_from_mapping(data: Any, name: str = "sweep", folder: Path | str = ".") 
     if isinstance(methods, str):
         methods = [methods]
     if not isinstance(methods, list) or not methods:
-        raise ConfigError(f"methods: expected a non-empty list of {', '.join(METHODS)}, got {methods!r}")
+        raise ConfigError(f"methods: expected a non-empty list of {', '.join(STUDY_METHODS)}, got {methods!r}")
     for i, m in enumerate(methods):
-        if m not in METHODS:
-            raise ConfigError(f"methods[{i}]: must be one of {', '.join(METHODS)}, got {m!r}")
+        if m not in STUDY_METHODS:
+            raise ConfigError(f"methods[{i}]: must be one of {', '.join(STUDY_METHODS)}, got {m!r}")
     if len(set(methods)) != len(methods):
         raise ConfigError(f"methods: each method once, got {methods!r}")
     spec_name = data.get("name", name)

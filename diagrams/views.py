@@ -50,7 +50,7 @@ def ground_truth_features(
     )
 
 
-def _rim_points(centre: np.ndarray, normal: np.ndarray, radius: float, count: int = 12) -> np.ndarray:
+def rim_points(centre: np.ndarray, normal: np.ndarray, radius: float, count: int = 12) -> np.ndarray:
     a = np.cross(normal, [1.0, 0.0, 0.0])
     if np.linalg.norm(a) < 1e-6:
         a = np.cross(normal, [0.0, 1.0, 0.0])
@@ -85,11 +85,11 @@ def view_report(
     outlines: dict[str, np.ndarray] = {}
     normal_T = np.array([0.0, 0.0, 1.0])
     for mark in target.plane_marks:
-        outlines[mark.name] = _rim_points(mark.p_TM, normal_T, mark.radius_m)
+        outlines[mark.name] = rim_points(mark.p_TM, normal_T, mark.radius_m)
     for edge in target.edge_marks:
         d = edge.direction_T
         outlines[edge.name] = np.vstack(
-            [_rim_points(edge.p_TA, d, edge.radius_m), _rim_points(edge.p_TB, d, edge.radius_m)]
+            [rim_points(edge.p_TA, d, edge.radius_m), rim_points(edge.p_TB, d, edge.radius_m)]
         )
     out: list[str] = []
     margin = np.inf

@@ -31,7 +31,11 @@ summary says 'interrupted'); --resume skips the runs results.csv holds.
 SPEC (YAML), errors name the field:
 
   name: domain                    # optional, default: the file's stem
-  methods: [ibuvs, ibuvs-c, ibuvs-r]
+  methods: [ibuvs, ibuvs-c, ibuvs-r]   # the servo's methods, and the
+                                  # calibrated baselines pbvs and 2.5d (a free
+                                  # camera with K and its true pose: PBVS's
+                                  # straight line + geodesic, 2.5-D VS with
+                                  # t, x, y, theta-u_z), side by side
   base: case1                     # a built-in scenario or file: what is not varied
   samples: 300                    # draws, from ...
   seed: 7                         # ... this seed (same spec, same study)

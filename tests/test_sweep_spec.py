@@ -32,7 +32,7 @@ DRAWN = {
 @pytest.mark.parametrize(
     "change, field",
     [
-        ({"methods": ["ibuvs", "pbvs"]}, "methods[1]"),
+        ({"methods": ["ibuvs", "ibvs"]}, "methods[1]"),
         ({"methods": []}, "methods"),
         ({"samples": 0}, "samples"),
         ({"samples": "many"}, "samples"),

@@ -1,0 +1,32 @@
+# Start 0282 of the domain study (models/studies/domain.yaml): a 136 deg turn about an axis near
+# the optical one with the target off centre. The straight line + geodesic of the camera (PBVS,
+# IBUVS-C's shortest plan) sweeps marks out of the image half-way (by ~90 px); the visibility
+# plan and 2.5-D VS keep them in.
+name: leaves_view_on_the_line
+camera:
+  width: 640
+  height: 480
+  focal_px: [333.527, 338.516]
+  principal_px: [317.99, 226.52]
+  supersampling: 2
+  clip_near_m: 0.02
+  clip_far_m: 6.0
+hand_eye:
+  xyz_m: [0.06214, 0.04823, -0.07232]
+  rpy_deg: [-15.7157, 14.231, 10.8556]
+desired_camera:
+  xyz_m: [0.6571, -0.3286, 1.15]
+  rpy_deg: [180.0, 0.0, 0.0]
+initial_offset:
+  xyz_mm: [3.884, 104.524, 12.204]
+  rotvec_deg: [-26.49, -45.5356, -125.619]
+target:
+  model: target.sdf
+  pose:
+    xyz_m: [0.5, 0.45, -0.55]
+    rpy_deg: [0.0, 0.0, 180.0]
+robot:
+  model: ur10e.urdf
+  base_frame: base_link
+  tool_frame: tool
+  ik_seed_deg: [114.0, -87.0, -108.0, -85.0, 88.0, 189.0]
