@@ -19,8 +19,8 @@ what they show is what the law itself does with the view.
   image line, so the view is usually kept; the price is a rotation that is not
   the geodesic.
 
-A baseline run fails when a mark leaves the image (with the scenario's
-``visibility_margin_px``) or, for 2½-D, when the law has not converged by its
+A baseline run fails when a plate mark, from which it would estimate its pose,
+leaves the image (with the scenario's ``visibility_margin_px``) or, for 2½-D, when the law has not converged by its
 time limit. The result carries the same metrics as a servo run's report (the
 camera frame's path and rotation against the optimum, the final pose error, the
 smallest margin of any mark on the way).
@@ -126,7 +126,12 @@ def two_half_d_trajectory(
 
 
 class _Outlines:
-    """Every mark's outline (rims of the dots, both ends of the edges) to test views fast."""
+    """The plate marks' outlines (their rims), to test views fast.
+
+    A calibrated baseline estimates the camera's pose from the plate's marks (PnP
+    with K), so it is lost when one of those leaves the image; the rig edges, which
+    only our H_inf needs at plan time, are not its concern.
+    """
 
     def __init__(self, target: TargetModel, X_WT: RigidTransform) -> None:
         normal_T = np.array([0.0, 0.0, 1.0])
@@ -134,10 +139,6 @@ class _Outlines:
         for mark in target.plane_marks:
             names.append(mark.name)
             chunks.append(rim_points(mark.p_TM, normal_T, mark.radius_m))
-        for edge in target.edge_marks:
-            names.append(edge.name)
-            d = edge.direction_T
-            chunks.append(np.vstack([rim_points(edge.p_TA, d, edge.radius_m), rim_points(edge.p_TB, d, edge.radius_m)]))
         self.names = names
         self.starts = np.cumsum([0] + [len(c) for c in chunks[:-1]])
         self.points_W = X_WT.multiply(np.vstack(chunks).T).T
@@ -169,7 +170,7 @@ def run_baseline(scenario: Scenario, method: str, target: TargetModel | None = N
     (None where the optimum is too short for a ratio), ``camera_path_length_m``,
     ``camera_straight_line_m``, ``final_translation_error_m``,
     ``final_rotation_error_deg``, ``min_margin_px`` (the smallest distance of any
-    mark's outline to the border on the way), ``sim_time_s``.
+    plate mark's outline to the border on the way), ``sim_time_s``.
     """
     if method not in BASELINE_METHODS:
         raise ValueError(f"method: must be one of {', '.join(BASELINE_METHODS)}, got {method!r}")
@@ -193,8 +194,8 @@ def run_baseline(scenario: Scenario, method: str, target: TargetModel | None = N
     out = [n for n, m in zip(outlines.names, margins[worst]) if m < scenario.visibility_margin_px]
     if out and failure is None:
         converged = False
-        failure = (f"left the view: {', '.join(out)} (margin {margins[worst].min():.1f} px at "
-                   f"{100.0 * worst / max(len(poses) - 1, 1):.0f} % of the way)")
+        failure = (f"left the view: {len(out)} plate mark{'s' if len(out) > 1 else ''} ({', '.join(out)}; margin "
+                   f"{margins[worst].min():.1f} px at {100.0 * worst / max(len(poses) - 1, 1):.0f} % of the way)")
     line = float(np.linalg.norm(X1.translation() - X0.translation()))
     geodesic = pose_errors(X0, X1)[1]
     length, turned = path_length_m(poses), rotation_traveled_deg(poses)

@@ -72,7 +72,7 @@ def test_pbvs_leaves_the_view_where_the_straight_line_sweeps_the_target_out_and_
     scenario = load_scenario(str(LEAVES_VIEW))
     pbvs = run_baseline(scenario, "pbvs")
     assert not pbvs["converged"] and pbvs["failure"].startswith("left the view: ")
-    assert pbvs["min_margin_px"] < -50.0  # far out, half-way (measured -93 px)
+    assert pbvs["min_margin_px"] < -20.0  # far out, half-way (measured: four marks, -41 px)
     two = run_baseline(scenario, "2.5d")
     assert two["converged"], two["failure"]
     assert two["min_margin_px"] > 3.0 and two["camera_rotation_ratio"] > 1.02

@@ -1,6 +1,6 @@
 # Start 0282 of the domain study (models/studies/domain.yaml): a 136 deg turn about an axis near
 # the optical one with the target off centre. The straight line + geodesic of the camera (PBVS,
-# IBUVS-C's shortest plan) sweeps marks out of the image half-way (by ~90 px); the visibility
+# IBUVS-C's shortest plan) sweeps four plate marks out of the image (by 41 px); the visibility
 # plan and 2.5-D VS keep them in.
 name: leaves_view_on_the_line
 camera:
