@@ -226,6 +226,14 @@ class ServoControllerConfig:
             the controller's ``period_s``. The default 0.25 s: under 0.5 px of
             noise the planned frame's path drops from 1.24-1.34 to 1.08-1.11 x its
             straight line (Case II, ideal camera).
+        noise_gain_px: the feedback gain (TRACK and SETTLE) is divided by
+            1 + (noise / noise_gain_px)^2, the noise being the detector's, which
+            the controller measures from the frames (what the arm's motion through
+            J does not explain), and kept at least a third of the gain; 0 disables
+            it. Without noise (measured ~0.003 px) the gain is unchanged; at 0.5 px
+            it is a third, and the planned frame's path under that noise drops
+            from 1.08-1.10 to 1.04-1.07 x its line (Case I/II), 1.24 to 1.17
+            (median, 8 random starts and Case I/II, ideal camera).
         null_space_gain: redundant arms (n > 6): gain (1/s) of the joint-centring
             motion added in the tool Jacobian's null space in TRACK (it moves no
             feature; SETTLE waits for the joints to rest); 0 leaves the null space alone.
@@ -238,6 +246,7 @@ class ServoControllerConfig:
     max_feature_speed_px_per_s: float = math.inf
     min_valid_points: int = 4
     error_filter_s: float = 0.25
+    noise_gain_px: float = 0.3
     null_space_gain: float = 0.5
 
     def __post_init__(self) -> None:
@@ -255,6 +264,8 @@ class ServoControllerConfig:
             raise ValueError(f"min_valid_points: must be an integer >= 4, got {self.min_valid_points}")
         if not (0.0 <= self.error_filter_s <= 5.0):
             raise ValueError(f"error_filter_s: must be in [0, 5] s, got {self.error_filter_s}")
+        if not (self.noise_gain_px >= 0.0 and math.isfinite(self.noise_gain_px)):
+            raise ValueError(f"noise_gain_px: must be finite and >= 0, got {self.noise_gain_px}")
         if not (0.0 <= self.null_space_gain <= 10.0):
             raise ValueError(f"null_space_gain: must be in [0, 10] 1/s, got {self.null_space_gain}")
 
@@ -278,12 +289,55 @@ def filter_error(previous: np.ndarray | None, error: np.ndarray, alpha: float) -
     return np.where(np.isfinite(error), out, np.nan)
 
 
+#: Time constant (s) of the controller's running measurement of the detector's noise.
+NOISE_WINDOW_S = 2.0
+
+
+def measured_noise2(previous: float, error_change: np.ndarray, predicted_change: np.ndarray, beta: float) -> float:
+    """The detector's noise variance per coordinate (px^2), updated with one control period.
+
+    Over a period the feature error changes by what the arm's measured joint motion
+    through the estimated Jacobian, minus the reference's own motion, predicts
+    (``predicted_change``), plus the difference of two frames' noise: the mean square
+    of what is left, halved, is the noise variance (a running mean, weight ``beta``;
+    the first value, previous NaN, starts it). Jacobian error adds its share while
+    the arm moves (1 % of a 1.5 px step: 1e-4 px^2).
+    """
+    d = np.asarray(error_change, dtype=float) - np.asarray(predicted_change, dtype=float)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return previous
+    value = 0.5 * float(np.mean(d**2))
+    return value if not math.isfinite(previous) else float(previous + beta * (value - previous))
+
+
+#: The noise-scheduled gain never falls below this fraction of the gain (SETTLE must still
+#: converge within its timeout: at a tenth of the gain it did not, under 0.5 px).
+MIN_NOISE_GAIN_FRACTION = 1.0 / 3.0
+
+
+def noise_scheduled_gain(gain: float, noise2: float, noise_gain_px: float) -> float:
+    """gain / (1 + noise^2 / noise_gain_px^2), at least ``MIN_NOISE_GAIN_FRACTION`` x gain.
+
+    The feedback's bandwidth falls as the detector's noise grows: what it would chase
+    is more and more noise (the feedforward keeps the arm on its plan). Unchanged
+    without a measurement (NaN) or with ``noise_gain_px`` 0.
+    """
+    if noise_gain_px <= 0.0 or not math.isfinite(noise2):
+        return gain
+    return gain * max(1.0 / (1.0 + noise2 / noise_gain_px**2), MIN_NOISE_GAIN_FRACTION)
+
+
 @dataclass(frozen=True)
 class _FilterState(Immutable):
     """The low-pass feature error of the last control period and the phase it belongs to."""
 
     phase: int = -1
     error: np.ndarray | None = None
+    raw: np.ndarray | None = None  # the unfiltered error then
+    q: np.ndarray | None = None  # the joints then
+    reference: np.ndarray | None = None  # y* then
+    noise2: float = math.nan  # the detector's noise measured so far (px^2 per coordinate)
 
 
 class ServoController(LeafSystem):
@@ -311,8 +365,8 @@ class ServoController(LeafSystem):
     for a command held over the control period, the plan's direction at the
     pace it keeps over that period, as TrajectoryGenerator gives it), ``phase`` (1) and
     ``override_velocity`` (n, the Supervisor's own motion command) and
-    ``joint_state`` ([q; v], 2n; read only for a redundant arm, whose
-    ``kinematics`` is given: in TRACK the joint-centring motion of
+    ``joint_state`` ([q; v], 2n; read for the noise measurement and, for a
+    redundant arm whose ``kinematics`` is given, in TRACK the joint-centring motion of
     :meth:`RobotKinematics.null_space_velocity` is added, which moves no feature).
 
     ``joint_velocity_command`` (n), direct feedthrough, by phase:
@@ -337,7 +391,10 @@ class ServoController(LeafSystem):
     With ``error_filter_s`` = 0 the system is stateless. Otherwise a periodic
     update (every ``period_s``) low-passes the feature error y - y* in TRACK and
     SETTLE (restarted at each phase change and after a hold) and the feedback
-    term uses it.
+    term uses it; the same update measures the detector's noise (what the error's
+    change over the period leaves once the arm's measured motion through J and the
+    reference's own motion are taken out: :func:`measured_noise2`, reading
+    ``joint_state``), and the feedback gain falls with it (``noise_gain_px``).
 
     Args:
         num_joints: n.
@@ -389,6 +446,7 @@ class ServoController(LeafSystem):
             if period_s is None or not (math.isfinite(period_s) and period_s > 0):
                 raise ValueError(f"error_filter_s > 0 needs the control period_s, got {period_s!r}")
             self._filter_alpha = float(period_s) / (self._config.error_filter_s + float(period_s))
+            self._noise_beta = float(period_s) / (NOISE_WINDOW_S + float(period_s))
             self._filter_state = self.DeclareAbstractState(AbstractValue.Make(_FilterState()))
             self.DeclarePeriodicUnrestrictedUpdateEvent(float(period_s), 0.0, self._update_filter)
         self.DeclareVectorOutputPort("joint_velocity_command", BasicVector(self._n), self._calc_command)
@@ -453,6 +511,7 @@ class ServoController(LeafSystem):
         gain = c.gain if phase is Phase.TRACK else c.effective_settle_gain
         if self._filter_state is not None:
             held = context.get_abstract_state(self._filter_state).get_value()
+            gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
             if held.phase == int(phase) and held.error is not None:
                 # The feedback acts on the filtered error; rows it has no value for keep the raw one.
                 y = np.where(np.isfinite(held.error), y_ref + held.error, y)
@@ -479,16 +538,29 @@ class ServoController(LeafSystem):
 
     def _update_filter(self, context, state) -> None:
         phase = self._read_phase(context)
+        held = context.get_abstract_state(self._filter_state).get_value()
         if phase is None or not phase.servoing or self._holding(context):
-            state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState())
+            # The filter restarts; the noise measured so far is kept.
+            state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState(noise2=held.noise2))
             return
         features = self._features_now(context)
         y = features.point_vector()
-        error = y - np.asarray(self._reference.Eval(context), dtype=float)
-        held = context.get_abstract_state(self._filter_state).get_value()
-        previous = held.error if held.phase == int(phase) else None
+        y_ref = np.asarray(self._reference.Eval(context), dtype=float)
+        error = y - y_ref
+        same = held.phase == int(phase)
+        previous = held.error if same else None
+        noise2 = held.noise2
+        q = (np.asarray(self._joint_state.Eval(context), dtype=float)[: self._n]
+             if self._joint_state.HasValue(context) else None)
+        estimate: JacobianEstimate = self._jacobian.Eval(context)
+        if same and held.raw is not None and held.q is not None and q is not None and estimate.initialized:
+            J = np.asarray(estimate.J, dtype=float)
+            if J.shape == (error.size, self._n):
+                noise2 = measured_noise2(noise2, error - held.raw, J @ (q - held.q) - (y_ref - held.reference),
+                                         self._noise_beta)
         state.get_mutable_abstract_state(self._filter_state).set_value(
-            _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha))
+            _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha), raw=error,
+                         q=None if q is None else q.copy(), reference=y_ref, noise2=noise2)
         )
 
     def _calc_command(self, context, output) -> None:

@@ -58,6 +58,8 @@ def with_singular_values(rng: np.random.Generator, s: np.ndarray, rows: int = 16
         ("max_feature_speed_px_per_s", 0.0),
         ("min_valid_points", 3),
         ("min_valid_points", 4.5),
+        ("noise_gain_px", -0.1),
+        ("noise_gain_px", math.inf),
     ],
 )
 def test_config_rejects_bad_values_naming_the_field(field, value):
@@ -394,3 +396,47 @@ def test_output_ports_and_feedthrough():
     cmd = ctrl.GetOutputPort("joint_velocity_command").get_index()
     assert not ctrl.HasDirectFeedthrough(ctrl.GetInputPort("phase").get_index(), err)
     assert ctrl.HasDirectFeedthrough(ctrl.GetInputPort("phase").get_index(), cmd)
+
+
+# --------------------------------------------------------------------------
+# The noise the controller measures, and the gain it schedules with it
+
+
+def test_measured_noise_is_the_detector_noise_whatever_the_arm_does() -> None:
+    """Frames with 0.5 px of noise while the arm moves (features change by J dq, the reference
+    by its own plan): the running measurement settles at 0.25 px^2; the motion, predicted,
+    does not count. Exact features measure zero."""
+    from uvs.systems.servo_controller import measured_noise2
+
+    rng = np.random.default_rng(11)
+    J = rng.normal(0.0, 500.0, (40, 6))
+    q, y_ref, noise = np.zeros(6), rng.uniform(0, 600, 40), rng.normal(0, 0.5, 40)
+    error = J @ q + noise - y_ref
+    n2 = n2_exact = math.nan
+    for _ in range(400):
+        dq, dref = rng.normal(0, 0.003, 6), rng.normal(0, 1.0, 40)
+        q, y_ref = q + dq, y_ref + dref
+        new_noise = rng.normal(0, 0.5, 40)
+        new_error = J @ q + new_noise - y_ref
+        n2 = measured_noise2(n2, new_error - error, J @ dq - dref, beta=0.05)
+        n2_exact = measured_noise2(n2_exact, (new_error - new_noise) - (error - noise), J @ dq - dref, beta=0.05)
+        error, noise = new_error, new_noise
+    assert n2 == pytest.approx(0.25, rel=0.25)
+    assert n2_exact < 1e-20
+    # NaN coordinates (a mark not seen) are left out; nothing seen keeps the previous value.
+    change = np.r_[np.full(4, np.nan), rng.normal(0, 0.5, 36) - rng.normal(0, 0.5, 36)]
+    assert math.isfinite(measured_noise2(math.nan, change, np.zeros(40), 0.05))
+    assert measured_noise2(0.3, np.full(40, np.nan), np.zeros(40), 0.05) == 0.3
+
+
+def test_noise_scheduled_gain_falls_with_the_noise_and_is_the_gain_without_it() -> None:
+    from uvs.systems.servo_controller import noise_scheduled_gain
+
+    assert noise_scheduled_gain(1.0, math.nan, 0.3) == 1.0
+    assert noise_scheduled_gain(1.0, 0.25, 0.0) == 1.0
+    assert noise_scheduled_gain(1.0, 0.0, 0.3) == 1.0
+    assert noise_scheduled_gain(1.0, 0.09, 0.3) == pytest.approx(0.5)
+    gains = [noise_scheduled_gain(2.0, s * s, 0.3) for s in (0.01, 0.1, 0.3, 0.4)]
+    assert gains[0] > 0.99 * 2.0 and all(a > b for a, b in zip(gains, gains[1:]))
+    # Never below a third of the gain (SETTLE must still converge).
+    assert noise_scheduled_gain(2.0, 1.0, 0.3) == pytest.approx(2.0 / 3.0)
