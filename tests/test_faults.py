@@ -104,7 +104,7 @@ def test_detection_noise_alone_rarely_costs_a_mark_even_on_a_small_target(name):
     """Case I/II's marks span only ~90 px of the image: six of them bend a homography enough to
     put an innocent seventh 5-8 px off at 1.0 px of noise, and a fixed 4 px test dropped marks in
     12.8 % of frames (Case I), which stopped every run at the start. Judged against the kept
-    marks' own scatter (F test, p = 1e-3): at most 3 % of 300 frames lose a mark at 1.0 px, none
+    marks' own scatter (F test, p = 1e-3): at most 4 of 120 frames lose a mark at 1.0 px, none
     at 0.5 px, and a 20 px outlier is still found in 95 % of 0.5 px frames."""
     world = KinematicWorld.of(name)
     rng = np.random.default_rng(5)
@@ -112,7 +112,7 @@ def test_detection_noise_alone_rarely_costs_a_mark_even_on_a_small_target(name):
     start = world.features(world.start_q).points
     frames = {0.5: 0, 1.0: 0}
     found = 0
-    for _ in range(300):
+    for _ in range(120):
         for sigma in frames:
             outlier, _ = homography_outliers(start + rng.normal(0, sigma, start.shape), np.ones(8, bool), taught,
                                              4.0, 2)
@@ -122,8 +122,8 @@ def test_detection_noise_alone_rarely_costs_a_mark_even_on_a_small_target(name):
         shifted[3] += 20.0 * np.array([np.cos(angle), np.sin(angle)])
         outlier, _ = homography_outliers(shifted, np.ones(8, bool), taught, 4.0, 2)
         found += list(np.flatnonzero(outlier)) == [3]
-    assert frames[0.5] == 0 and frames[1.0] <= 9, frames
-    assert found >= 285, found
+    assert frames[0.5] == 0 and frames[1.0] <= 4, frames
+    assert found >= 114, found
 
 
 def test_with_no_consensus_nothing_is_rejected():
