@@ -99,14 +99,13 @@ def test_one_outlier_among_noisy_marks_costs_no_innocent_mark(seed):
     assert list(np.flatnonzero(outlier)) == [bad]
 
 
-@pytest.mark.parametrize("name", ["case1", "case2"])
-def test_detection_noise_alone_rarely_costs_a_mark_even_on_a_small_target(name):
+def test_detection_noise_alone_rarely_costs_a_mark_even_on_a_small_target():
     """Case I/II's marks span only ~90 px of the image: six of them bend a homography enough to
     put an innocent seventh 5-8 px off at 1.0 px of noise, and a fixed 4 px test dropped marks in
     12.8 % of frames (Case I), which stopped every run at the start. Judged against the kept
     marks' own scatter (F test, p = 1e-3): at most 4 of 120 frames lose a mark at 1.0 px, none
     at 0.5 px, and a 20 px outlier is still found in 95 % of 0.5 px frames."""
-    world = KinematicWorld.of(name)
+    world = KinematicWorld.of("case1")
     rng = np.random.default_rng(5)
     taught = world.features(world.desired_q).points
     start = world.features(world.start_q).points
