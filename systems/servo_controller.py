@@ -293,17 +293,17 @@ def filter_error(previous: np.ndarray | None, error: np.ndarray, alpha: float) -
 NOISE_WINDOW_S = 2.0
 
 
-def measured_noise2(previous: float, error_change: np.ndarray, predicted_change: np.ndarray, beta: float) -> float:
+def measured_noise2(previous: float, feature_change: np.ndarray, predicted_change: np.ndarray, beta: float) -> float:
     """The detector's noise variance per coordinate (px^2), updated with one control period.
 
-    Over a period the feature error changes by what the arm's measured joint motion
-    through the estimated Jacobian, minus the reference's own motion, predicts
-    (``predicted_change``), plus the difference of two frames' noise: the mean square
+    Over a period the features change by what the arm's measured joint motion through
+    the estimated Jacobian predicts (``predicted_change``, J dq), plus the difference of
+    two frames' noise: the mean square
     of what is left, halved, is the noise variance (a running mean, weight ``beta``;
     the first value, previous NaN, starts it). Jacobian error adds its share while
     the arm moves (1 % of a 1.5 px step: 1e-4 px^2).
     """
-    d = np.asarray(error_change, dtype=float) - np.asarray(predicted_change, dtype=float)
+    d = np.asarray(feature_change, dtype=float) - np.asarray(predicted_change, dtype=float)
     d = d[np.isfinite(d)]
     if d.size == 0:
         return previous
@@ -334,9 +334,8 @@ class _FilterState(Immutable):
 
     phase: int = -1
     error: np.ndarray | None = None
-    raw: np.ndarray | None = None  # the unfiltered error then
+    features: np.ndarray | None = None  # y then
     q: np.ndarray | None = None  # the joints then
-    reference: np.ndarray | None = None  # y* then
     noise2: float = math.nan  # the detector's noise measured so far (px^2 per coordinate)
 
 
@@ -391,9 +390,9 @@ class ServoController(LeafSystem):
     With ``error_filter_s`` = 0 the system is stateless. Otherwise a periodic
     update (every ``period_s``) low-passes the feature error y - y* in TRACK and
     SETTLE (restarted at each phase change and after a hold) and the feedback
-    term uses it; the same update measures the detector's noise (what the error's
-    change over the period leaves once the arm's measured motion through J and the
-    reference's own motion are taken out: :func:`measured_noise2`, reading
+    term uses it; the same update measures the detector's noise (what the features'
+    change over the period leaves once the arm's measured motion through J is taken
+    out: :func:`measured_noise2`, reading
     ``joint_state``), and the feedback gain falls with it (``noise_gain_px``).
 
     Args:
@@ -553,14 +552,13 @@ class ServoController(LeafSystem):
         q = (np.asarray(self._joint_state.Eval(context), dtype=float)[: self._n]
              if self._joint_state.HasValue(context) else None)
         estimate: JacobianEstimate = self._jacobian.Eval(context)
-        if same and held.raw is not None and held.q is not None and q is not None and estimate.initialized:
+        if same and held.features is not None and held.q is not None and q is not None and estimate.initialized:
             J = np.asarray(estimate.J, dtype=float)
             if J.shape == (error.size, self._n):
-                noise2 = measured_noise2(noise2, error - held.raw, J @ (q - held.q) - (y_ref - held.reference),
-                                         self._noise_beta)
+                noise2 = measured_noise2(noise2, y - held.features, J @ (q - held.q), self._noise_beta)
         state.get_mutable_abstract_state(self._filter_state).set_value(
-            _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha), raw=error,
-                         q=None if q is None else q.copy(), reference=y_ref, noise2=noise2)
+            _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha), features=y,
+                         q=None if q is None else q.copy(), noise2=noise2)
         )
 
     def _calc_command(self, context, output) -> None:

@@ -403,24 +403,24 @@ def test_output_ports_and_feedthrough():
 
 
 def test_measured_noise_is_the_detector_noise_whatever_the_arm_does() -> None:
-    """Frames with 0.5 px of noise while the arm moves (features change by J dq, the reference
-    by its own plan): the running measurement settles at 0.25 px^2; the motion, predicted,
-    does not count. Exact features measure zero."""
+    """Frames with 0.5 px of noise while the arm moves (features change by J dq): the running
+    measurement settles at 0.25 px^2; the motion, predicted, does not count. Exact features
+    measure zero."""
     from uvs.systems.servo_controller import measured_noise2
 
     rng = np.random.default_rng(11)
     J = rng.normal(0.0, 500.0, (40, 6))
-    q, y_ref, noise = np.zeros(6), rng.uniform(0, 600, 40), rng.normal(0, 0.5, 40)
-    error = J @ q + noise - y_ref
+    q, y0, noise = np.zeros(6), rng.uniform(0, 600, 40), rng.normal(0, 0.5, 40)
+    y = y0 + J @ q + noise
     n2 = n2_exact = math.nan
     for _ in range(400):
-        dq, dref = rng.normal(0, 0.003, 6), rng.normal(0, 1.0, 40)
-        q, y_ref = q + dq, y_ref + dref
+        dq = rng.normal(0, 0.003, 6)
+        q = q + dq
         new_noise = rng.normal(0, 0.5, 40)
-        new_error = J @ q + new_noise - y_ref
-        n2 = measured_noise2(n2, new_error - error, J @ dq - dref, beta=0.05)
-        n2_exact = measured_noise2(n2_exact, (new_error - new_noise) - (error - noise), J @ dq - dref, beta=0.05)
-        error, noise = new_error, new_noise
+        new_y = y0 + J @ q + new_noise
+        n2 = measured_noise2(n2, new_y - y, J @ dq, beta=0.05)
+        n2_exact = measured_noise2(n2_exact, (new_y - new_noise) - (y - noise), J @ dq, beta=0.05)
+        y, noise = new_y, new_noise
     assert n2 == pytest.approx(0.25, rel=0.25)
     assert n2_exact < 1e-20
     # NaN coordinates (a mark not seen) are left out; nothing seen keeps the previous value.
