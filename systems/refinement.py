@@ -15,6 +15,11 @@ of the cycles' estimates of the goal, whose noise falls as 1/sqrt(k). REFINE end
 when that estimate's standard error is within ``refine_tolerance_px`` (at once
 without noise) or after ``refine_cycles``.
 
+The marks count with both coordinates, the rig edges' midpoints only across their
+lines (:func:`line_rows`): where a midpoint sits along its edge depends on the bar's
+aliased ends, several times less precise than its sides, and chasing it left the
+taught pose millimetres away in Drake's default scene.
+
 With one taught image (no frames recorded around the taught pose) the reference
 carries the detector's quantization at the taught pose itself, and a dither would
 compare the two different averages (measured: 0.8 mm off in Case I). Then REFINE
@@ -30,7 +35,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from uvs.systems.features import servo_features
+from uvs.systems.features import ImageFeatures, servo_features
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import TASK_DOF
 from uvs.systems.servo_controller import damped_pseudoinverse
@@ -73,9 +78,17 @@ class RefinePhase:
         J = np.asarray(inp.jacobian.J, dtype=float)
         ref = np.asarray(inp.refined_reference, dtype=float)
         rows &= np.isfinite(ref) & np.all(np.isfinite(J), axis=1)
+        # The edges count across their lines only (see line_rows).
+        P = line_rows(inp.features)
+        used = np.abs(P) @ (~rows).astype(float) == 0.0
+        Y = np.where(used, np.where(rows, Y, 0.0) @ P.T, np.nan)
+        J = np.where(rows[:, None], J, 0.0)
+        J, ref = P @ J, P @ np.where(rows, ref, 0.0)
+        rows = used
         y_centre, noise_px = cycle_intercept(Q, Y, J, m.q_ref)
         e = np.where(rows, y_centre - ref, 0.0)
-        rms = float(np.sqrt(np.sum(e**2) / max(rows.sum() / 2, 1)))
+        # RMS per feature: a mark's 2-D error, an edge's distance across its line.
+        rms = float(np.sqrt(np.sum(e**2) / max(_features_used(rows, inp.features.num_points), 1)))
         cycle = state.refine_cycle + 1
         step = refine_step(e[rows], noise_px, len(samples), state.refine_averaged, cfg.refine_gain,
                            cfg.refine_noise_ratio)
@@ -94,6 +107,42 @@ class RefinePhase:
                            refine_averaged=step.averaged, motion=Motion(kind="joint", q_ref=centre))
         return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(),
                        refine_averaged=step.averaged, motion=replace(m, q_ref=centre))
+
+
+def line_rows(features: ImageFeatures) -> np.ndarray:
+    """The rows REFINE compares: each mark's (u, v), each edge's distance across its line.
+
+    An edge's midpoint is a servo feature (:func:`~uvs.systems.features.servo_features`),
+    but where it sits along the edge depends on where the detector finds the bar's two
+    ends, which a rendered image gives far less precisely than the bar's side: in
+    Drake's default scene (640 x 480, no supersampling) the midpoint's error changes by
+    0.19 px RMS along the edge and 0.03 px across it when the camera moves a fraction
+    of a pixel (a mark's: 0.05 px). Near the taught pose that along-edge error is
+    what is left for REFINE to chase, so it compares the edges across their lines
+    only, with their directions in ``features``.
+
+    Args:
+        features: the detector's features (the segments give the edges' directions).
+
+    Returns:
+        (2 N_marks + N_edges, 2 (N_marks + N_edges)) matrix taking a servo-feature
+        vector (:meth:`ImageFeatures.point_vector` of ``servo_features``) to those
+        rows. An edge not seen (or of no length) gets a zero row.
+    """
+    n_p, n_s = features.num_points, features.num_segments
+    P = np.zeros((2 * n_p + n_s, 2 * (n_p + n_s)))
+    P[np.arange(2 * n_p), np.arange(2 * n_p)] = 1.0
+    d = features.segments[:, 1] - features.segments[:, 0] if n_s else np.zeros((0, 2))
+    length = np.linalg.norm(d, axis=1) if n_s else np.zeros(0)
+    ok = features.segment_valid & np.isfinite(length) & (length > 1e-9)
+    for j in np.flatnonzero(ok):
+        P[2 * n_p + j, 2 * (n_p + j):2 * (n_p + j) + 2] = (-d[j, 1] / length[j], d[j, 0] / length[j])
+    return P
+
+
+def _features_used(rows: np.ndarray, num_marks: int) -> float:
+    """Features behind the used rows of :func:`line_rows` (a mark has two, an edge one)."""
+    return float(rows[:2 * num_marks].sum() / 2 + rows[2 * num_marks:].sum())
 
 
 def cycle_intercept(Q: np.ndarray, Y: np.ndarray, J: np.ndarray, q_centre: np.ndarray) -> tuple[np.ndarray, float]:

@@ -38,5 +38,8 @@ def test_the_users_own_diagram_example_servos_to_the_taught_pose() -> None:
     plant, tool, context = scope["plant"], scope["tool"], scope["context"]
     err_m, err_rad = pose_error(scope["X_WF_goal"], tool.CalcPoseInWorld(plant.GetMyContextFromRoot(context)))
     # One taught image in Drake's default scene (no supersampling, aliased edges): measured
-    # 1.7 mm; our station's 0.5 mm needs supersampling or the frames around the taught pose.
-    assert err_m <= 3.0e-3 and np.degrees(err_rad) <= 0.15, (err_m, np.degrees(err_rad))
+    # 0.49 mm / 0.027 deg (1.7 mm while REFINE also chased where the edges end). That is the
+    # detector's limit there: its error left by one image (marks 0.04 px, edges 0.02 px across)
+    # gives 0.5-0.6 mm median, 1.1-1.2 mm at p95, through this scene's weakest pose directions
+    # (0.04 px of image change per mm); our station's supersampled images reach 0.1 mm.
+    assert err_m <= 1.2e-3 and np.degrees(err_rad) <= 0.06, (err_m, np.degrees(err_rad))

@@ -98,9 +98,9 @@ def test_user_diagram_with_own_detector_reaches_the_taught_pose(actuation: str) 
 def test_user_diagram_with_rendervtk_defaults_reaches_the_taught_pose() -> None:
     # Drake's default renderer: default lights, default pale-blue background, no
     # supersampling (aliased edges: the detector's error is 0.11 px RMS, 0.04 px in our
-    # station). With the optional frames around the taught pose REFINE stalls at ~0.045 px
-    # there: measured 0.61 mm / 0.029 deg (one taught image alone: 2.3 mm / 0.10 deg). The
-    # 0.5 mm of our station's tests is not reached in this scene: bounded at what was measured.
+    # station). With the optional frames around the taught pose: measured 0.51 mm / 0.021 deg
+    # (0.61 mm while REFINE also chased where the edges end; one taught image alone: 0.52 mm /
+    # 0.030 deg, was 2.5 mm). The detector's precision bounds it there (see test_readme).
     world = build_user_world(UR10E, "idc", "rendered")
     diagram, servo = servo_loop(world, "ibuvs-r", dither=True)
     assert servo.taught_features.point_valid.all(), "the detector must find every mark in a default scene"

@@ -324,6 +324,52 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, d
     assert dither_amplitudes == ({np.radians(config.refine_amplitude_deg)} if dithered else {0.0})
 
 
+def _ends_slid(world, q) -> ImageFeatures:
+    """The true features, with each edge's ends slid along it by up to 0.3 px, the slide
+    changing with every micro-radian of the arm: how a rendered bar's ends alias."""
+    f = world.features(q)
+    d = f.segments[:, 1] - f.segments[:, 0]
+    unit = d / np.linalg.norm(d, axis=1)[:, None]
+    slide = 0.3 * np.sin(1e5 * (np.arange(1, f.num_segments + 1)[:, None] * 0.37 * np.arange(1, 7)[None, :]) @ q)
+    return replace(f, segments=f.segments + (slide[:, None] * unit)[:, None, :])
+
+
+def test_refine_with_one_taught_image_ignores_where_the_edges_end(world, poses):
+    """An edge's midpoint slides along the edge as its aliased ends do (0.19 px RMS in Drake's
+    default scene, a mark's centre 0.05 px): REFINE compares the edges across their lines only,
+    so a taught image and a current image whose edges end elsewhere still land on the taught
+    pose (chasing the slides, 12 edges of +-0.3 px, ended 1.77 mm / 0.08 deg off: measured)."""
+    from uvs.diagrams.metrics import pose_errors
+
+    config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
+    ref = _servo_vector(_ends_slid(world, poses[1]))
+    state, q, _ = _refine_from_offset(world, poses, config, lambda q, t: _ends_slid(world, q), ref, False)
+    assert state.phase == Phase.DONE, state.reason
+    err_m, err_deg = pose_errors(world.kinematics.tool_pose(q), world.kinematics.tool_pose(poses[1]))
+    assert err_m < 0.1e-3 and err_deg < 0.005, (err_m, err_deg, state.events)
+
+
+def test_line_rows_keep_the_marks_and_the_edges_distance_across_their_lines() -> None:
+    from uvs.systems.refinement import line_rows
+
+    f = ImageFeatures(
+        points=[[10.0, 20.0], [30.0, 40.0]], point_valid=[True, True],
+        segments=[[[0.0, 0.0], [4.0, 3.0]], [[1.0, 1.0], [1.0, 1.0]], [[5.0, 5.0], [5.0, 9.0]]],
+        segment_valid=[True, True, False], segment_direction=[0, 1, 2],
+    )
+    P = line_rows(f)
+    assert P.shape == (2 * 2 + 3, 2 * (2 + 3))
+    y = np.arange(10.0)
+    np.testing.assert_array_equal(P[:4] @ y, y[:4])  # the marks as they are
+    along, across = np.array([0.8, 0.6]), np.array([-0.6, 0.8])
+    for move, expected in ((along, 0.0), (across, 1.0)):
+        dy = np.zeros(10)
+        dy[4:6] = 0.5 * move
+        np.testing.assert_allclose(P[4] @ dy, 0.5 * expected, atol=1e-15)
+    # An edge of no length, and one not seen, count for nothing.
+    np.testing.assert_array_equal(P[5:], 0.0)
+
+
 def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_good(world, poses):
     """Under Gaussian detector noise (each frame drawn anew; an exact reference, to see REFINE's
     own averaging), REFINE measures the noise from its samples and, once a cycle's error is
