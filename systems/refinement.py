@@ -15,10 +15,13 @@ of the cycles' estimates of the goal, whose noise falls as 1/sqrt(k). REFINE end
 when that estimate's standard error is within ``refine_tolerance_px`` (at once
 without noise) or after ``refine_cycles``.
 
-The marks count with both coordinates, the rig edges' midpoints only across their
-lines (:func:`line_rows`): where a midpoint sits along its edge depends on the bar's
-aliased ends, several times less precise than its sides, and chasing it left the
-taught pose millimetres away in Drake's default scene.
+Each rig edge's midpoint counts across and along its edge apart (:func:`edge_rows`),
+each kind of row weighed by the noise the cycle measures in it (:func:`kind_weights`):
+where a midpoint sits along its edge depends on the bar's aliased ends, several times
+less precise than its sides, and chasing it left the taught pose millimetres away in
+Drake's default scene; under noise that is the same in every direction all rows count.
+Holding still (one taught image, below) cannot measure how the rows alias: the
+along-edge rows are then left out.
 
 With one taught image (no frames recorded around the taught pose) the reference
 carries the detector's quantization at the taught pose itself, and a dither would
@@ -78,27 +81,34 @@ class RefinePhase:
         J = np.asarray(inp.jacobian.J, dtype=float)
         ref = np.asarray(inp.refined_reference, dtype=float)
         rows &= np.isfinite(ref) & np.all(np.isfinite(J), axis=1)
-        # The edges count across their lines only (see line_rows).
-        P = line_rows(inp.features)
-        used = np.abs(P) @ (~rows).astype(float) == 0.0
+        # Marks as they are, each edge midpoint across and along its edge (see edge_rows),
+        # weighed by how much each kind of row varies (dithered), or the along-edge rows
+        # left out (holding still, which cannot see how they alias).
+        P, kinds = edge_rows(inp.features)
+        used = (np.abs(P) @ (~rows).astype(float) == 0.0) & np.any(P != 0.0, axis=1)
+        if not self.dithered_reference:
+            used &= kinds != ALONG_EDGE
         Y = np.where(used, np.where(rows, Y, 0.0) @ P.T, np.nan)
-        J = np.where(rows[:, None], J, 0.0)
-        J, ref = P @ J, P @ np.where(rows, ref, 0.0)
+        J = P @ np.where(rows[:, None], J, 0.0)
+        ref = P @ np.where(rows, ref, 0.0)
         rows = used
         y_centre, noise_px = cycle_intercept(Q, Y, J, m.q_ref)
         e = np.where(rows, y_centre - ref, 0.0)
-        # RMS per feature: a mark's 2-D error, an edge's distance across its line.
-        rms = float(np.sqrt(np.sum(e**2) / max(_features_used(rows, inp.features.num_points), 1)))
+        # RMS per feature: a mark's 2-D error, an edge midpoint's (across and, where used, along).
+        features_used = rows[kinds == MARK].sum() / 2 + rows[kinds == ACROSS_EDGE].sum()
+        rms = float(np.sqrt(np.sum(e**2) / max(features_used, 1)))
+        # Holding still, the rows vary only by the arm's jitter, not by how they alias: equal weights.
+        weight = kind_weights(row_noise(Q, Y, J), kinds, rows) if self.dithered_reference else np.ones(len(e))
         cycle = state.refine_cycle + 1
-        step = refine_step(e[rows], noise_px, len(samples), state.refine_averaged, cfg.refine_gain,
+        step = refine_step(weight[rows] * e[rows], noise_px, len(samples), state.refine_averaged, cfg.refine_gain,
                            cfg.refine_noise_ratio)
         what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
                 f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
         state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px ({what})")
         # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
         # estimated J is noise, and inverting it would move the tool.
-        dq = (-step.gain * damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF) @ e[rows]
-              if rows.sum() >= 8 else 0.0 * Q[0])
+        dq = (-step.gain * damped_pseudoinverse(weight[rows, None] * J[rows], 0.0, 0.0, TASK_DOF)
+              @ (weight[rows] * e[rows]) if rows.sum() >= 8 else 0.0 * Q[0])
         centre = m.q_ref + dq
         done = (rms < cfg.refine_tolerance_px or step.standard_error_px < cfg.refine_tolerance_px
                 or cycle >= cfg.refine_cycles)
@@ -109,40 +119,83 @@ class RefinePhase:
                        refine_averaged=step.averaged, motion=replace(m, q_ref=centre))
 
 
-def line_rows(features: ImageFeatures) -> np.ndarray:
-    """The rows REFINE compares: each mark's (u, v), each edge's distance across its line.
+MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
+"""The kinds of :func:`edge_rows`."""
+
+NOISE_FLOOR_PX = 0.005
+"""Noise below this (px per frame) counts as this in :func:`kind_weights`: noise-free
+features (whose cycle leaves only the linear model's error) weigh the same."""
+
+
+def edge_rows(features: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
+    """REFINE's rows: each mark's (u, v), each edge midpoint across and along its edge.
 
     An edge's midpoint is a servo feature (:func:`~uvs.systems.features.servo_features`),
     but where it sits along the edge depends on where the detector finds the bar's two
-    ends, which a rendered image gives far less precisely than the bar's side: in
+    ends, which a rendered image gives far less precisely than the bar's sides: in
     Drake's default scene (640 x 480, no supersampling) the midpoint's error changes by
     0.19 px RMS along the edge and 0.03 px across it when the camera moves a fraction
-    of a pixel (a mark's: 0.05 px). Near the taught pose that along-edge error is
-    what is left for REFINE to chase, so it compares the edges across their lines
-    only, with their directions in ``features``.
+    of a pixel (a mark's: 0.05 px). So REFINE splits each midpoint into its two
+    directions and weighs each kind of row by its own noise (:func:`kind_weights`).
 
     Args:
         features: the detector's features (the segments give the edges' directions).
 
     Returns:
-        (2 N_marks + N_edges, 2 (N_marks + N_edges)) matrix taking a servo-feature
-        vector (:meth:`ImageFeatures.point_vector` of ``servo_features``) to those
-        rows. An edge not seen (or of no length) gets a zero row.
+        (P, kinds): P (2 (N_marks + N_edges), same) takes a servo-feature vector
+        (:meth:`ImageFeatures.point_vector` of ``servo_features``) to those rows, an
+        orthonormal change of axes per edge (a zero row where an edge is not seen or
+        has no length); kinds (same length) says MARK, ACROSS_EDGE or ALONG_EDGE.
     """
     n_p, n_s = features.num_points, features.num_segments
-    P = np.zeros((2 * n_p + n_s, 2 * (n_p + n_s)))
+    m = 2 * (n_p + n_s)
+    P = np.zeros((m, m))
     P[np.arange(2 * n_p), np.arange(2 * n_p)] = 1.0
-    d = features.segments[:, 1] - features.segments[:, 0] if n_s else np.zeros((0, 2))
-    length = np.linalg.norm(d, axis=1) if n_s else np.zeros(0)
-    ok = features.segment_valid & np.isfinite(length) & (length > 1e-9)
-    for j in np.flatnonzero(ok):
-        P[2 * n_p + j, 2 * (n_p + j):2 * (n_p + j) + 2] = (-d[j, 1] / length[j], d[j, 0] / length[j])
-    return P
+    kinds = np.full(m, MARK)
+    kinds[2 * n_p::2], kinds[2 * n_p + 1::2] = ACROSS_EDGE, ALONG_EDGE
+    if n_s:
+        d = features.segments[:, 1] - features.segments[:, 0]
+        length = np.linalg.norm(d, axis=1)
+        ok = features.segment_valid & np.isfinite(length) & (length > 1e-9)
+        for j in np.flatnonzero(ok):
+            u = d[j] / length[j]
+            c = 2 * (n_p + j)
+            P[c, c:c + 2] = (-u[1], u[0])
+            P[c + 1, c:c + 2] = u
+    return P, kinds
 
 
-def _features_used(rows: np.ndarray, num_marks: int) -> float:
-    """Features behind the used rows of :func:`line_rows` (a mark has two, an edge one)."""
-    return float(rows[:2 * num_marks].sum() / 2 + rows[2 * num_marks:].sum())
+def row_noise(Q: np.ndarray, Y: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Per coordinate, the RMS of what y_i = y_c + J (q_i - q_c) leaves in one cycle's
+    samples, one degree of freedom spent on the mean (NaN where a sample is not finite,
+    0 with fewer than two samples)."""
+    Q = np.asarray(Q, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    n = len(Y)
+    if n < 2:
+        return np.zeros(Y.shape[1])
+    residual = (Y - Y.mean(axis=0)) - (Q - Q.mean(axis=0)) @ np.asarray(J, dtype=float).T
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.sum(residual**2, axis=0) / (n - 1))
+
+
+def kind_weights(noise: np.ndarray, kinds: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Least-squares weights of REFINE's rows: 1 / (their kind's noise), relative to all rows'.
+
+    Each kind's noise is the RMS of its used rows' :func:`row_noise`, at least
+    NOISE_FLOOR_PX; the weights are scaled so that rows at the overall RMS noise
+    weigh 1 (equal noise: all 1, the plain least squares). Unused rows get 1.
+    """
+    noise = np.asarray(noise, dtype=float)
+    w = np.ones(len(noise))
+    ok = rows & np.isfinite(noise)
+    if not ok.any():
+        return w
+    overall = math.sqrt(float(np.mean(noise[ok] ** 2)) + NOISE_FLOOR_PX**2)
+    for kind in np.unique(kinds[ok]):
+        sel = ok & (kinds == kind)
+        w[sel] = overall / math.sqrt(float(np.mean(noise[sel] ** 2)) + NOISE_FLOOR_PX**2)
+    return w
 
 
 def cycle_intercept(Q: np.ndarray, Y: np.ndarray, J: np.ndarray, q_centre: np.ndarray) -> tuple[np.ndarray, float]:
@@ -168,14 +221,11 @@ def cycle_intercept(Q: np.ndarray, Y: np.ndarray, J: np.ndarray, q_centre: np.nd
     Q = np.asarray(Q, dtype=float)
     Y = np.asarray(Y, dtype=float)
     y_c = Y.mean(axis=0) - J @ (Q.mean(axis=0) - np.asarray(q_centre, dtype=float))
-    n = len(Y)
-    if n < 2:
+    noise = row_noise(Q, Y, J)
+    finite = np.isfinite(noise)
+    if len(Y) < 2 or not finite.any():
         return y_c, 0.0
-    residual = (Y - Y.mean(axis=0)) - (Q - Q.mean(axis=0)) @ J.T
-    finite = np.all(np.isfinite(residual), axis=0)
-    if not finite.any():
-        return y_c, 0.0
-    return y_c, float(np.sqrt(np.sum(residual[:, finite] ** 2) / ((n - 1) * finite.sum())))
+    return y_c, float(np.sqrt(np.mean(noise[finite] ** 2)))
 
 
 @dataclass(frozen=True)

@@ -98,13 +98,13 @@ def test_user_diagram_with_own_detector_reaches_the_taught_pose(actuation: str) 
 def test_user_diagram_with_rendervtk_defaults_reaches_the_taught_pose() -> None:
     # Drake's default renderer: default lights, default pale-blue background, no
     # supersampling (aliased edges: the detector's error is 0.11 px RMS, 0.04 px in our
-    # station). With the optional frames around the taught pose: measured 0.51 mm / 0.021 deg
-    # (0.61 mm while REFINE also chased where the edges end; one taught image alone: 0.52 mm /
-    # 0.030 deg, was 2.5 mm). The detector's precision bounds it there (see test_readme).
+    # station). With the optional frames around the taught pose: measured 0.29 mm / 0.013 deg
+    # (0.61 mm while REFINE weighed where the edges end like the rest; one taught image alone:
+    # 0.52 mm / 0.030 deg, was 2.5 mm, the detector's limit there: see test_readme).
     world = build_user_world(UR10E, "idc", "rendered")
     diagram, servo = servo_loop(world, "ibuvs-r", dither=True)
     assert servo.taught_features.point_valid.all(), "the detector must find every mark in a default scene"
     status, X_WF, _ = run(world, diagram, servo)
     assert status.done and status.failure is None, status.failure
     err_m, err_rad = pose_error(world.X_WF_taught, X_WF)
-    assert err_m <= 1.0e-3 and np.degrees(err_rad) <= 0.05, (err_m, np.degrees(err_rad))
+    assert err_m <= 0.5e-3 and np.degrees(err_rad) <= 0.05, (err_m, np.degrees(err_rad))

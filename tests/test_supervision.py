@@ -349,25 +349,58 @@ def test_refine_with_one_taught_image_ignores_where_the_edges_end(world, poses):
     assert err_m < 0.1e-3 and err_deg < 0.005, (err_m, err_deg, state.events)
 
 
-def test_line_rows_keep_the_marks_and_the_edges_distance_across_their_lines() -> None:
-    from uvs.systems.refinement import line_rows
+def test_dithered_refine_weighs_the_edges_ends_by_their_measured_noise(world, poses):
+    """With a dithered reference, the cycles see the along-edge rows vary (the slides change
+    with the dither) and weigh them by it: closer to the taught pose than plain least squares,
+    which averages the slides' leftovers into the pose (0.47 mm / 0.024 deg; weighed: 0.02 mm, measured)."""
+    from uvs.diagrams.metrics import pose_errors
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
+    a = np.radians(config.refine_amplitude_deg)
+    ref = np.mean([_servo_vector(_ends_slid(world, poses[1] + dither_offsets(tau, a, 6)[0]))
+                   for tau in dither_phases(16)], axis=0)
+    state, q, _ = _refine_from_offset(world, poses, config, lambda q, t: _ends_slid(world, q), ref, True)
+    assert state.phase == Phase.DONE, state.reason
+    err_m, err_deg = pose_errors(world.kinematics.tool_pose(q), world.kinematics.tool_pose(poses[1]))
+    assert err_m < 0.08e-3 and err_deg < 0.004, (err_m, err_deg, state.events)
+
+
+def test_edge_rows_split_each_edge_midpoint_across_and_along_its_edge() -> None:
+    from uvs.systems.refinement import ACROSS_EDGE, ALONG_EDGE, MARK, edge_rows
 
     f = ImageFeatures(
         points=[[10.0, 20.0], [30.0, 40.0]], point_valid=[True, True],
         segments=[[[0.0, 0.0], [4.0, 3.0]], [[1.0, 1.0], [1.0, 1.0]], [[5.0, 5.0], [5.0, 9.0]]],
         segment_valid=[True, True, False], segment_direction=[0, 1, 2],
     )
-    P = line_rows(f)
-    assert P.shape == (2 * 2 + 3, 2 * (2 + 3))
+    P, kinds = edge_rows(f)
+    assert P.shape == (10, 10)
+    assert list(kinds) == [MARK] * 4 + [ACROSS_EDGE, ALONG_EDGE] * 3
     y = np.arange(10.0)
     np.testing.assert_array_equal(P[:4] @ y, y[:4])  # the marks as they are
     along, across = np.array([0.8, 0.6]), np.array([-0.6, 0.8])
-    for move, expected in ((along, 0.0), (across, 1.0)):
+    for move, expected in ((along, (0.0, 0.5)), (across, (0.5, 0.0))):
         dy = np.zeros(10)
         dy[4:6] = 0.5 * move
-        np.testing.assert_allclose(P[4] @ dy, 0.5 * expected, atol=1e-15)
+        np.testing.assert_allclose(P[4:6] @ dy, expected, atol=1e-15)
+    np.testing.assert_allclose(P[4:6, 4:6] @ P[4:6, 4:6].T, np.eye(2), atol=1e-15)  # a rotation: norms kept
     # An edge of no length, and one not seen, count for nothing.
-    np.testing.assert_array_equal(P[5:], 0.0)
+    np.testing.assert_array_equal(P[6:], 0.0)
+
+
+def test_kind_weights_follow_each_kinds_noise_and_are_one_when_all_agree() -> None:
+    from uvs.systems.refinement import ACROSS_EDGE, ALONG_EDGE, MARK, NOISE_FLOOR_PX, kind_weights
+
+    kinds = np.array([MARK] * 4 + [ACROSS_EDGE, ALONG_EDGE] * 2)
+    rows = np.ones(8, dtype=bool)
+    np.testing.assert_allclose(kind_weights(np.full(8, 0.3), kinds, rows), 1.0, atol=1e-3)
+    np.testing.assert_allclose(kind_weights(np.zeros(8), kinds, rows), 1.0)  # noise-free: plain least squares
+    noise = np.array([0.05] * 4 + [0.03, 0.2] * 2)
+    w = kind_weights(noise, kinds, rows)
+    ratio = lambda a, b: math.sqrt(a**2 + NOISE_FLOOR_PX**2) / math.sqrt(b**2 + NOISE_FLOOR_PX**2)
+    assert w[5] / w[0] == pytest.approx(ratio(0.05, 0.2)) and w[4] / w[0] == pytest.approx(ratio(0.05, 0.03))
+    assert w[5] < w[0] < w[4]
 
 
 def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_good(world, poses):
