@@ -78,6 +78,10 @@ def settle_test(
     return at_rest and rms <= tolerance_px + allowance, rms
 
 
+SETTLE_PROGRESS = 0.8
+"""SETTLE's window error must fall below this fraction of its best so far to count as progress."""
+
+
 def _names(indices) -> str:
     return ", ".join(f"P{i}" for i in indices)
 
@@ -119,6 +123,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
     def _enter(self, state: SupervisorState, phase: Phase, t: float, **changes) -> SupervisorState:
         if phase == Phase.SETTLE:
             changes.setdefault("settle_window", ())
+            changes.setdefault("settle_best_px", math.inf)
+            changes.setdefault("settle_progress_t", math.nan)
         return replace(
             state,
             phase=phase,
@@ -476,6 +482,10 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         rms = inp.error_rms_px
         if len(window) == n:
             settled, rms = settle_test(window, cfg.converged_rms_px, cfg.rest_speed_rad_s)
+            if not math.isfinite(state.settle_best_px):  # the first window: the clock runs from SETTLE's start
+                state = replace(state, settle_best_px=rms)
+            elif rms < SETTLE_PROGRESS * state.settle_best_px:  # still converging (under noise, slowly)
+                state = replace(state, settle_best_px=rms, settle_progress_t=t)
             if settled:
                 if cfg.refine_cycles > 0 and inp.refined_reference is not None:
                     return self._enter(state, Phase.REFINE, t, motion=Motion(), refine_cycle=0, refine_samples=(),
@@ -484,10 +494,11 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
                        else "no refined reference is connected")
                 state = self._event(state, t, f"settled at {rms:.3f} px; REFINE skipped ({why})")
                 return self._enter(state, Phase.DONE, t, motion=Motion())
-        if t - state.phase_started > cfg.settle_timeout_s:
+        since = state.settle_progress_t if math.isfinite(state.settle_progress_t) else state.phase_started
+        if t - max(since, state.phase_started) > cfg.settle_timeout_s:
             return self._fail(
-                state, t, f"did not settle in {cfg.settle_timeout_s:g} s: feature error {rms:.3f} px "
-                          f"(tolerance {cfg.converged_rms_px:g} px)"
+                state, t, f"did not settle: no progress for {cfg.settle_timeout_s:g} s (feature error {rms:.3f} px, "
+                          f"tolerance {cfg.converged_rms_px:g} px, {t - state.phase_started:.1f} s in settle)"
             )
         return state
 

@@ -76,7 +76,9 @@ class SupervisorConfig:
         converged_rms_px: settle ends (done) once the RMS feature error stays
             below this for ``settle_hold_s`` with the arm at rest.
         settle_hold_s: see above.
-        settle_timeout_s: settle fails the task if it has not converged by then.
+        settle_timeout_s: settle fails the task if its window error has not fallen
+            by a fifth for this long (a servo slowed by noise still converging
+            goes on, within ``time_limit_s``).
         lost_feature_steps: consecutive control steps a feature may be missing.
         left_image_px: a lost feature last seen this close to the border has
             left the image (else it is reported lost, e.g. occluded).
@@ -251,6 +253,8 @@ class SupervisorState(Immutable):
     best_error: float = math.inf
     diverge_since: float = math.nan
     settle_window: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    settle_best_px: float = math.inf  # the smallest window error of SETTLE so far ...
+    settle_progress_t: float = math.nan  # ... and when it last fell by SETTLE_PROGRESS
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_averaged: int = 0  # REFINE cycles averaged (their error was noise), 0: none

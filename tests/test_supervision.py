@@ -224,6 +224,33 @@ def test_settle_ends_done_only_after_holding_below_tolerance(world, poses):
     assert set(durations) >= {"teach", "track", "settle", "done"}
 
 
+def test_a_settle_that_keeps_converging_goes_on_past_the_timeout(world, poses):
+    """Under noise the servo's gain falls and SETTLE converges slowly (1.0 px: from 2 px to the
+    noise over 10 s, measured): the timeout counts from the last progress (the window error a
+    fifth lower than its best), not from SETTLE's start."""
+    config = SupervisorConfig(converged_rms_px=0.05, settle_hold_s=0.5, settle_timeout_s=1.0)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    state = logic._enter(_servoing_state(logic, world, poses[1]), Phase.SETTLE, 0.0)
+    exact = world.features(poses[1])
+    t = 0.0
+    while state.phase == Phase.SETTLE and t < 20.0:
+        t += DT
+        off = 2.0 * math.exp(-t / 1.5)  # converging with a 1.5 s time constant
+        state = logic.step(state, _inputs(world, poses[1], t, error=off,
+                                          features=replace(exact, points=exact.points + off, segments=exact.segments + off)))
+    assert state.phase in (Phase.REFINE, Phase.DONE), state.reason
+    assert t > 4.0 * config.settle_timeout_s  # it took longer than the timeout, and went on
+    # An error that stays where it is fails one timeout after its last progress.
+    state = logic._enter(_servoing_state(logic, world, poses[1]), Phase.SETTLE, 0.0)
+    stuck = replace(exact, points=exact.points + 0.5, segments=exact.segments + 0.5)
+    t = 0.0
+    while state.phase == Phase.SETTLE and t < 20.0:
+        t += DT
+        state = logic.step(state, _inputs(world, poses[1], t, error=0.7, features=stuck))
+    assert state.phase == Phase.FAILED and state.reason.startswith("did not settle: no progress for 1 s"), state.reason
+    assert t < 2.0
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="^probe_step_deg: "):
         SupervisorConfig(probe_step_deg=0.0)
@@ -834,4 +861,4 @@ def test_a_hold_while_settling_does_not_count_against_the_settle_timeout(world, 
     for _ in range(25):  # ... and then runs: 1 s more without settling fails it
         t += DT
         state = logic.step(state, _inputs(world, q, t, error=3.0))
-    assert state.phase == Phase.FAILED and state.reason.startswith("did not settle in 1 s")
+    assert state.phase == Phase.FAILED and state.reason.startswith("did not settle: no progress for 1 s"), state.reason
