@@ -84,8 +84,10 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
     rendered colour image (a copy); otherwise ImageFeatures from that system (the
     ideal camera, or the noisy detector on the rendered image), averaged over
     ``num_frames`` frames taken ``period_s`` apart before time -1 s, as if the arm
-    stood still there (the noise, if any, is drawn as for those frames); identical
-    frames (no noise) cost one.
+    stood still there (the noise, if any, is drawn as for those frames; each call
+    takes the frames before the previous call's, as a camera recording pose after
+    pose would, so no two poses share a noise draw); identical frames (no noise)
+    cost one.
     """
     sim_context = simulation.diagram.CreateDefaultContext()
     # The arm held still (the kinematic arm's pose is its integrated command).
@@ -104,8 +106,12 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
     still = FeatureAveragerConfig(max_frames=max(int(num_frames), 1), still_rms_px=1e6)
     ideal = isinstance(camera_system, IdealFeatureCamera)
 
+    taken = [0]  # frames recorded so far, by earlier calls
+
     def features_at(q: np.ndarray) -> ImageFeatures:
         simulation.set_arm_positions(sim_context, q)
+        start = taken[0]
+        taken[0] += still.max_frames
         if ideal:
             camera_system.GetInputPort("X_WC").FixValue(
                 camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(sim_context)
@@ -114,7 +120,7 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
             camera_system.get_input_port().FixValue(camera_context, image_port.Eval(sim_context))
 
         def frame(k: int) -> ImageFeatures:
-            camera_context.SetTime(-1.0 - k * period_s)
+            camera_context.SetTime(-1.0 - (start + k) * period_s)
             return camera_system.GetOutputPort("features").Eval(camera_context)
 
         first = frame(0)

@@ -177,8 +177,9 @@ def test_the_station_teaches_by_averaging_teach_frames_frames(frames: int) -> No
 def test_noisy_features_still_bring_the_arm_near_the_taught_pose(noise_px: float) -> None:
     """Gaussian noise on every feature (ideal camera): the task finishes (no false failure),
     REFINE averages its cycles once their error is noise, and the arm ends near the taught
-    pose. Measured on Case II (IBUVS-C, this seed): 0.46 mm / 0.027 deg at 0.5 px, 0.77 mm /
-    0.044 deg at 1.0 px (the issue's bounds: 0.5 mm and 1 mm); path 1.04 and 1.16 x the
+    pose. Measured on Case II (IBUVS-C, this seed): 0.25 mm / 0.009 deg at 0.5 px, 0.68 mm /
+    0.029 deg at 1.0 px (the issue's bounds: 0.5 mm and 1 mm; Case I/II, both methods, 4 seeds:
+    16 / 16 and 15 / 16 within them); path 1.04 and 1.16 x the
     straight line. The error scales with the noise over the square root of the frames
     averaged (the taught ones and REFINE's); it spreads by ~2x over noise draws."""
     scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=noise_px)
