@@ -123,8 +123,8 @@ MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
 """The kinds of :func:`edge_rows`."""
 
 NOISE_FLOOR_PX = 0.005
-"""Noise below this (px per frame) counts as this in :func:`kind_weights`: noise-free
-features (whose cycle leaves only the linear model's error) weigh the same."""
+"""Added in quadrature to each kind's noise (px per frame) in :func:`kind_weights`, so
+that noise-free features (whose cycle leaves only the linear model's error) weigh alike."""
 
 
 def edge_rows(features: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
@@ -182,9 +182,10 @@ def row_noise(Q: np.ndarray, Y: np.ndarray, J: np.ndarray) -> np.ndarray:
 def kind_weights(noise: np.ndarray, kinds: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Least-squares weights of REFINE's rows: 1 / (their kind's noise), relative to all rows'.
 
-    Each kind's noise is the RMS of its used rows' :func:`row_noise`, at least
-    NOISE_FLOOR_PX; the weights are scaled so that rows at the overall RMS noise
-    weigh 1 (equal noise: all 1, the plain least squares). Unused rows get 1.
+    Each kind's noise is the RMS of its used rows' :func:`row_noise`, with
+    NOISE_FLOOR_PX added in quadrature; the weights are scaled so that rows at the
+    overall RMS noise weigh 1 (equal noise: all 1, the plain least squares). Unused
+    rows get 1.
     """
     noise = np.asarray(noise, dtype=float)
     w = np.ones(len(noise))
