@@ -124,7 +124,7 @@ MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
 
 NOISE_FLOOR_PX = 0.005
 """Added in quadrature to each kind's noise (px per frame) in :func:`kind_weights`, so
-that noise-free features (whose cycle leaves only the linear model's error) weigh alike."""
+that noise-free features (whose cycle leaves only the linear model's error) weigh nearly alike."""
 
 
 def edge_rows(features: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:

@@ -268,7 +268,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             state = replace(state, hold="", hold_since=math.nan, best_error=math.inf, diverge_since=math.nan,
                             settle_window=())
             if state.phase == Phase.SETTLE:  # the settle timeout does not count the hold
-                state = replace(state, phase_started=state.phase_started + held)
+                state = replace(state, phase_started=state.phase_started + held,
+                                settle_progress_t=state.settle_progress_t + held)
             if state.phase == Phase.TRACK and self.method != "ibuvs":
                 state = self._replan(state, t, "the plan went on while the arm held still", hold=True)
         return state

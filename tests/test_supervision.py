@@ -248,7 +248,26 @@ def test_a_settle_that_keeps_converging_goes_on_past_the_timeout(world, poses):
         t += DT
         state = logic.step(state, _inputs(world, poses[1], t, error=0.7, features=stuck))
     assert state.phase == Phase.FAILED and state.reason.startswith("did not settle: no progress for 1 s"), state.reason
-    assert t < 2.0
+    assert t <= config.settle_timeout_s + 2 * DT  # the clock ran from SETTLE's start, not the first window
+    # Progress, then a hold longer than the timeout: the hold does not count against the progress clock.
+    config = replace(config, lost_feature_steps=1, lost_hold_s=3.0)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    state = logic._enter(_servoing_state(logic, world, poses[1]), Phase.SETTLE, 0.0)
+    t = 0.0
+    for k in range(30):  # 1.5 s converging: progress at ~0.9 s and later
+        t += DT
+        off = 2.0 * math.exp(-t / 0.5)
+        state = logic.step(state, _inputs(world, poses[1], t, error=off,
+                                          features=replace(exact, points=exact.points + off, segments=exact.segments + off)))
+    assert state.phase == Phase.SETTLE and math.isfinite(state.settle_progress_t)
+    hidden = _hide(stuck, range(4))
+    for _ in range(40):  # 2 s held, twice the timeout
+        t += DT
+        state = logic.step(state, _inputs(world, poses[1], t, error=0.7, features=hidden))
+    assert state.phase == Phase.SETTLE and state.hold
+    t += DT
+    state = logic.step(state, _inputs(world, poses[1], t, error=0.7, features=stuck))
+    assert state.phase == Phase.SETTLE and not state.hold, state.reason
 
 
 def test_config_errors_name_the_field():
