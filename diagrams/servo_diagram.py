@@ -106,12 +106,13 @@ def _frames_at(simulation: ArmCameraSimulation, camera_system, num_frames: int, 
     still = FeatureAveragerConfig(max_frames=max(int(num_frames), 1), still_rms_px=1e6)
     ideal = isinstance(camera_system, IdealFeatureCamera)
 
-    taken = [0]  # frames recorded so far, by earlier calls
+    taken = 0  # frames recorded so far, by earlier calls
 
     def features_at(q: np.ndarray) -> ImageFeatures:
+        nonlocal taken
         simulation.set_arm_positions(sim_context, q)
-        start = taken[0]
-        taken[0] += still.max_frames
+        start = taken
+        taken += still.max_frames
         if ideal:
             camera_system.GetInputPort("X_WC").FixValue(
                 camera_context, simulation.diagram.GetOutputPort("X_WC").Eval(sim_context)

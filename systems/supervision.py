@@ -124,7 +124,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if phase == Phase.SETTLE:
             changes.setdefault("settle_window", ())
             changes.setdefault("settle_best_px", math.inf)
-            changes.setdefault("settle_progress_t", math.nan)
+            changes.setdefault("settle_progress_t", t)
         return replace(
             state,
             phase=phase,
@@ -495,8 +495,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
                        else "no refined reference is connected")
                 state = self._event(state, t, f"settled at {rms:.3f} px; REFINE skipped ({why})")
                 return self._enter(state, Phase.DONE, t, motion=Motion())
-        since = state.settle_progress_t if math.isfinite(state.settle_progress_t) else state.phase_started
-        if t - max(since, state.phase_started) > cfg.settle_timeout_s:
+        if t - state.settle_progress_t > cfg.settle_timeout_s:
             return self._fail(
                 state, t, f"did not settle: no progress for {cfg.settle_timeout_s:g} s (feature error {rms:.3f} px, "
                           f"tolerance {cfg.converged_rms_px:g} px, {t - state.phase_started:.1f} s in settle)"

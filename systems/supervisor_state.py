@@ -254,7 +254,7 @@ class SupervisorState(Immutable):
     diverge_since: float = math.nan
     settle_window: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     settle_best_px: float = math.inf  # the smallest window error of SETTLE so far ...
-    settle_progress_t: float = math.nan  # ... and when it last fell by SETTLE_PROGRESS
+    settle_progress_t: float = math.nan  # ... and when it last fell by SETTLE_PROGRESS (or SETTLE began)
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_averaged: int = 0  # REFINE cycles averaged (their error was noise), 0: none
