@@ -94,8 +94,12 @@ def phase_mask(phases: np.ndarray, wanted: tuple[Phase, ...]) -> np.ndarray:
 def servo_segment(phases: np.ndarray) -> np.ndarray:
     """Sample indices of the servo phases (plan, track, settle, and done/failed when they
     follow them), from the last preparation sample on, so the path starts where
-    servoing starts; the dithered refinement and what follows it are left out."""
+    servoing starts (a plan phase before a repeated probe is left out with it); the
+    dithered refinement and what follows it are left out."""
     servo = np.flatnonzero(phase_mask(phases, SERVO_PHASES))
+    prep = np.flatnonzero(phase_mask(phases, PREPARATION_PHASES))
+    if prep.size:  # a probe repeated from PLAN (under noise) is preparation, not servoing
+        servo = servo[servo > prep[-1]]
     if servo.size == 0:
         return servo
     first = servo[0]

@@ -145,6 +145,9 @@ class CalibrationPhase:
         if state.step == "wait_jacobian":
             if not getattr(inp.jacobian, "initialized", False):
                 return state
+            again = self._probe_again(state, inp)
+            if again is not None:
+                return again
             state = replace(state, step="next", step_started=t)
         if state.step == "next":
             if state.index >= len(axes):

@@ -861,8 +861,12 @@ class JacobianEstimator(LeafSystem):
         source = self._recursive_name()
         if use_model and q_ok:
             # Cheap: the fit ran in the update; here only the analytic Jacobian of the
-            # model at the present pose, at the measured pixels, with the model's depths.
-            L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4(), features.points)
+            # model at the present pose, at the model's own projections and depths. Not at
+            # the measured pixels: their noise moved J's weak directions from tick to tick
+            # (J+ of the plan's 60 px/s), and the planned frame jittered off its line
+            # (Case I/II at 0.5 px, 8 noise seeds: path 1.040 -> 1.035 x the line, median;
+            # noise-free runs unchanged, the model reprojects its samples within ~0.01 px).
+            L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4())
             J = np.where(rows[:, None], L @ J_F, J)
             row_valid = row_valid | rows
             source = "model"

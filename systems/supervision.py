@@ -349,7 +349,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
 
     def _start_probe(self, state: SupervisorState, joint: int, t: float) -> SupervisorState:
         # Out and back towards the side with room: a joint near its upper limit probes downwards.
-        amplitude = math.radians(self.config.probe_step_deg)
+        amplitude = math.radians(self.config.probe_step_deg * state.probe_scale)
         k = self.kinematics
         room_up = k.q_upper[joint] - state.q_start[joint]
         room_down = state.q_start[joint] - k.q_lower[joint]
@@ -360,6 +360,22 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             amplitude=amplitude,
         )
         return replace(state, index=joint, motion=motion, step="probe", step_started=t)
+
+    def _probe_again(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState | None:
+        """The probe repeated larger (PROBE again, the arm is back at its start) when its
+        camera model reprojects the probe's samples worse than ``probe_noise_px``
+        (detector noise), once; None otherwise."""
+        cfg = self.config
+        rms = float(getattr(inp.jacobian, "model_rms_px", math.nan))
+        if state.probe_scale != 1.0 or cfg.probe_noise_px <= 0 or not rms > cfg.probe_noise_px:
+            return None
+        scale = min(rms / cfg.probe_noise_px, cfg.probe_max_step_deg / cfg.probe_step_deg)
+        if scale <= 1.0:
+            return None
+        state = self._event(
+            state, inp.t, f"probe repeated at {cfg.probe_step_deg * scale:.1f} deg: its camera model reprojects "
+                          f"at {rms:.2f} px, above probe_noise_px {cfg.probe_noise_px:g} (detector noise)")
+        return self._start_probe(self._enter(state, Phase.PROBE, inp.t, probe_scale=scale), 0, inp.t)
 
     def _probe(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t
@@ -385,6 +401,9 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if state.step == "hold":
             if t - state.step_started < self.config.plan_hold_s - 1e-9:
                 return state
+            again = self._probe_again(state, inp) if state.plan_request == 0 else None
+            if again is not None:
+                return again
             return replace(state, step="requested", plan_request=state.plan_request + 1, step_started=t)
         if status is None:
             return self._fail(state, t, "no trajectory generator connected")

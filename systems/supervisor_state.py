@@ -25,6 +25,18 @@ class SupervisorConfig:
         time_limit_s: the task fails with "timeout" after this long.
         probe_step_deg: amplitude of each joint's out-and-back probe motion.
         probe_leg_s: duration of one joint's out-and-back motion.
+        probe_noise_px: the probe's camera model (method "model") reprojects
+            its own samples at about the detector's noise; above this RMS the
+            probe is repeated once (before calibrating or planning), its
+            amplitude scaled by RMS / ``probe_noise_px``, up to
+            ``probe_max_step_deg``: the model's weak directions (a tilt against a
+            sideways shift) are what bow the planned frame off its line under
+            noise, and a larger probe divides their error. Measured (Case I/II,
+            4 noise seeds, 0.5 px, ideal camera): planned-frame paths <= 1.05 x
+            their line on 5 -> 12-14 of 16, the frame's largest distance from its
+            line 24 -> 14 mm median. Noise-free probes reproject far below it
+            and are never repeated. 0 disables it.
+        probe_max_step_deg: the repeated probe's largest amplitude.
         calibration_axes: tool-frame axes of the pure calibration rotations
             (IBUVS-R), at least two different ones: H_r_inf - I has rank 2, so one
             rotation loses x's component along its axis (20-55 px of plan error
@@ -121,6 +133,8 @@ class SupervisorConfig:
     time_limit_s: float = 120.0
     probe_step_deg: float = 1.5
     probe_leg_s: float = 0.4
+    probe_noise_px: float = 0.25
+    probe_max_step_deg: float = 6.0
     calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     calibration_angle_deg: float = 25.0
     min_calibration_angle_deg: float = 8.0
@@ -171,6 +185,10 @@ class SupervisorConfig:
         need(self.time_limit_s > 0 and math.isfinite(self.time_limit_s), "time_limit_s", "must be positive and finite")
         need(0 < self.probe_step_deg <= 10, "probe_step_deg", "must be in (0, 10]")
         need(self.probe_leg_s > 0, "probe_leg_s", "must be positive")
+        need(self.probe_noise_px >= 0 and math.isfinite(self.probe_noise_px), "probe_noise_px",
+             "must be finite and >= 0 (0 disables it)")
+        need(self.probe_step_deg <= self.probe_max_step_deg <= 10, "probe_max_step_deg",
+             "must be in [probe_step_deg, 10]")
         axes = np.array(self.calibration_axes, dtype=float).reshape(-1, 3)
         need(len(axes) >= 1 and np.all(np.linalg.norm(axes, axis=1) > 0), "calibration_axes", "need non-zero axes")
         need(0 < self.min_calibration_angle_deg <= self.calibration_angle_deg < 90, "calibration_angle_deg",
@@ -237,6 +255,7 @@ class SupervisorState(Immutable):
     step_started: float = 0.0
     index: int = 0
     q_start: np.ndarray | None = None
+    probe_scale: float = 1.0  # the probe's amplitude over probe_step_deg (> 1: repeated under noise)
     y_start: ImageFeatures | None = None
     motion: Motion = field(default_factory=Motion)
     rotations: tuple[tuple[np.ndarray, np.ndarray], ...] = ()

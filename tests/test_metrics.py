@@ -54,3 +54,17 @@ def test_a_pure_rotation_run_reports_no_tool_path_ratio(tmp_path) -> None:
     assert r["converged"], r["failure"]
     assert r["straight_line_m"] < MIN_STRAIGHT_LINE_M and r["ee_path_ratio"] is None
     assert r["ee_path_length_m"] is not None and r["camera_path_ratio"] is not None  # the camera does translate
+
+
+def test_the_servo_segment_starts_after_the_last_preparation_phase() -> None:
+    """A plan phase before a repeated probe (under noise) is preparation: the servo path
+    starts at the last probe sample; the dithered refinement and what follows are left out."""
+    from uvs.diagrams.metrics import servo_segment
+    from uvs.systems.phase import Phase
+
+    P = [Phase.TEACH, Phase.PROBE, Phase.PROBE, Phase.PLAN, Phase.PLAN, Phase.PROBE, Phase.PROBE, Phase.PLAN,
+         Phase.TRACK, Phase.TRACK, Phase.SETTLE, Phase.REFINE, Phase.REFINE, Phase.DONE]
+    seg = servo_segment(np.array([float(int(p)) for p in P]))
+    np.testing.assert_array_equal(seg, np.arange(6, 11))  # the last probe sample, plan, track, settle
+    once = [Phase.TEACH, Phase.PROBE, Phase.PLAN, Phase.TRACK, Phase.SETTLE, Phase.DONE]
+    np.testing.assert_array_equal(servo_segment(np.array([float(int(p)) for p in once])), np.arange(1, 6))

@@ -104,6 +104,51 @@ def test_probe_moves_each_joint_out_and_back(world, poses):
     assert 6 * 0.5 <= t <= 6 * 0.5 + 1.0  # six legs, then the return to rest
 
 
+@dataclass(frozen=True)
+class ModelRmsJacobian(TrueJacobian):
+    """A JacobianEstimate whose camera model reprojects the probe's samples at ``model_rms_px``."""
+
+    model_rms_px: float = math.nan
+
+
+@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+@pytest.mark.parametrize("rms_px, scale", [(0.01, 1.0), (0.6, 0.6 / 0.25), (3.0, 6.0 / 1.5)])
+def test_a_probe_whose_model_reprojects_at_the_detector_noise_is_repeated_larger_once(world, poses, method, rms_px,
+                                                                                     scale):
+    """Under detector noise (the probe's camera model reprojects at 0.6 px, 3 px) the probe is
+    repeated before calibrating or planning, rms / probe_noise_px (0.25 px) times larger up to
+    probe_max_step_deg (6 deg), once, from the start; a noise-free probe (0.01 px) goes on."""
+    config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.3)
+    assert config.probe_noise_px == 0.25 and config.probe_max_step_deg == 6.0  # the product defaults
+    logic = SupervisorLogic(method, world.kinematics, config, DT)
+    q0 = poses[0].copy()
+    jac = ModelRmsJacobian(world.image_jacobian(q0), model_rms_px=rms_px)
+
+    def servoing_next(s):  # IBUVS-C asks for its plan, IBUVS-R starts its first calibration rotation
+        return s.phase == Phase.FAILED or s.plan_request >= 1 or (s.phase == Phase.CALIBRATE and s.step != "wait_jacobian")
+
+    state, q, t, trace = _run_until(logic, logic.initial_state(), world, q0, 0.0, servoing_next, jac=jac)
+    assert state.phase != Phase.FAILED, state.reason
+    probes = [name for name, _ in state.history if name == "probe"]
+    assert len(probes) == (1 if scale == 1.0 else 2)
+    qs = np.array([x[2] for x in trace])
+    np.testing.assert_allclose(np.max(np.abs(qs - q0), axis=0), np.radians(1.5 * scale), rtol=0.1)
+    repeated = [e for e in state.events if "probe repeated" in e]
+    if scale == 1.0:
+        assert not repeated
+    else:
+        assert len(repeated) == 1 and f"{1.5 * scale:.1f} deg" in repeated[0] and f"{rms_px:.2f} px" in repeated[0]
+        assert state.probe_scale == pytest.approx(scale)
+    np.testing.assert_allclose(q, q0, atol=1e-3)  # the servo starts from where it started
+
+
+def test_config_rejects_a_probe_cap_below_the_probe_step() -> None:
+    with pytest.raises(ValueError, match="probe_max_step_deg"):
+        SupervisorConfig(probe_step_deg=2.0, probe_max_step_deg=1.0)
+    with pytest.raises(ValueError, match="probe_noise_px"):
+        SupervisorConfig(probe_noise_px=-1.0)
+
+
 def test_a_joint_near_its_upper_limit_probes_downwards_and_stays_within_its_limits(world, poses):
     """Defect: probes always went up, into a limit 0.5 deg away (the motion pinned there)."""
     import copy
