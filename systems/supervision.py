@@ -413,7 +413,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if status.plan_id >= 1:
                 kind = getattr(status, "kind", "")
                 if kind:
-                    detail = (f"visibility (retreat {status.retreat:.2f} of the depth; predicted margin "
+                    detail = (f"visibility (rotation lag {getattr(status, 'rotation_lag', 0.0):+.2f}, "
+                              f"retreat {status.retreat:.2f} of the depth; predicted margin "
                               f"{status.view_margin_px:.0f} px, the shortest path's {status.shortest_margin_px:.0f} px)"
                               if kind == "visibility" else f"shortest (predicted margin {status.view_margin_px:.0f} px)")
                     state = self._event(state, t, f"plan {status.plan_id}: {detail}")

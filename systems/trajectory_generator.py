@@ -21,6 +21,7 @@ from .features import ImageFeatures, empty_features
 from .vision_geometry import (
     DEFAULT_MAX_ROTATION_DEG,
     ImageTrajectoryPlan,
+    VISIBILITY_LAGS,
     VISIBILITY_RETREATS,
     make_visible_trajectory_plan,
     max_image_speed,
@@ -76,9 +77,12 @@ class TrajectoryGeneratorConfig:
         time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
         max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
         keep_in_view_px: every planned point keeps this far inside the image;
-            when the shortest path (the paper's) does not, the plan is the
-            shortest detour that does (the planned frame backs away along its
-            optical axis while it turns; ``make_visible_trajectory_plan``).
+            when the shortest path (the paper's) does not, the plan keeps its
+            straight line and geodesic but times the rotation against the
+            translation otherwise (the frame turns later or earlier on its way),
+            and only when no such timing keeps the view, the least detour that
+            does (the planned frame backs away along its optical axis while it
+            turns; ``make_visible_trajectory_plan``).
         visibility: False plans the shortest path always (the paper's method).
         velocity: what ``reference_velocity`` gives. "period" (default): the
             plan's direction now, dy*/ds at s(t), at the pace the plan keeps over
@@ -180,6 +184,9 @@ class PlanStatus:
         kind: "shortest" (the paper's path) or "visibility" (the detour that
             keeps the features in view); "" before the first plan.
         retreat: the visibility plan's retreat (fraction of the depth; 0 shortest).
+        rotation_lag: the visibility plan's timing of the rotation against the
+            translation along the same line and geodesic (0: in step; > 0 the
+            rotation lags, < 0 the translation; ``plan_timing``).
         view_margin_px: the current plan's predicted smallest distance of a
             point from the border (NaN before).
         shortest_margin_px: the shortest path's (negative: it left the view).
@@ -199,6 +206,7 @@ class PlanStatus:
     rotation_angle_deg: float
     kind: str = ""
     retreat: float = 0.0
+    rotation_lag: float = 0.0
     view_margin_px: float = math.nan
     shortest_margin_px: float = math.nan
 
@@ -412,6 +420,7 @@ class TrajectoryGenerator(LeafSystem):
             image_size=desired.image_size,
             margin_px=c.keep_in_view_px,
             retreats=() if not c.visibility else VISIBILITY_RETREATS,
+            lags=() if not c.visibility else VISIBILITY_LAGS,
             max_rotation_deg=c.max_rotation_deg,
             **off,
         )
@@ -511,6 +520,7 @@ class TrajectoryGenerator(LeafSystem):
             rotation_angle_deg=st.plan.rotation_angle_deg if has else math.nan,
             kind=st.kind,
             retreat=st.plan.retreat if has else 0.0,
+            rotation_lag=st.plan.rotation_lag if has else 0.0,
             view_margin_px=st.view_margin_px,
             shortest_margin_px=st.shortest_margin_px,
         )

@@ -785,6 +785,40 @@ def infinite_homography_power(
 # Trajectory plans (eq. 12 and eq. 20).
 
 
+def _smooth_window(s: np.ndarray, start: float, end: float) -> tuple[np.ndarray, np.ndarray]:
+    """0 before ``start``, 1 after ``end``, 3x^2 - 2x^3 between (x the fraction of the
+    window), and its derivative in s."""
+    width = end - start
+    x = np.clip((s - start) / width, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x), 6.0 * x * (1.0 - x) / width
+
+
+def plan_timing(s: np.ndarray, rotation_lag: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(u, du/ds, v, dv/ds): how far along its straight line (u) and along its geodesic
+    (v) the planned frame is at path parameter s in [0, 1].
+
+    ``rotation_lag`` 0 keeps them in step, u = v = s (the paper's plan). A lag L > 0
+    holds the rotation back: with h = |L| / 2, the translation runs over s in [0, 1 - h]
+    and the rotation over [h, 1], each as a smooth step (3x^2 - 2x^3); L < 0 holds the
+    translation back the same way. Near |L| = 1 the two run one after the other (the
+    frame travels its line, then turns; or turns, then travels). Both ends are
+    unchanged, and so are the line and the geodesic: only which orientation goes with
+    which point of the line changes, so the path and rotation ratios stay those of the
+    shortest motion. The derivatives stay below 3 / (2 (1 - h)) <= 3, so a retimed plan
+    takes at most about three times the shortest plan's duration.
+    """
+    s = np.asarray(s, dtype=float)
+    if rotation_lag == 0.0:
+        ones = np.ones_like(s)
+        return s, ones, s, ones
+    h = abs(rotation_lag) / 2.0
+    lead, dlead = _smooth_window(s, 0.0, 1.0 - h)
+    lag, dlag = _smooth_window(s, h, 1.0)
+    if rotation_lag > 0:
+        return lead, dlead, lag, dlag
+    return lag, dlag, lead, dlead
+
+
 @dataclass(frozen=True, eq=False)
 class ImageTrajectoryPlan:
     """A frozen image-space plan, cheap to evaluate at any s in [0, 1].
@@ -803,6 +837,8 @@ class ImageTrajectoryPlan:
         retreat: the planned frame's retreat along the optical axis at mid-path,
             as a fraction of the points' depth at the taught pose (0: the
             shortest path; see ``make_trajectory_plan``).
+        rotation_lag: how the rotation is timed against the translation (0: in
+            step, the paper's; see ``make_trajectory_plan``).
     """
 
     frame: str
@@ -819,6 +855,7 @@ class ImageTrajectoryPlan:
     _Wc: np.ndarray | None = field(repr=False)  # V^-1 c (complex)
     _r: np.ndarray | None = field(default=None, repr=False)  # (3, N) retreat term, sin(pi s) r
     retreat: float = 0.0
+    rotation_lag: float = 0.0
 
     @property
     def num_points(self) -> int:
@@ -827,21 +864,23 @@ class ImageTrajectoryPlan:
     # Homogeneous q(s) and q'(s), shapes (S, 3, N).
     def _q(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pp = self._power
+        u, du, v, dv = plan_timing(s, self.rotation_lag)
         if pp.V is not None:
-            e = np.exp(-s[:, None] * pp.log_lambda[None, :])  # (S, 3)
-            z = self._Wb[None] + s[:, None, None] * self._Wc[None]  # (S, 3, N)
+            e = np.exp(-v[:, None] * pp.log_lambda[None, :])  # (S, 3)
+            z = self._Wb[None] + u[:, None, None] * self._Wc[None]  # (S, 3, N)
             ez = e[:, :, None] * z
             q = np.real(np.einsum("ij,sjn->sin", pp.V, ez)) - self._xT[None]
-            dz = e[:, :, None] * (self._Wc[None] - pp.log_lambda[None, :, None] * z)
+            dz = e[:, :, None] * (du[:, None, None] * self._Wc[None]
+                                  - dv[:, None, None] * pp.log_lambda[None, :, None] * z)
             dq = np.real(np.einsum("ij,sjn->sin", pp.V, dz))
             return self._with_retreat(s, q, dq)
         q = np.empty((s.size, 3, self.num_points))
         dq = np.empty_like(q)
-        for k, sk in enumerate(s):
-            M = scipy.linalg.expm(-sk * pp.L)
-            bc = self._b + sk * self._c
+        for k in range(s.size):
+            M = scipy.linalg.expm(-v[k] * pp.L)
+            bc = self._b + u[k] * self._c
             q[k] = M @ bc - self._xT
-            dq[k] = M @ (self._c - pp.L @ bc)
+            dq[k] = M @ (du[k] * self._c - dv[k] * (pp.L @ bc))
         return self._with_retreat(s, q, dq)
 
     def _with_retreat(self, s: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -909,8 +948,9 @@ class ImageTrajectoryPlan:
             p, dp = self._pixels(q, dq)
             out_p, out_dp = p[0].T, dp[0].T
         else:
-            e = np.exp(-s * pp.log_lambda)
-            z = self._Wb + s * self._Wc
+            u, du, v, dv = (float(a[0]) for a in plan_timing(np.array([s]), self.rotation_lag))
+            e = np.exp(-v * pp.log_lambda)
+            z = self._Wb + u * self._Wc
             q = (pp.V @ (e[:, None] * z)).real - self._xT
             if self._r is not None:
                 q = q + math.sin(math.pi * s) * self._r
@@ -919,7 +959,7 @@ class ImageTrajectoryPlan:
                 out_p = p.T
                 out_dp = None
                 if derivative:
-                    dq = (pp.V @ (e[:, None] * (self._Wc - pp.log_lambda[:, None] * z))).real
+                    dq = (pp.V @ (e[:, None] * (du * self._Wc - dv * pp.log_lambda[:, None] * z))).real
                     if self._r is not None:
                         dq = dq + math.pi * math.cos(math.pi * s) * self._r
                     out_dp = ((dq[:2] - p * dq[2]) / q[2]).T
@@ -972,6 +1012,7 @@ def make_trajectory_plan(
     p_current_off_plane: ArrayLike | None = None,
     retreat: float = 0.0,
     principal_guess: ArrayLike | None = None,
+    rotation_lag: float = 0.0,
 ) -> ImageTrajectoryPlan:
     """Freeze an image-space plan: eq. 12 (``x`` None) or eq. 20 (``x`` given).
 
@@ -1006,6 +1047,12 @@ def make_trajectory_plan(
             ``principal_guess`` (e.g. the image centre; only the shape of the
             detour depends on it, not its ends).
         principal_guess: (2,) pixel, required with a retreat.
+        rotation_lag: beyond the paper, for visibility: in (-1, 1), how the
+            rotation is timed against the translation along the same line and
+            geodesic (``plan_timing``; 0: in step). The image of a frame at u
+            along its line and v along its geodesic is
+            ``P ~ H_inf^-v [((1-u) H + u H_inf) P1 + (u (H_inf - I) - (H_inf^v - I)) x] ``
+            (eq. 12 / 20 with the two parameters apart).
 
     Raises:
         ValueError: non-finite or degenerate H / H_inf, bad shapes, no points,
@@ -1026,6 +1073,8 @@ def make_trajectory_plan(
         xx = _as_float_array(x, "x")
         if xx.shape != (n, 3):
             raise ValueError(f"x must have shape ({n}, 3) (one vector per point), got {xx.shape}")
+    if not (math.isfinite(rotation_lag) and -1.0 < rotation_lag < 1.0):
+        raise ValueError(f"rotation_lag must lie in (-1, 1), got {rotation_lag}")
     pp = _PrincipalPower.of(A, max_rotation_deg)
     P1 = _homogeneous(p1).T  # (3, N)
     xT = xx.T.copy()
@@ -1092,6 +1141,7 @@ def make_trajectory_plan(
         _Wc=Wc,
         _r=r,
         retreat=float(retreat),
+        rotation_lag=float(rotation_lag),
     )
     for arr in (plan.H, plan.H_inf, plan.p_desired, plan.x, b, c, xT):
         arr.setflags(write=False)
@@ -1112,6 +1162,10 @@ def make_trajectory_plan(
 #: the smallest that keeps the margin is then refined by bisection.
 VISIBILITY_RETREATS = (0.01, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0)
 
+#: Rotation lags tried first when the shortest plan leaves the view (``plan_timing``):
+#: the same line and geodesic, the rotation held back (> 0) or the translation (< 0).
+VISIBILITY_LAGS = (0.2, -0.2, 0.4, -0.4, 0.6, -0.6, 0.8, -0.8, 0.9, -0.9, 0.99, -0.99)
+
 
 def plan_view_margin(plan: ImageTrajectoryPlan, image_size: tuple[int, int], num_samples: int = 65) -> float:
     """The smallest distance in px of any planned point from the image border over s in
@@ -1127,7 +1181,7 @@ class VisiblePlan:
     """A plan and why it was chosen (see ``make_visible_trajectory_plan``)."""
 
     plan: ImageTrajectoryPlan
-    kind: str  # "shortest" | "visibility"
+    kind: str  # "shortest" | "visibility" (its plan.rotation_lag and plan.retreat say how)
     margin_px: float  # its predicted smallest distance from the border
     shortest_margin_px: float  # the shortest path's (negative: it leaves the view)
 
@@ -1141,14 +1195,23 @@ def make_visible_trajectory_plan(
     image_size: tuple[int, int],
     margin_px: float,
     retreats: tuple[float, ...] = VISIBILITY_RETREATS,
+    lags: tuple[float, ...] = VISIBILITY_LAGS,
     **kwargs,
 ) -> VisiblePlan:
     """The shortest plan when it keeps every point ``margin_px`` inside the image,
-    otherwise the shortest detour that does: the same straight line and geodesic,
-    with the planned frame backing away along its optical axis on the way (the
-    smallest of ``retreats`` that keeps the margin; ``make_trajectory_plan``'s
-    ``retreat``, the principal point guessed at the image centre). When none
-    keeps it, the plan with the largest margin (the caller may refuse it).
+    otherwise one that does, as short as possible:
+
+    1. the same straight line and geodesic, retimed (``make_trajectory_plan``'s
+       ``rotation_lag``: the frame turns later or earlier along its line, which moves
+       where the target appears on the way while the path and the rotation stay the
+       shortest): the smallest |lag| of ``lags`` that keeps ``margin_px``;
+    2. else a detour: the planned frame backs away along its optical axis on the way
+       (the smallest of ``retreats`` that keeps the margin, refined by bisection;
+       ``make_trajectory_plan``'s ``retreat``, the principal point guessed at the
+       image centre), in step or timed with the lag that came closest, whichever
+       needs the smaller retreat.
+
+    When none keeps it, the plan with the largest margin (the caller may refuse it).
 
     A point that starts nearer the border than ``margin_px`` (a re-plan while
     tracking, from an image where a feature drifted outwards) asks for no more
@@ -1168,31 +1231,52 @@ def make_visible_trajectory_plan(
     centre = (image_size[0] / 2.0, image_size[1] / 2.0)
     best = VisiblePlan(shortest, "shortest", m0, m0)
 
-    def attempt(retreat: float) -> VisiblePlan | None:
+    def attempt(retreat: float, lag: float) -> VisiblePlan | None:
         try:
-            plan = make_trajectory_plan(H, H_inf, p_desired, x, retreat=retreat, principal_guess=centre, **kwargs)
+            plan = make_trajectory_plan(H, H_inf, p_desired, x, retreat=retreat, principal_guess=centre,
+                                        rotation_lag=lag, **kwargs)
         except ValueError:
             return None
         return VisiblePlan(plan, "visibility", plan_view_margin(plan, image_size), m0)
 
-    low = 0.0
-    for retreat in retreats:
-        found = attempt(retreat)
-        if found is None:
-            continue
-        if found.margin_px > best.margin_px:
-            best = found
-        if found.margin_px >= margin_px:
-            high = retreat
-            for _ in range(6):  # the smallest retreat that keeps the margin, to 1/64 of the step
-                mid = (low + high) / 2.0
-                trial = attempt(mid)
-                if trial is not None and trial.margin_px >= margin_px:
-                    high, found = mid, trial
-                else:
-                    low = mid
-            return found
-        low = retreat
+    retimed = [p for p in (attempt(0.0, lag) for lag in sorted(lags, key=abs)) if p is not None]
+    keeping = [p for p in retimed if p.margin_px >= margin_px]
+    if keeping:  # the least retiming that keeps the margin (of two at one |lag|, the larger margin)
+        least = abs(keeping[0].plan.rotation_lag)
+        return max((p for p in keeping if abs(p.plan.rotation_lag) == least), key=lambda p: p.margin_px)
+    for p in retimed:
+        if p.margin_px > best.margin_px:
+            best = p
+
+    def least_retreat(lag: float) -> VisiblePlan | None:
+        low = 0.0
+        for retreat in retreats:
+            found = attempt(retreat, lag)
+            if found is None:
+                low = retreat
+                continue
+            if found.margin_px >= margin_px:
+                high = retreat
+                for _ in range(6):  # the smallest retreat that keeps the margin, to 1/64 of the step
+                    mid = (low + high) / 2.0
+                    trial = attempt(mid, lag)
+                    if trial is not None and trial.margin_px >= margin_px:
+                        high, found = mid, trial
+                    else:
+                        low = mid
+                return found
+            low = retreat
+        return None
+
+    # The detour in step, and timed with the lag that came closest: the smaller retreat.
+    detours = [d for d in {lag: least_retreat(lag) for lag in (0.0, best.plan.rotation_lag)}.values() if d is not None]
+    if detours:
+        return min(detours, key=lambda d: d.plan.retreat)
+    for retreat in retreats[-1:]:  # none keeps it: the plan with the largest margin
+        for lag in (0.0, best.plan.rotation_lag):
+            found = attempt(retreat, lag)
+            if found is not None and found.margin_px > best.margin_px:
+                best = found
     return best
 
 

@@ -917,6 +917,57 @@ def test_a_retreat_plan_is_the_image_of_the_camera_backing_away_along_its_axis(c
     np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
 
 
+def _retimed_path(X0: syn.Pose, X1: syn.Pose, s: np.ndarray, lag: float) -> list[syn.Pose]:
+    """The frame u(s) along its straight line and v(s) along its geodesic (ground truth)."""
+    u, _, v, _ = vg.plan_timing(s, lag)
+    w = Rotation.from_matrix(X0.R.T @ X1.R).as_rotvec()
+    return [syn.Pose(X0.R @ syn.rot(float(vi) * w), (1 - ui) * X0.p + ui * X1.p) for ui, vi in zip(u, v)]
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.3, -0.5, 0.99, -0.99])
+def test_plan_timing_keeps_the_ends_and_holds_back_the_lagging_motion(lag: float) -> None:
+    """u and v run from 0 to 1, monotone, derivatives bounded by 3 and equal to the
+    numerical ones; a positive lag keeps the rotation behind the translation all the way."""
+    s = np.linspace(0.0, 1.0, 2001)
+    u, du, v, dv = vg.plan_timing(s, lag)
+    for w, dw in ((u, du), (v, dv)):
+        assert w[0] == 0.0 and w[-1] == pytest.approx(1.0, abs=1e-12)
+        assert np.all(np.diff(w) >= -1e-15) and np.all(dw >= 0) and dw.max() <= 3.0
+        np.testing.assert_allclose(np.gradient(w, s)[5:-5], dw[5:-5], atol=5e-3)  # (one sample at a window edge)
+    if lag == 0.0:
+        np.testing.assert_array_equal(u, s) and np.testing.assert_array_equal(v, s)
+    else:
+        behind, ahead = (v, u) if lag > 0 else (u, v)
+        assert np.all(behind <= ahead + 1e-15) and np.max(ahead - behind) > 0.2 * abs(lag)
+
+
+@pytest.mark.parametrize("lag", [0.6, -0.6, 0.99])
+@pytest.mark.parametrize("case", LARGE[:2] + CASES[:3], ids=lambda c: f"{c.angle_deg:.0f}deg")
+def test_a_retimed_plan_is_the_image_of_the_same_line_and_geodesic_out_of_step(case: syn.Case, lag: float) -> None:
+    """rotation_lag L: the planned pixels are the projections from the frame u(s) along the
+    very straight line and v(s) along the very geodesic of the shortest plan (``plan_timing``;
+    L > 0: the rotation lags, L < 0: the translation), camera frame and tool frame."""
+    H, H_inf, v0, v1 = estimate(case)
+    x = vg.estimate_hand_eye_term(H, calibration(case, v0, AXES_2), v1.points)
+    camera = vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=lag)
+    truth = [syn.project(case.scene.K, X, case.scene.plane_W)[0] for X in _retimed_path(case.X_WC0, case.X_WC1, S, lag)]
+    assert np.abs(camera.evaluate(S) - np.array(truth)).max() <= 1e-6
+    tool = vg.make_trajectory_plan(H, H_inf, v1.points, x, rotation_lag=lag)
+    truth = [syn.project(case.scene.K, X @ case.scene.X_FC, case.scene.plane_W)[0]
+             for X in _retimed_path(case.X_WF0, case.X_WF1, S, lag)]
+    assert np.abs(tool.evaluate(S) - np.array(truth)).max() <= 1e-6
+    assert tool.rotation_lag == lag and tool.rotation_angle_deg == pytest.approx(
+        vg.make_trajectory_plan(H, H_inf, v1.points, x).rotation_angle_deg)
+    for plan in (camera, tool):  # the fast path and the analytic derivative agree with the vectorised ones
+        np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
+        h = 1e-6
+        numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
+        np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(plan.derivative(0.37)[0], plan.derivative_at(0.37), rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="rotation_lag"):
+        vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=1.0)
+
+
 def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_detour_otherwise() -> None:
     case = LARGE[1]  # 150 deg
     H, H_inf, v0, v1 = estimate(case)
@@ -924,17 +975,35 @@ def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_de
     shortest = vg.make_trajectory_plan(H, H_inf, v1.points)
     m0 = vg.plan_view_margin(shortest, size)
     easy = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=m0 - 1.0)
-    assert easy.kind == "shortest" and easy.plan.retreat == 0.0
+    assert easy.kind == "shortest" and easy.plan.retreat == 0.0 and easy.plan.rotation_lag == 0.0
     needed = m0 + 15.0  # the shortest path misses this margin by 15 px
-    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed)
-    assert chosen.kind == "visibility" and chosen.margin_px >= needed and chosen.shortest_margin_px == m0
+    # First the same line and geodesic, retimed: the least lag that keeps the margin, no detour.
+    retimed = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed)
+    assert retimed.kind == "visibility" and retimed.margin_px >= needed and retimed.shortest_margin_px == m0
+    assert retimed.plan.retreat == 0.0 and retimed.plan.rotation_lag in vg.VISIBILITY_LAGS
+    margins = {lag: vg.plan_view_margin(vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=lag), size)
+               for lag in vg.VISIBILITY_LAGS}
+    least = abs(retimed.plan.rotation_lag)  # the least retiming that keeps the margin
+    assert margins[retimed.plan.rotation_lag] == pytest.approx(retimed.margin_px) and retimed.margin_px >= needed
+    assert all(m < needed for lag, m in margins.items() if abs(lag) < least)
+    # Without lags: the least retreat that keeps the margin (to the bisection's resolution).
+    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, lags=())
+    assert chosen.kind == "visibility" and chosen.margin_px >= needed and chosen.plan.retreat > 0
     assert chosen.plan.rotation_angle_deg == pytest.approx(shortest.rotation_angle_deg)  # still the geodesic
-    np.testing.assert_allclose(chosen.plan.evaluate(0.0)[0], v0.points, atol=1e-7)
-    np.testing.assert_allclose(chosen.plan.evaluate(1.0)[0], v1.points, atol=1e-9)
-    # The least retreat that does (to the bisection's resolution): 10 % less does not.
+    for plan in (retimed.plan, chosen.plan):
+        np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
+        np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
     less = vg.make_trajectory_plan(H, H_inf, v1.points, retreat=0.9 * chosen.plan.retreat, principal_guess=(320, 240))
-    assert vg.plan_view_margin(less, size) < needed
-    none = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, retreats=())
+    assert vg.plan_view_margin(less, size) < needed  # 10 % less does not keep it
+    # Beyond what any lag gives, a retreat, in step or timed with the closest lag: never more than without lags.
+    m_start = vg.plan_view_margin(shortest, size, num_samples=1)  # no plan asks for more than the start has
+    assert m_start > max(margins.values())
+    hard = (max(margins.values()) + m_start) / 2.0
+    both = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=hard)
+    alone = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=hard, lags=())
+    assert both.margin_px >= hard and 0 < both.plan.retreat <= alone.plan.retreat
+    none = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, retreats=(),
+                                           lags=())
     assert none.kind == "shortest" and none.margin_px == m0
 
 
