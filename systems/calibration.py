@@ -1,7 +1,7 @@
 """CALIBRATE (IBUVS-R): the pure tool rotations for the hand-eye term of eq. 20, and that term.
 
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
-``_event``, ``_fail``, ``_enter`` and ``_arrived``). For each configured tool axis
+``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_probe_again`` and ``period_s``). For each configured tool axis
 the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
 edge in view (predicted from the estimated Jacobian) and every joint inside its
 limits (the rotation's joint path, from the arm's kinematics) is made, about another
@@ -144,6 +144,10 @@ class CalibrationPhase:
         axes = np.array(cfg.calibration_axes, dtype=float).reshape(-1, 3)
         if state.step == "wait_jacobian":
             if not getattr(inp.jacobian, "initialized", False):
+                return state
+            if state.probe_scale != 1.0 and t - state.phase_started < 1.5 * self.period_s:
+                # After a repeated probe the estimator is still initialised from the first one:
+                # its fit to the new probe shows two ticks after the probe ends.
                 return state
             again = self._probe_again(state, inp)
             if again is not None:

@@ -169,9 +169,11 @@ class CameraModel(Immutable):
     def tool_jacobian(self, X_WF: np.ndarray, uv_measured: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """L (2N, 6) w.r.t. the tool's body twist at X_WF, and its usable rows.
 
-        Evaluated at the measured pixels where they are finite (the current
-        bearing is known better from the image than from the model) with the
-        model's depths; at the model's own projections elsewhere.
+        Evaluated at ``uv_measured`` where it is finite (e.g. points the model
+        does not hold fixed, whose bearing the image knows better) with the
+        model's depths; at the model's own projections elsewhere (for fixed
+        points under detector noise the better choice: noisy pixels move J's
+        weak directions from frame to frame).
         """
         uv_model, z = self.project(X_WF)
         uv = uv_model

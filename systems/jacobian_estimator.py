@@ -514,7 +514,9 @@ class JacobianEstimator(LeafSystem):
     Output ``jacobian`` (JacobianEstimate), computed from the state and the
     present ``joint_state`` (tool space) and ``features`` (the rows valid now,
     for the singular values; method "model": the pixels the model's
-    Jacobian is evaluated at); it does not depend on ``phase``. Before
+    Jacobian is evaluated at for the rig edges' midpoints, which are no fixed
+    points; the rigid marks' rows are at the model's own projections, which
+    detector noise does not move); it does not depend on ``phase``. Before
     initialisation J is zero and ``initialized`` False.
 
     The estimate lives in the Context (an immutable dataclass replaced at each
@@ -861,12 +863,17 @@ class JacobianEstimator(LeafSystem):
         source = self._recursive_name()
         if use_model and q_ok:
             # Cheap: the fit ran in the update; here only the analytic Jacobian of the
-            # model at the present pose, at the model's own projections and depths. Not at
-            # the measured pixels: their noise moved J's weak directions from tick to tick
-            # (J+ of the plan's 60 px/s), and the planned frame jittered off its line
-            # (Case I/II at 0.5 px, 8 noise seeds: path 1.040 -> 1.035 x the line, median;
-            # noise-free runs unchanged, the model reprojects its samples within ~0.01 px).
-            L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4())
+            # model at the present pose, at the model's own projections and depths for its
+            # rigid points. Not at the measured pixels: their noise moved J's weak directions
+            # from tick to tick (J+ of the plan's 60 px/s), and the planned frame jittered off
+            # its line (Case I/II at 0.5 px, 8 noise seeds, with the repeated probe: path
+            # 1.040 -> 1.035 x the line, median;
+            # noise-free runs unchanged: with exact features the model reprojects its samples
+            # to 0.000 px, rendered in our station within the 0.25 px that would repeat a probe).
+            # The rig edges' midpoints are no fixed points (the model holds an effective
+            # position for each): their rows stay at the measured pixels.
+            at = np.where(self._rigid[:, None], np.nan, np.asarray(features.points, dtype=float))
+            L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4(), at)
             J = np.where(rows[:, None], L @ J_F, J)
             row_valid = row_valid | rows
             source = "model"

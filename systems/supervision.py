@@ -355,9 +355,13 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         room_down = state.q_start[joint] - k.q_lower[joint]
         if room_up < amplitude and room_down > room_up:
             amplitude = -amplitude
+        # A repeated (larger) probe stretches its legs to keep the Supervisor's speed cap
+        # (the sin^2 out-and-back peaks at pi a / leg).
+        leg = max(self.config.probe_leg_s, math.pi * abs(amplitude) / self.config.max_motion_speed_rad_s)
+        if state.probe_scale == 1.0:
+            leg = self.config.probe_leg_s
         motion = Motion(
-            kind="probe", q_ref=state.q_start, joint=joint, t0=t, duration=self.config.probe_leg_s,
-            amplitude=amplitude,
+            kind="probe", q_ref=state.q_start, joint=joint, t0=t, duration=leg, amplitude=amplitude,
         )
         return replace(state, index=joint, motion=motion, step="probe", step_started=t)
 
@@ -401,7 +405,9 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if state.step == "hold":
             if t - state.step_started < self.config.plan_hold_s - 1e-9:
                 return state
-            again = self._probe_again(state, inp) if state.plan_request == 0 else None
+            # IBUVS-C's first plan (IBUVS-R checked before its calibration rotations: its model
+            # has the rotations' samples now, and a probe repeated here would discard them).
+            again = self._probe_again(state, inp) if self.method == "ibuvs-c" and state.plan_request == 0 else None
             if again is not None:
                 return again
             return replace(state, step="requested", plan_request=state.plan_request + 1, step_started=t)

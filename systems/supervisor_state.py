@@ -32,10 +32,12 @@ class SupervisorConfig:
             ``probe_max_step_deg``: the model's weak directions (a tilt against a
             sideways shift) are what bow the planned frame off its line under
             noise, and a larger probe divides their error. Measured (Case I/II,
-            4 noise seeds, 0.5 px, ideal camera): planned-frame paths <= 1.05 x
-            their line on 5 -> 12-14 of 16, the frame's largest distance from its
-            line 24 -> 14 mm median. Noise-free probes reproject far below it
-            and are never repeated. 0 disables it.
+            both methods, 0.5 px, ideal camera, 8 noise seeds, with J at the
+            model's projections): planned-frame paths <= 1.05 x their line on
+            20 -> 25 of 32, the frame's largest distance from its line 24 -> 17
+            mm median (fixed 3, 4, 6 deg probes alone, 4 seeds: 5 -> 13, 12, 14
+            of 16). Noise-free probes reproject far below it (exact features:
+            0.000 px) and are never repeated. 0 disables it.
         probe_max_step_deg: the repeated probe's largest amplitude.
         calibration_axes: tool-frame axes of the pure calibration rotations
             (IBUVS-R), at least two different ones: H_r_inf - I has rank 2, so one

@@ -786,11 +786,11 @@ def infinite_homography_power(
 
 
 def _smooth_window(s: np.ndarray, start: float, end: float) -> tuple[np.ndarray, np.ndarray]:
-    """0 before ``start``, 1 after ``end``, 3x^2 - 2x^3 between (x the fraction of the
-    window), and its derivative in s."""
+    """0 before ``start``, 1 after ``end``, 10x^3 - 15x^4 + 6x^5 between (x the fraction
+    of the window: zero speed and acceleration at both edges), and its derivative in s."""
     width = end - start
     x = np.clip((s - start) / width, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x), 6.0 * x * (1.0 - x) / width
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x * x), 30.0 * x * x * (1.0 - x) ** 2 / width
 
 
 def plan_timing(s: np.ndarray, rotation_lag: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -799,15 +799,15 @@ def plan_timing(s: np.ndarray, rotation_lag: float) -> tuple[np.ndarray, np.ndar
 
     ``rotation_lag`` 0 keeps them in step, u = v = s (the paper's plan). A lag L > 0
     holds the rotation back: with h = |L| / 2, the translation runs over s in [0, 1 - h]
-    and the rotation over [h, 1], each as a smooth step (3x^2 - 2x^3); L < 0 holds the
+    and the rotation over [h, 1], each as a smooth step (10x^3 - 15x^4 + 6x^5); L < 0 holds the
     translation back the same way. Near |L| = 1 the two run one after the other (the
     frame travels its line, then turns; or turns, then travels). Both ends are
     unchanged, and so are the line and the geodesic: only which orientation goes with
     which point of the line changes, so the path and rotation ratios stay those of the
-    shortest motion. The derivatives stay below 3 / (2 (1 - h)) <= 3, so a retimed plan
-    takes at most about three times the shortest plan's duration.
+    shortest motion. The derivatives stay below 15 / (8 (1 - h)) <= 3.75 (a retimed plan's
+    duration follows its largest image speed, as any plan's). s is clipped to [0, 1].
     """
-    s = np.asarray(s, dtype=float)
+    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
     if rotation_lag == 0.0:
         ones = np.ones_like(s)
         return s, ones, s, ones
@@ -1211,7 +1211,8 @@ def make_visible_trajectory_plan(
        image centre), in step or timed with the lag that came closest, whichever
        needs the smaller retreat.
 
-    When none keeps it, the plan with the largest margin (the caller may refuse it).
+    When none keeps it, the plan with the largest margin of those tried (the caller may
+    refuse it).
 
     A point that starts nearer the border than ``margin_px`` (a re-plan while
     tracking, from an image where a feature drifted outwards) asks for no more
@@ -1239,14 +1240,14 @@ def make_visible_trajectory_plan(
             return None
         return VisiblePlan(plan, "visibility", plan_view_margin(plan, image_size), m0)
 
-    retimed = [p for p in (attempt(0.0, lag) for lag in sorted(lags, key=abs)) if p is not None]
-    keeping = [p for p in retimed if p.margin_px >= margin_px]
-    if keeping:  # the least retiming that keeps the margin (of two at one |lag|, the larger margin)
-        least = abs(keeping[0].plan.rotation_lag)
-        return max((p for p in keeping if abs(p.plan.rotation_lag) == least), key=lambda p: p.margin_px)
-    for p in retimed:
-        if p.margin_px > best.margin_px:
-            best = p
+    for size in sorted({abs(lag) for lag in lags}):  # the least retiming that keeps the margin
+        tried = [p for p in (attempt(0.0, lag) for lag in lags if abs(lag) == size) if p is not None]
+        keeping = [p for p in tried if p.margin_px >= margin_px]
+        if keeping:  # (of the two signs, the larger margin)
+            return max(keeping, key=lambda p: p.margin_px)
+        for p in tried:
+            if p.margin_px > best.margin_px:
+                best = p
 
     def least_retreat(lag: float) -> VisiblePlan | None:
         low = 0.0

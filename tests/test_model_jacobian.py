@@ -542,6 +542,21 @@ def test_estimator_model_method_in_a_loop(world, space):
     np.testing.assert_allclose(late.model_intrinsics[:4], [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], rtol=0.01)
 
 
+def test_the_model_jacobian_of_fixed_points_does_not_move_with_the_detector_noise(world):
+    """Under 0.5 px of noise, the arm at rest after its sweep: J of the (rigid) marks is the
+    model's at its own projections, the same for every frame whatever its noise draw; at
+    the noisy measured pixels it moved J's weak directions from frame to frame."""
+    diagram, est = build(world, JacobianEstimatorConfig(method="model"), noise_px=0.5)
+    simulator = Simulator(diagram)
+    simulator.AdvanceTo(PROBE_END + 2.6)  # the sweep done, the arm still at Q_AWAY
+    first = estimate(simulator, est)
+    simulator.AdvanceTo(PROBE_END + 2.9)  # other frames, other noise; no new sample at rest
+    later = estimate(simulator, est)
+    assert first.source == later.source == "model" and later.model_fits == first.model_fits
+    np.testing.assert_array_equal(later.J, first.J)
+    assert rel(later.J, world.J(Q_AWAY)) < 0.05
+
+
 def test_estimator_falls_back_on_broyden_and_says_so(world):
     """A scene no pinhole explains: the fit is poor, and J is exactly what
     method "broyden" gives, with the reason in the estimate."""

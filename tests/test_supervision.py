@@ -142,6 +142,45 @@ def test_a_probe_whose_model_reprojects_at_the_detector_noise_is_repeated_larger
     np.testing.assert_allclose(q, q0, atol=1e-3)  # the servo starts from where it started
 
 
+class ChangingRmsJacobian:
+    """A JacobianEstimate whose model reprojects at ``box[0]`` px (the test moves it)."""
+
+    def __init__(self, J: np.ndarray, box: list) -> None:
+        self.J, self.initialized, self.condition_number, self._box = J, True, 10.0, box
+
+    @property
+    def model_rms_px(self) -> float:
+        return self._box[0]
+
+
+def test_ibuvs_r_repeats_its_probe_only_before_calibrating_and_waits_for_the_new_fit(world, poses):
+    """IBUVS-R: a model that is good after the probe (0.1 px) but worse with the calibration
+    rotations' samples (0.6 px, e.g. the rig edges) does not repeat the probe when planning
+    (that would discard the rotations); a repeated probe waits two ticks in CALIBRATE for the
+    estimator's fit to the new probe before it chooses a rotation."""
+    config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.3)
+    logic = SupervisorLogic("ibuvs-r", world.kinematics, config, DT)
+    box = [0.1]
+    jac = ChangingRmsJacobian(world.image_jacobian(poses[0]), box)
+
+    def planned(s):
+        if s.phase == Phase.CALIBRATE and s.step != "wait_jacobian":
+            box[0] = 0.6
+        return s.phase == Phase.FAILED or s.plan_request >= 1
+
+    state, *_ = _run_until(logic, logic.initial_state(), world, poses[0].copy(), 0.0, planned, max_steps=4000, jac=jac)
+    assert state.phase == Phase.PLAN, state.reason
+    assert [name for name, _ in state.history].count("probe") == 1 and state.probe_scale == 1.0
+    assert not any("probe repeated" in e for e in state.events)
+
+    box[0] = 0.6
+    state, q, t, trace = _run_until(logic, logic.initial_state(), world, poses[0].copy(), 0.0,
+                                    lambda s: s.phase == Phase.CALIBRATE and s.step != "wait_jacobian", jac=jac)
+    entered = max(time for name, time in state.history if name == "calibrate")
+    assert [name for name, _ in state.history].count("probe") == 2
+    assert t - entered == pytest.approx(2 * DT)  # the estimator's fit to the new probe, then the rotation
+
+
 def test_config_rejects_a_probe_cap_below_the_probe_step() -> None:
     with pytest.raises(ValueError, match="probe_max_step_deg"):
         SupervisorConfig(probe_step_deg=2.0, probe_max_step_deg=1.0)
