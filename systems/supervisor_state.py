@@ -34,7 +34,7 @@ class SupervisorConfig:
             noise, and a larger probe divides their error. Measured (Case I/II,
             both methods, 0.5 px, ideal camera, 8 noise seeds, with J at the
             model's projections): planned-frame paths <= 1.05 x their line on
-            20 -> 25 of 32, the frame's largest distance from its line 24 -> 17
+            20 -> 26 of 32, the frame's largest distance from its line 24 -> 16
             mm median (fixed 3, 4, 6 deg probes alone, 4 seeds: 5 -> 13, 12, 14
             of 16). Noise-free probes reproject far below it (exact features:
             0.000 px) and are never repeated. 0 disables it.
