@@ -1,8 +1,8 @@
 """CALIBRATE (IBUVS-R): the pure tool rotations for the hand-eye term of eq. 20, and that term.
 
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
-``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_probe_again`` and ``period_s``). For each configured tool axis
-the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
+``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_probe_again`` and ``period_s``).
+For each configured tool axis the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
 edge in view (predicted from the estimated Jacobian) and every joint inside its
 limits (the rotation's joint path, from the arm's kinematics) is made, about another
 tool axis when the configured one cannot turn ``min_calibration_angle_deg``; the
