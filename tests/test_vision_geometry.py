@@ -247,6 +247,20 @@ def test_principal_power_of_a_defective_matrix() -> None:
     # And a plan through it still evaluates (with a derivative).
     plan = vg.make_trajectory_plan(np.eye(3) + 0.1 * np.outer([1, 0, 0], [0, 0, 1]), J, [[1, 2], [3, 1], [0, 0]])
     assert np.all(np.isfinite(plan.evaluate(S))) and np.all(np.isfinite(plan.derivative_at(0.3)))
+    # Retimed through the same fallback: P ~ H_inf^-v (H P1 + u (H_inf - H) P1) at (u, v) of
+    # plan_timing (computed here with scipy's expm / logm), and the derivative is the numerical one.
+    import scipy.linalg
+
+    lagged = vg.make_trajectory_plan(plan.H, J, [[1, 2], [3, 1], [0, 0]], rotation_lag=0.6)
+    u, _, v, _ = vg.plan_timing(np.array([0.4]), 0.6)
+    P1 = np.array([[1.0, 3.0, 0.0], [2.0, 1.0, 0.0], [1.0, 1.0, 1.0]])
+    h = lagged.H @ P1
+    q = scipy.linalg.expm(-v[0] * np.real(scipy.linalg.logm(lagged.H_inf))) @ (h + u[0] * (lagged.H_inf @ P1 - h))
+    np.testing.assert_allclose(lagged.evaluate(0.4)[0], (q[:2] / q[2]).T, atol=1e-9)
+    d = 1e-6
+    numeric = (lagged.evaluate(0.4 + d)[0] - lagged.evaluate(0.4 - d)[0]) / (2 * d)
+    np.testing.assert_allclose(lagged.derivative_at(0.4), numeric, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lagged.derivative(0.4)[0], lagged.derivative_at(0.4), atol=1e-12)
 
 
 # --------------------------------------------------------------------------
