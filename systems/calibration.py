@@ -143,11 +143,11 @@ class CalibrationPhase:
         t = inp.t
         axes = np.array(cfg.calibration_axes, dtype=float).reshape(-1, 3)
         if state.step == "wait_jacobian":
-            if not getattr(inp.jacobian, "initialized", False):
-                return state
-            if state.probe_scale != 1.0 and t - state.phase_started < 1.5 * self.period_s:
-                # After a repeated probe the estimator is still initialised from the first one:
-                # its fit to the new probe shows two ticks after the probe ends.
+            # The estimate that reflects the probe shows two ticks after PROBE ends (the
+            # estimator sees the phase change one tick late, and its fit one tick later
+            # still): before the first probe's that is what `initialized` waits for; after a
+            # repeated probe the estimator is still initialised from the first one.
+            if not getattr(inp.jacobian, "initialized", False) or t - state.phase_started < 1.5 * self.period_s:
                 return state
             again = self._probe_again(state, inp)
             if again is not None:

@@ -356,10 +356,10 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if room_up < amplitude and room_down > room_up:
             amplitude = -amplitude
         # A repeated (larger) probe stretches its legs to keep the Supervisor's speed cap
-        # (the sin^2 out-and-back peaks at pi a / leg).
-        leg = max(self.config.probe_leg_s, math.pi * abs(amplitude) / self.config.max_motion_speed_rad_s)
-        if state.probe_scale == 1.0:
-            leg = self.config.probe_leg_s
+        # (the sin^2 out-and-back peaks at pi a / leg); the first one keeps probe_leg_s.
+        leg = self.config.probe_leg_s
+        if state.probe_scale != 1.0:
+            leg = max(leg, math.pi * abs(amplitude) / self.config.max_motion_speed_rad_s)
         motion = Motion(
             kind="probe", q_ref=state.q_start, joint=joint, t0=t, duration=leg, amplitude=amplitude,
         )

@@ -948,7 +948,9 @@ class ImageTrajectoryPlan:
             p, dp = self._pixels(q, dq)
             out_p, out_dp = p[0].T, dp[0].T
         else:
-            u, du, v, dv = (float(a[0]) for a in plan_timing(np.array([s]), self.rotation_lag))
+            u, du, v, dv = s, 1.0, s, 1.0  # in step (plan_timing at lag 0), at no cost on the tick
+            if self.rotation_lag:
+                u, du, v, dv = (float(a[0]) for a in plan_timing(np.array([s]), self.rotation_lag))
             e = np.exp(-v * pp.log_lambda)
             z = self._Wb + u * self._Wc
             q = (pp.V @ (e[:, None] * z)).real - self._xT
@@ -1249,13 +1251,16 @@ def make_visible_trajectory_plan(
             if p.margin_px > best.margin_px:
                 best = p
 
-    def least_retreat(lag: float) -> VisiblePlan | None:
-        low = 0.0
+    def least_retreat(lag: float) -> tuple[VisiblePlan | None, VisiblePlan | None]:
+        """(the least retreat that keeps the margin or None, the largest-margin plan tried)."""
+        low, widest = 0.0, None
         for retreat in retreats:
             found = attempt(retreat, lag)
             if found is None:
                 low = retreat
                 continue
+            if widest is None or found.margin_px > widest.margin_px:
+                widest = found
             if found.margin_px >= margin_px:
                 high = retreat
                 for _ in range(6):  # the smallest retreat that keeps the margin, to 1/64 of the step
@@ -1265,19 +1270,19 @@ def make_visible_trajectory_plan(
                         high, found = mid, trial
                     else:
                         low = mid
-                return found
+                return found, widest
             low = retreat
-        return None
+        return None, widest
 
     # The detour in step, and timed with the lag that came closest: the smaller retreat.
-    detours = [d for d in {lag: least_retreat(lag) for lag in (0.0, best.plan.rotation_lag)}.values() if d is not None]
+    closest = best.plan.rotation_lag
+    searched = [least_retreat(lag) for lag in ((0.0,) if closest == 0.0 else (0.0, closest))]
+    detours = [found for found, _ in searched if found is not None]
     if detours:
         return min(detours, key=lambda d: d.plan.retreat)
-    for retreat in retreats[-1:]:  # none keeps it: the plan with the largest margin
-        for lag in (0.0, best.plan.rotation_lag):
-            found = attempt(retreat, lag)
-            if found is not None and found.margin_px > best.margin_px:
-                best = found
+    for _, widest in searched:  # none keeps it: the plan with the largest margin tried
+        if widest is not None and widest.margin_px > best.margin_px:
+            best = widest
     return best
 
 

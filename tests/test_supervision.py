@@ -104,11 +104,15 @@ def test_probe_moves_each_joint_out_and_back(world, poses):
     assert 6 * 0.5 <= t <= 6 * 0.5 + 1.0  # six legs, then the return to rest
 
 
-@dataclass(frozen=True)
-class ModelRmsJacobian(TrueJacobian):
-    """A JacobianEstimate whose camera model reprojects the probe's samples at ``model_rms_px``."""
+class ModelRmsJacobian:
+    """A JacobianEstimate whose camera model reprojects at ``box[0]`` px (a test may move it)."""
 
-    model_rms_px: float = math.nan
+    def __init__(self, J: np.ndarray, box: list) -> None:
+        self.J, self.initialized, self.condition_number, self._box = J, True, 10.0, box
+
+    @property
+    def model_rms_px(self) -> float:
+        return self._box[0]
 
 
 @pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
@@ -122,7 +126,7 @@ def test_a_probe_whose_model_reprojects_at_the_detector_noise_is_repeated_larger
     assert config.probe_noise_px == 0.25 and config.probe_max_step_deg == 6.0  # the product defaults
     logic = SupervisorLogic(method, world.kinematics, config, DT)
     q0 = poses[0].copy()
-    jac = ModelRmsJacobian(world.image_jacobian(q0), model_rms_px=rms_px)
+    jac = ModelRmsJacobian(world.image_jacobian(q0), [rms_px])
 
     def servoing_next(s):  # IBUVS-C asks for its plan, IBUVS-R starts its first calibration rotation
         return s.phase == Phase.FAILED or s.plan_request >= 1 or (s.phase == Phase.CALIBRATE and s.step != "wait_jacobian")
@@ -142,17 +146,6 @@ def test_a_probe_whose_model_reprojects_at_the_detector_noise_is_repeated_larger
     np.testing.assert_allclose(q, q0, atol=1e-3)  # the servo starts from where it started
 
 
-class ChangingRmsJacobian:
-    """A JacobianEstimate whose model reprojects at ``box[0]`` px (the test moves it)."""
-
-    def __init__(self, J: np.ndarray, box: list) -> None:
-        self.J, self.initialized, self.condition_number, self._box = J, True, 10.0, box
-
-    @property
-    def model_rms_px(self) -> float:
-        return self._box[0]
-
-
 def test_ibuvs_r_repeats_its_probe_only_before_calibrating_and_waits_for_the_new_fit(world, poses):
     """IBUVS-R: a model that is good after the probe (0.1 px) but worse with the calibration
     rotations' samples (0.6 px, e.g. the rig edges) does not repeat the probe when planning
@@ -161,7 +154,7 @@ def test_ibuvs_r_repeats_its_probe_only_before_calibrating_and_waits_for_the_new
     config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.3)
     logic = SupervisorLogic("ibuvs-r", world.kinematics, config, DT)
     box = [0.1]
-    jac = ChangingRmsJacobian(world.image_jacobian(poses[0]), box)
+    jac = ModelRmsJacobian(world.image_jacobian(poses[0]), box)
 
     def planned(s):
         if s.phase == Phase.CALIBRATE and s.step != "wait_jacobian":
