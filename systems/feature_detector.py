@@ -418,7 +418,8 @@ class FeatureDetector(LeafSystem):
     marks and rig edges) and ``servo_features`` (the point features the servo
     regulates, see ``servo_features``). The detection is computed when first
     evaluated and cached until the image changes, so all systems sampling at
-    one instant share one detection.
+    one instant share one detection, and the frames of one unchanged image (a
+    camera held still) are detected once and only their noise is drawn anew.
 
     Args:
         appearance: the marks' identities and colours (TargetModel.appearance()).
@@ -446,11 +447,18 @@ class FeatureDetector(LeafSystem):
         width, height = image_size
         self._image = self.DeclareAbstractInputPort("image", Value(ImageRgba8U(width, height)))
         empty = self._extractor.detect(np.zeros((height, width, 3), dtype=np.uint8))
-        # One detection per image, shared by both outputs.
+        # One detection per image, shared by both outputs; the noise (a function of the
+        # time) is drawn on it, so frames of one image (a camera held still) detect once.
+        self._clean = self.DeclareCacheEntry(
+            "noise_free_detection",
+            ValueProducer(allocate=lambda: Value(empty), calc=self._calc_clean),
+            prerequisites_of_calc={self._image.ticket()},
+        )
         self._detection = self.DeclareCacheEntry(
             "detection",
             ValueProducer(allocate=lambda: Value(empty), calc=self._calc_detection),
-            prerequisites_of_calc={self._image.ticket(), self.time_ticket()},
+            prerequisites_of_calc={self._clean.ticket(), self.time_ticket()} if self._noise > 0.0
+            else {self._clean.ticket()},
         )
         deps = {self._detection.ticket()}
         self.DeclareAbstractOutputPort(
@@ -465,9 +473,11 @@ class FeatureDetector(LeafSystem):
     def extractor(self) -> FeatureExtractor:
         return self._extractor
 
+    def _calc_clean(self, context, value) -> None:
+        value.set_value(self._extractor.detect(np.asarray(self._image.Eval(context).data)))
+
     def _calc_detection(self, context, value) -> None:
-        image = self._image.Eval(context)
-        features = self._extractor.detect(np.asarray(image.data))
+        features = self._clean.Eval(context)
         if self._noise > 0.0:
             rng = np.random.default_rng([self._seed, int(round(context.get_time() * 1e6)) % (1 << 63)])
             features = add_feature_noise(features, self._noise, rng)

@@ -491,6 +491,9 @@ def test_noise_has_the_configured_standard_deviation(case_views, target) -> None
     image = as_drake_image(view.image)
     clean = FeatureExtractor(target.appearance(), SIZE).detect(view.image)
     detector = FeatureDetector(target.appearance(), SIZE, noise_px=0.5, seed=7)
+    detections = []
+    detect = detector.extractor.detect
+    detector.extractor.detect = lambda rgb: detections.append(1) or detect(rgb)
     context = detector.CreateDefaultContext()
     detector.get_input_port(0).FixValue(context, image)
     frames = 100
@@ -500,6 +503,11 @@ def test_noise_has_the_configured_standard_deviation(case_views, target) -> None
         f = detector.get_output_port(0).Eval(context)
         points.append(f.points - clean.points)
         segments.append(f.segments - clean.segments)
+    # One image held still: detected once, only the noise drawn for each frame's time.
+    assert len(detections) == 1
+    detector.get_input_port(0).FixValue(context, as_drake_image(case_views[1].image))
+    moved = detector.get_output_port(0).Eval(context)
+    assert len(detections) == 2 and np.nanmax(np.abs(moved.points - clean.points)) > 5.0
     points, segments = np.array(points), np.array(segments)
     # Per feature: a point's two coordinates, a segment's four, over the frames.
     point_std = points.reshape(frames, 8, 2).transpose(1, 0, 2).reshape(8, -1).std(axis=1)
