@@ -20,7 +20,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from .features import ImageFeatures, empty_features
 from uvs.systems.ports import TypedInputPort
 
-__all__ = ["FeatureAveragerConfig", "FeatureAverager", "align_segments", "average_still_frames"]
+__all__ = ["FeatureAveragerConfig", "FeatureAverager", "align_segments", "average_still_frames", "still_frames_noise_px"]
 
 
 @dataclass(frozen=True)
@@ -30,9 +30,12 @@ class FeatureAveragerConfig:
     Attributes:
         max_frames: at most this many frames are averaged (1 disables it).
         still_rms_px: an older frame belongs to the window while the RMS distance
-            of its valid points to the current frame's is at most this: well
-            above the detector's noise, below the motion of one control period
-            at the planner's speed (60 px/s at 20 Hz is 3 px).
+            of its valid points to the current frame's, less what the detector's
+            noise accounts for (see :func:`still_frames_noise_px`), is at most
+            this (see ``average_still_frames``): below the motion of one control period at the planner's speed
+            (60 px/s at 20 Hz is 3 px). Two still frames with noise sigma per
+            coordinate are 2 sigma apart (RMS, 2-D): at 1 px of noise that alone
+            would be this threshold, and the window would keep breaking at rest.
     """
 
     max_frames: int = 10
@@ -80,16 +83,59 @@ def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray
     return out
 
 
-def _rms_distance(a: ImageFeatures, b: ImageFeatures) -> float:
+# Median of a chi-square variable with one degree of freedom: median(d^2) = 0.4549 var(d).
+_CHI2_1_MEDIAN = 0.45494
+
+
+def still_frames_noise_px(frames: tuple[ImageFeatures, ...]) -> float:
+    """The detector's noise per coordinate (px), estimated from consecutive frames.
+
+    The second difference ``f_k - 2 f_k+1 + f_k+2`` of a point seen in three
+    consecutive frames cancels a constant image velocity; its noise part has
+    variance 6 sigma^2 for independent frame noise sigma. The median over the
+    points and triples (robust to a frame where motion starts or stops, and to
+    outliers) gives ``sigma^2 = median(d^2) / (6 * 0.4549)``. 0 with fewer than
+    three frames or no point valid in three consecutive ones.
+    """
+    if len(frames) < 3 or any(f.num_points != frames[0].num_points for f in frames):
+        return 0.0
+    pts = np.stack([np.where(f.point_valid[:, None], f.points, np.nan) for f in frames])
+    d = pts[:-2] - 2.0 * pts[1:-1] + pts[2:]
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return 0.0
+    return float(np.sqrt(np.median(d**2) / (6.0 * _CHI2_1_MEDIAN)))
+
+
+def _stood_still(a: ImageFeatures, b: ImageFeatures, noise_px: float, still_rms_px: float) -> bool:
+    """Whether the points valid in both frames moved by at most ``still_rms_px`` (RMS),
+    beyond what noise ``noise_px`` per coordinate explains.
+
+    Noise alone puts two frames' points ``d^2 = 4 sigma^2`` apart on average (mean
+    squared 2-D distance), with a spread of ``4 sigma^2 / sqrt(n)`` over n points;
+    a frame stood still while ``d^2 <= still_rms_px^2 + 4 sigma^2 (1 + 3 / sqrt(n))``
+    (three spreads: a still window of ten frames breaks by chance about once in a
+    hundred). Without noise that is ``d <= still_rms_px``.
+    """
     both = a.point_valid & b.point_valid
-    if not both.any():
-        return math.inf
-    return float(np.sqrt(np.mean(np.sum((a.points[both] - b.points[both]) ** 2, axis=1))))
+    n = int(both.sum())
+    if n == 0:
+        return False
+    d2 = float(np.mean(np.sum((a.points[both] - b.points[both]) ** 2, axis=1)))
+    return d2 <= still_rms_px**2 + 4.0 * noise_px**2 * (1.0 + 3.0 / math.sqrt(n))
 
 
 def average_still_frames(current: ImageFeatures, previous: tuple[ImageFeatures, ...], config: FeatureAveragerConfig
                          ) -> tuple[ImageFeatures, int]:
     """The current frame averaged with the trailing previous frames that stood still.
+
+    An older frame stood still while its points' RMS distance to the current
+    frame's, beyond what the detector's noise explains (sigma from
+    :func:`still_frames_noise_px` over the candidate frames; see
+    :func:`_stood_still`), is within ``config.still_rms_px``; the window ends at
+    the first frame that moved. Under strong noise a frame that moved a little
+    more than that may count as still: the noise hides it (at 1 px of noise, one
+    frame of the planner's top speed, 3 px, is within the spread).
 
     Args:
         current: the newest frame.
@@ -102,8 +148,10 @@ def average_still_frames(current: ImageFeatures, previous: tuple[ImageFeatures, 
         averaged over the frames that saw it.
     """
     window = [current]
-    for frame in previous[: config.max_frames - 1]:
-        if frame.num_points != current.num_points or _rms_distance(frame, current) > config.still_rms_px:
+    candidates = tuple(previous[: config.max_frames - 1])
+    noise = still_frames_noise_px((current,) + candidates)
+    for frame in candidates:
+        if frame.num_points != current.num_points or not _stood_still(frame, current, noise, config.still_rms_px):
             break
         window.append(frame)
     if len(window) == 1:

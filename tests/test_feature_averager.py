@@ -15,6 +15,7 @@ from uvs.systems.feature_averager import (
     FeatureAveragerConfig,
     align_segments,
     average_still_frames,
+    still_frames_noise_px,
 )
 from uvs.systems.features import ImageFeatures
 
@@ -62,12 +63,50 @@ def test_still_frames_average_the_noise_down_by_sqrt_k(truth):
     assert np.median(averaged) < 0.45 * np.median(single)  # 1/sqrt(10) = 0.32
 
 
+@pytest.mark.parametrize("sigma", [1.0, 1.5])
+def test_still_frames_under_strong_noise_fill_the_window(truth, sigma):
+    """Two still frames are 2 sigma apart (RMS, 2-D): at 1 px that is the stillness
+    threshold itself, and the window broke at rest (measured: plans from 1-3 frames,
+    H_inf 16 deg off on a 74 deg turn). The noise, estimated from the frames, is
+    discounted: the whole window is averaged."""
+    rng = np.random.default_rng(6)
+    sizes, single, averaged = [], [], []
+    for _ in range(40):
+        frames = [noisy(truth, rng, sigma=sigma) for _ in range(10)]
+        out, k = average_still_frames(frames[0], tuple(frames[1:]), CONFIG)
+        sizes.append(k)
+        single.append(rms(frames[0].points, truth.points))
+        averaged.append(rms(out.points, truth.points))
+    assert np.mean(np.array(sizes) == 10) >= 0.9 and min(sizes) >= 5, sizes
+    assert np.median(averaged) < 0.45 * np.median(single)
+
+
+@pytest.mark.parametrize("speed", [0.0, 3.0])
+def test_the_noise_is_estimated_from_the_frames_at_rest_and_in_steady_motion(truth, speed):
+    rng = np.random.default_rng(7)
+    for sigma in (0.2, 0.5, 1.0):
+        estimates = [still_frames_noise_px(tuple(noisy(truth, rng, sigma=sigma, shift=(speed * i, -0.5 * speed * i))
+                                                 for i in range(10))) for _ in range(20)]
+        assert np.median(estimates) == pytest.approx(sigma, rel=0.1), (sigma, estimates)
+        assert np.all(np.abs(np.array(estimates) / sigma - 1.0) < 0.4), (sigma, estimates)
+    assert still_frames_noise_px((truth, truth, truth)) == 0.0 and still_frames_noise_px((truth, truth)) == 0.0
+
+
 def test_moving_features_pass_through_unlagged(truth):
     rng = np.random.default_rng(1)
     frames = [noisy(truth, rng, sigma=0.3, shift=(3.0 * i, 0.0)) for i in range(10)]  # 3 px per frame
     out, k = average_still_frames(frames[0], tuple(frames[1:]), CONFIG)
     assert k == 1
     np.testing.assert_array_equal(out.points, frames[0].points)
+
+
+def test_under_strong_noise_motion_lags_by_one_frame_at_most(truth):
+    """At 1 px of noise one frame of 3 px motion is within the noise's spread; two are not."""
+    rng = np.random.default_rng(8)
+    for _ in range(40):
+        frames = [noisy(truth, rng, sigma=1.0, shift=(-3.0 * i, 0.0)) for i in range(10)]  # 3 px per frame
+        _, k = average_still_frames(frames[0], tuple(frames[1:]), CONFIG)
+        assert k <= 2
 
 
 def test_the_window_stops_at_the_first_frame_that_moved(truth):
