@@ -273,8 +273,9 @@ def rendered_run(name: str, method: str):
 
 # Rendered runs cost 1-7 min each on a 2-core machine (the renderer uses both cores), so
 # the suite renders one run per question: Case I with IBUVS-R here, classical IBUVS
-# failing Case II here, the 7-DOF arm on Case II (IBUVS-R) and another camera and mount
-# under faults (IBUVS-C) below, a user's own Diagram in test_servo_block / test_readme.
+# failing Case II here, detector noise (Case II IBUVS-C at 0.5 px, Case I IBUVS-R at
+# 1.0 px), the 7-DOF arm on Case II (IBUVS-R) and another camera and mount under faults
+# (IBUVS-C) below, a user's own Diagram in test_servo_block / test_readme.
 # The six Case I/II x method runs were measured rendered against fast mode before (all
 # four ratios within 0.007); `uvs demo` runs them.
 @pytest.mark.slow
@@ -305,6 +306,33 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
     assert r["refine_cycles"] >= 1
     if method == "ibuvs-r":
         assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, method, noise_px, max_path_ratio", [("case2", "ibuvs-c", 0.5, 1.05),
+                                                                    ("case1", "ibuvs-r", 1.0, 1.2)])
+def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bounds(
+    name: str, method: str, noise_px: float, max_path_ratio: float
+) -> None:
+    """The product (rendered at supersampling 2, the detector's features plus Gaussian noise
+    per coordinate) under noise: the task finishes, REFINE averages its cycles once their
+    error is noise, and the arm ends within the issue's bounds (0.5 mm and 0.05 deg at
+    0.5 px, 1 mm and 0.1 deg at 1.0 px) along a short path (the issue asks 1.05 x the
+    straight line at 0.5 px). Measured rendered, noise seed 0 unless said: at 0.5 px Case I
+    IBUVS-C 0.19 / 0.30 / 0.41 mm (seeds 0-2), path 1.016-1.042; Case I IBUVS-R 0.21 /
+    0.505 mm (seeds 0, 1), path 1.006-1.047; Case II IBUVS-C 0.23 mm / 0.009 deg, path
+    1.034; Case II IBUVS-R 0.14 mm, path 1.047: 6 of 7 within 0.5 mm, all within 1.05. At
+    1.0 px: Case I IBUVS-R 0.23 mm / 0.007 deg, path 1.111; Case II IBUVS-R 0.37 mm, path
+    1.146. About 70 simulated s (REFINE averages ~55 cycles), 4-7 min of wall each."""
+    scenario = dataclasses.replace(load_scenario(name), feature_noise_px=noise_px)
+    r = run_servo_task(scenario, method, camera="rendered").report
+    frame = "camera" if method == "ibuvs-c" else "ee"
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
+    assert any("averaging cycle" in e for e in r["events"]), r["events"][-5:]
+    assert any("probe repeated" in e for e in r["events"])  # the probe's model saw the noise
+    assert r["final_translation_error_m"] <= 1.0e-3 * noise_px and r["final_rotation_error_deg"] <= 0.1 * noise_px
+    assert r[f"{frame}_path_ratio"] <= max_path_ratio
+    assert r[f"{frame}_rotation_ratio"] <= 1.02 + 0.02 * (noise_px > 0.5)
 
 
 @pytest.mark.slow
