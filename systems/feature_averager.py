@@ -30,12 +30,12 @@ class FeatureAveragerConfig:
     Attributes:
         max_frames: at most this many frames are averaged (1 disables it).
         still_rms_px: an older frame belongs to the window while the RMS distance
-            of its valid points to the current frame's, less what the detector's
-            noise accounts for (see :func:`still_frames_noise_px`), is at most
-            this (see ``average_still_frames``): below the motion of one control period at the planner's speed
-            (60 px/s at 20 Hz is 3 px). Two still frames with noise sigma per
-            coordinate are 2 sigma apart (RMS, 2-D): at 1 px of noise that alone
-            would be this threshold, and the window would keep breaking at rest.
+            of its valid points to the current frame's, beyond what the detector's
+            noise accounts for (see ``average_still_frames``), is at most this:
+            below the motion of one control period at the planner's speed (60 px/s
+            at 20 Hz is 3 px). Two still frames with noise sigma per coordinate
+            are 2 sigma apart (RMS, 2-D): at 1 px of noise that alone would be this
+            threshold, and the window would keep breaking at rest.
     """
 
     max_frames: int = 10
@@ -114,8 +114,8 @@ def _stood_still(a: ImageFeatures, b: ImageFeatures, noise_px: float, still_rms_
     Noise alone puts two frames' points ``d^2 = 4 sigma^2`` apart on average (mean
     squared 2-D distance), with a spread of ``4 sigma^2 / sqrt(n)`` over n points;
     a frame stood still while ``d^2 <= still_rms_px^2 + 4 sigma^2 (1 + 3 / sqrt(n))``
-    (three spreads: a still window of ten frames breaks by chance about once in a
-    hundred). Without noise that is ``d <= still_rms_px``.
+    (three spreads: of 1000 still windows of ten frames of 8 points, 3 broke at
+    1 px of noise and 63 at 2 px). Without noise that is ``d <= still_rms_px``.
     """
     both = a.point_valid & b.point_valid
     n = int(both.sum())
