@@ -1,7 +1,9 @@
 """HomographyEstimator: current and desired features -> H, H_inf, quality.
 
 A thin LeafSystem over ``estimate_homographies`` (pure, tested without a
-simulator), itself over ``uvs.systems.vision_geometry``.
+simulator), itself over ``uvs.systems.vision_geometry`` (H_inf from vanishing
+points) and, where given, an estimated camera model (H_inf from the two views'
+poses, see ``model_infinite_homography``).
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from uvs.systems.ports import TypedInputPort
-from .features import ImageFeatures, empty_features
+from .camera_model import CameraModel, solve_tool_pose
+from .features import ImageFeatures, empty_features, servo_features
+from .jacobian_estimator import JacobianEstimate
 from .vision_geometry import (
     fit_homography,
     fit_infinite_homography,
@@ -23,7 +27,12 @@ from .vision_geometry import (
     vanishing_point,
 )
 
-__all__ = ["HomographyEstimate", "HomographyEstimator", "HomographyQuality", "estimate_homographies"]
+__all__ = ["HomographyEstimate", "HomographyEstimator", "HomographyQuality", "estimate_homographies",
+           "model_infinite_homography"]
+
+# A camera model whose poses reproject the marks above this (px RMS) is not used for
+# H_inf (the rule the Supervisor applies to the model's hand-eye term).
+MODEL_MAX_RMS_PX = 3.0
 
 
 @dataclass(frozen=True)
@@ -44,6 +53,9 @@ class HomographyQuality:
         vanishing_residual_rms: RMS sine of the angle between the current
             vanishing points and H_inf times the desired ones (conditioned).
         rotation_angle_deg: rotation angle H_inf is conjugate to.
+        infinite_homography_source: "vanishing points" or "camera model" (the
+            model's poses of both views; see ``model_infinite_homography``).
+        model_reason: why a camera model given was not used (empty otherwise).
     """
 
     ok: bool
@@ -56,6 +68,8 @@ class HomographyQuality:
     residual_max_px: float = math.nan
     vanishing_residual_rms: float = math.nan
     rotation_angle_deg: float = math.nan
+    infinite_homography_source: str = "vanishing points"
+    model_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -79,17 +93,64 @@ def _failed(reason: str, num_points: int, num_directions: int, **kw) -> Homograp
     return HomographyEstimate(_NAN33, _NAN33, HomographyQuality(False, reason, num_points, num_directions, **kw))
 
 
+def model_infinite_homography(
+    model: CameraModel, current: ImageFeatures, desired: ImageFeatures, max_rms_px: float = MODEL_MAX_RMS_PX
+) -> tuple[np.ndarray | None, str]:
+    """H_inf (desired -> current, det 1) from an estimated camera model, or (None, why not).
+
+    The model (K, the hand-eye transform and the marks, fitted by the
+    JacobianEstimator to every probe and calibration sample) gives the tool
+    pose at which it sees each view's marks (``solve_tool_pose``); the camera
+    turned by ``R = R_WC0^T R_WC1`` between them, and ``H_inf = K R K^-1``. Its
+    error is that of two poses from all the marks at once, not that of
+    vanishing points of short bars (measured at 1.0 px of noise on 16 random
+    starts after IBUVS-R's calibration: the plan's largest error at a quarter,
+    half and three quarters of the way 0.10-2.96 px, median ~0.3, against
+    0.22-9.90, median ~1.9, from vanishing points; better on 15 of 16). Only the
+    marks are used: the rig edges' midpoints slide along their edges as the view
+    changes, so the model holds only effective positions for them.
+
+    Args:
+        model: a fitted camera model.
+        current, desired: the two views' features (marks first, as the model's points).
+        max_rms_px: a pose reprojecting its marks above this is not trusted.
+    """
+    poses = []
+    for name, f in (("current", current), ("desired", desired)):
+        sf = servo_features(f)
+        marks = np.arange(sf.num_points) < f.num_points
+        X_WF, rms, why = solve_tool_pose(model, sf.points, sf.point_valid & marks)
+        if X_WF is None:
+            return None, f"{name} pose: {why}"
+        if not rms <= max_rms_px:
+            return None, f"{name} pose reprojects at {rms:.2f} px RMS (> {max_rms_px:g})"
+        poses.append(X_WF @ model.X_FC)
+    R = poses[0][:3, :3].T @ poses[1][:3, :3]
+    H_inf = model.K @ R @ np.linalg.inv(model.K)
+    if not np.all(np.isfinite(H_inf)):
+        return None, "the model's K is singular"
+    return H_inf / np.cbrt(np.linalg.det(H_inf)), ""
+
+
 def estimate_homographies(
-    current: ImageFeatures, desired: ImageFeatures, min_segments_per_direction: int = 2
+    current: ImageFeatures, desired: ImageFeatures, min_segments_per_direction: int = 2,
+    camera_model: CameraModel | None = None, model_max_rms_px: float = MODEL_MAX_RMS_PX,
 ) -> HomographyEstimate:
     """H and H_inf mapping the desired image to the current one, from the
     features valid in both; never raises for lack or degeneracy of features
     (it reports in ``quality``).
 
+    H_inf comes from ``camera_model`` when one is given and its poses of both
+    views reproject within ``model_max_rms_px`` (``model_infinite_homography``),
+    else from the vanishing points of the rig's edges (``quality`` says which,
+    and why not the model).
+
     Args:
         current, desired: features of the same target, row by row.
         min_segments_per_direction: valid edges needed per direction in each
             image for its vanishing point (>= 2).
+        camera_model: an estimated camera model of these features, or None.
+        model_max_rms_px: see ``model_infinite_homography``.
 
     Raises:
         ValueError: only for inconsistent inputs (different feature counts),
@@ -137,6 +198,22 @@ def estimate_homographies(
         residual_rms_px=fit.residual_rms_px,
         residual_max_px=fit.residual_max_px,
     )
+    if camera_model is not None:
+        H_inf, why = model_infinite_homography(camera_model, current, desired, model_max_rms_px)
+        if H_inf is not None:
+            try:
+                H = scale_homography(fit.H, H_inf, desired.points[use])
+            except ValueError as e:
+                why = f"H scaled to the model's H_inf: {e}"
+            else:
+                H.setflags(write=False)
+                H_inf.setflags(write=False)
+                quality = HomographyQuality(
+                    ok=True, reason="", num_points=num_points, num_directions=num_directions,
+                    rotation_angle_deg=rotation_angle_deg(H_inf), infinite_homography_source="camera model", **h_kw,
+                )
+                return HomographyEstimate(H, H_inf, quality)
+        h_kw["model_reason"] = why
     if num_directions < 4:
         return _failed(
             f"too few vanishing directions for H_inf: {num_directions} (need 4 with >= 2 valid edges each)",
@@ -180,20 +257,24 @@ class HomographyEstimator(LeafSystem):
         input_ports:
         - current_features
         - desired_features
+        - jacobian (with jacobian_model)
         output_ports:
         - homography
         - infinite_homography
         - quality
 
     Input ports carry ``ImageFeatures``; only features valid in both images
-    are used. Outputs: ``homography`` (3x3 ndarray, scaled so H - H_inf has
+    are used. Built with ``jacobian_model`` (a JacobianEstimate of the right
+    sizes), it also has an input ``jacobian`` (the JacobianEstimator's output):
+    while that carries a fitted camera model, H_inf comes from the model's poses
+    of the two views (``model_infinite_homography``), else from vanishing points. Outputs: ``homography`` (3x3 ndarray, scaled so H - H_inf has
     rank 1), ``infinite_homography`` (3x3 ndarray, det 1), ``quality``
     (``HomographyQuality``). When the features do not allow an estimate the
     system does not raise: ``quality.ok`` is False with a ``reason`` and both
     matrices are NaN.
 
     The estimate is computed once per change of the inputs in a cache entry
-    (``DeclareCacheEntry``, prerequisites: the two input ports) and the three
+    (``DeclareCacheEntry``, prerequisites: the input ports) and the three
     outputs only copy their part of it. This is the Drake-idiomatic way to
     share one computation among several outputs: the cache tracks the
     dependency, so evaluating all three outputs of one context costs one
@@ -203,19 +284,35 @@ class HomographyEstimator(LeafSystem):
     plan request).
     """
 
-    def __init__(self, min_segments_per_direction: int = 2) -> None:
+    def __init__(self, min_segments_per_direction: int = 2, jacobian_model: JacobianEstimate | None = None,
+                 model_max_rms_px: float = MODEL_MAX_RMS_PX) -> None:
+        """
+        Args:
+            min_segments_per_direction: valid edges per direction for its vanishing point.
+            jacobian_model: a model value of the ``jacobian`` input (e.g.
+                ``JacobianEstimate.uninitialized(num_points, num_joints)``); None:
+                no such input, H_inf from vanishing points only.
+            model_max_rms_px: see ``model_infinite_homography``.
+        """
         super().__init__()
         if min_segments_per_direction < 2:
             raise ValueError("min_segments_per_direction must be at least 2")
+        if not model_max_rms_px > 0:
+            raise ValueError(f"model_max_rms_px must be positive, got {model_max_rms_px!r}")
         self._min_segments = int(min_segments_per_direction)
+        self._model_max_rms_px = float(model_max_rms_px)
         model = empty_features(0)
         self._current = TypedInputPort(self, "current_features", model)
         self._desired = TypedInputPort(self, "desired_features", model)
+        self._jacobian = TypedInputPort(self, "jacobian", jacobian_model) if jacobian_model is not None else None
         empty = _failed("not computed", 0, 0)
+        tickets = {self._current.ticket(), self._desired.ticket()}
+        if self._jacobian is not None:
+            tickets.add(self._jacobian.ticket())
         self._estimate = self.DeclareCacheEntry(
             "homography estimate",
             ValueProducer(allocate=lambda: AbstractValue.Make(empty), calc=self._calc_estimate),
-            prerequisites_of_calc={self._current.ticket(), self._desired.ticket()},
+            prerequisites_of_calc=tickets,
         )
         deps = {self._estimate.ticket()}
         self.DeclareAbstractOutputPort(
@@ -235,7 +332,11 @@ class HomographyEstimator(LeafSystem):
             missing = "current_features" if current is None else "desired_features"
             value.set_value(_failed(f"input port {missing} is not connected", 0, 0))
             return
-        value.set_value(estimate_homographies(current, desired, self._min_segments))
+        camera_model = None
+        if self._jacobian is not None and self._jacobian.HasValue(context):
+            camera_model = getattr(self._jacobian.Eval(context), "model", None)
+        value.set_value(estimate_homographies(current, desired, self._min_segments, camera_model,
+                                              self._model_max_rms_px))
 
     def estimate(self, context) -> HomographyEstimate:
         """The cached estimate of this context (H, H_inf and quality)."""

@@ -24,7 +24,7 @@ from uvs.systems.feature_detector import FeatureDetector, FeatureExtractor
 from uvs.systems.feature_gate import FeatureGate
 from uvs.systems.features import ImageFeatures, MarkAppearance, servo_features
 from uvs.systems.homography_estimator import HomographyEstimator
-from uvs.systems.jacobian_estimator import JacobianEstimator
+from uvs.systems.jacobian_estimator import JacobianEstimate, JacobianEstimator
 from uvs.systems.robot_kinematics import RobotKinematics
 from uvs.systems.servo_config import ServoConfig
 from uvs.systems.servo_controller import ServoController
@@ -338,7 +338,16 @@ class UncalibratedServo(Diagram):
             averager = builder.AddNamedSystem("feature_averager", FeatureAverager(period, config.averager, taught))
             connect_features(averager.get_input_port())
             still = averager.GetOutputPort("averaged_features")
-            homographies = builder.AddNamedSystem("homography_estimator", HomographyEstimator())
+            # IBUVS-R's camera model, fitted to its calibration rotations too, gives a better H_inf
+            # than the rig's vanishing points (see model_infinite_homography); IBUVS-C's, from the
+            # probe alone, does not under noise (K tens of px off at 1.0 px), so it keeps them.
+            use_model = method == "ibuvs-r"
+            homographies = builder.AddNamedSystem(
+                "homography_estimator",
+                HomographyEstimator(jacobian_model=JacobianEstimate.uninitialized(num_servo, n) if use_model else None),
+            )
+            if use_model:
+                builder.Connect(estimator.GetOutputPort("jacobian"), homographies.GetInputPort("jacobian"))
             builder.Connect(still, homographies.GetInputPort("current_features"))
             builder.Connect(taught_source.get_output_port(), homographies.GetInputPort("desired_features"))
             generator = builder.AddNamedSystem(

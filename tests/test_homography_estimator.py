@@ -192,3 +192,100 @@ def test_property_never_raises_and_nan_only_when_not_ok(case, point_mask, segmen
         assert quality.num_points >= 4 and quality.num_directions >= 4
     else:
         assert quality.reason
+
+
+# ------------------------------------------------ H_inf from an estimated camera model
+
+
+def _true_H_inf(world, q_current, q_desired) -> np.ndarray:
+    R = world.X_WC(q_current).rotation().matrix().T @ world.X_WC(q_desired).rotation().matrix()
+    H = world.K @ R @ np.linalg.inv(world.K)
+    return H / np.cbrt(np.linalg.det(H))
+
+
+@pytest.fixture(scope="module")
+def world_views():
+    from kinematic_world import KinematicWorld
+
+    world = KinematicWorld.of("case2")
+    q_desired = world.desired_q
+    q_current = world.start_q
+    return world, world.features(q_current), world.features(q_desired), _true_H_inf(world, q_current, q_desired)
+
+
+def test_the_exact_camera_model_gives_the_true_infinite_homography(world_views) -> None:
+    """Ground truth: the camera's rotation between the two poses the simulator knows."""
+    from test_supervision import _true_camera_model
+
+    world, current, desired, truth = world_views
+    est = estimate_homographies(current, desired, camera_model=_true_camera_model(world))
+    assert est.quality.ok and est.quality.infinite_homography_source == "camera model", est.quality
+    np.testing.assert_allclose(est.H_inf, truth, atol=1e-6 * np.abs(truth).max())
+    # H is scaled to it: H - H_inf has rank one.
+    assert np.linalg.svd(est.H - est.H_inf, compute_uv=False)[1] < 1e-6 * np.linalg.norm(est.H)
+    # Without a model: from the vanishing points, the same matrix (exact features).
+    free = estimate_homographies(current, desired)
+    assert free.quality.infinite_homography_source == "vanishing points" and free.quality.model_reason == ""
+    np.testing.assert_allclose(free.H_inf, truth, atol=1e-6 * np.abs(truth).max())
+
+
+def test_under_noise_the_models_infinite_homography_beats_the_vanishing_points(world_views) -> None:
+    """0.3 px of noise on the current view (what 10 averaged frames leave at 1 px): the
+    rotation H_inf stands for, against the truth, from the model's two poses and from
+    the rig's vanishing points (short bars). Measured (Case II's start, 30 draws): median
+    0.85 deg against 1.48 deg."""
+    from test_supervision import _true_camera_model
+
+    world, current, desired, truth = world_views
+    model = _true_camera_model(world)
+    rng = np.random.default_rng(11)
+    K, Kinv = world.K, np.linalg.inv(world.K)
+
+    def angle_deg(H: np.ndarray) -> float:
+        U, _, Vt = np.linalg.svd(Kinv @ H @ K @ np.linalg.inv(Kinv @ truth @ K))
+        R = U @ Vt
+        return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+    by_model, by_vanishing = [], []
+    for _ in range(30):
+        noisy = dataclasses.replace(current, points=current.points + rng.normal(0, 0.3, current.points.shape),
+                                    segments=current.segments + rng.normal(0, 0.3, current.segments.shape))
+        m = estimate_homographies(noisy, desired, camera_model=model)
+        v = estimate_homographies(noisy, desired)
+        assert m.quality.infinite_homography_source == "camera model"
+        by_model.append(angle_deg(m.H_inf))
+        by_vanishing.append(angle_deg(v.H_inf))
+    print(f"\nH_inf rotation error at 0.3 px: model median {np.median(by_model):.3f} deg, "
+          f"vanishing points {np.median(by_vanishing):.3f} deg")
+    assert np.median(by_model) < 0.75 * np.median(by_vanishing)
+
+
+def test_a_model_that_does_not_reproject_the_views_is_not_used(world_views) -> None:
+    from test_supervision import _true_camera_model
+
+    world, current, desired, truth = world_views
+    bent = _true_camera_model(world, plane_shift_m=0.05)  # every other mark 5 cm off the plate
+    est = estimate_homographies(current, desired, camera_model=bent, model_max_rms_px=0.5)
+    assert est.quality.ok and est.quality.infinite_homography_source == "vanishing points"
+    assert "reprojects at" in est.quality.model_reason and "> 0.5" in est.quality.model_reason
+    np.testing.assert_allclose(est.H_inf, truth, atol=1e-6 * np.abs(truth).max())
+
+
+def test_the_system_takes_the_model_from_its_jacobian_input(world_views) -> None:
+    from test_supervision import TrueJacobianWithModel, _true_camera_model
+
+    world, current, desired, truth = world_views
+    n = world.kinematics.num_joints
+    jac = TrueJacobianWithModel(world.image_jacobian(world.start_q), model=_true_camera_model(world))
+    system = HomographyEstimator(jacobian_model=jac)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("current_features").FixValue(context, current)
+    system.GetInputPort("desired_features").FixValue(context, desired)
+    system.GetInputPort("jacobian").FixValue(context, jac)
+    q = system.GetOutputPort("quality").Eval(context)
+    assert q.infinite_homography_source == "camera model", q
+    np.testing.assert_allclose(system.GetOutputPort("infinite_homography").Eval(context), truth,
+                               atol=1e-6 * np.abs(truth).max())
+    assert n > 0 and HomographyEstimator().num_input_ports() == 2 and system.num_input_ports() == 3
+    with pytest.raises(ValueError, match="model_max_rms_px"):
+        HomographyEstimator(model_max_rms_px=0.0)
