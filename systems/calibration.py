@@ -20,7 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from uvs.systems.camera_model import hand_eye_term, solve_tool_pose
+from uvs.systems.camera_model import hand_eye_term, solve_marks_pose
 from uvs.systems.features import servo_features
 from uvs.systems.homography_estimator import estimate_homographies
 from uvs.systems.phase import Phase
@@ -280,15 +280,9 @@ class CalibrationPhase:
         if model is None:
             status = getattr(inp.jacobian, "model_status", "")
             return None, status or "the Jacobian estimator has no camera model"
-        desired = servo_features(inp.desired)
-        # The marks only: the rig edges' image midpoints slide along their edges as the view
-        # changes, so the model holds only an effective position for them.
-        marks = np.arange(desired.num_points) < inp.desired.num_points
-        X_WF, rms, why = solve_tool_pose(model, desired.points, desired.point_valid & marks)
+        X_WF, rms, why = solve_marks_pose(model, inp.desired, self.config.hand_eye_model_max_rms_px)
         if X_WF is None:
-            return None, f"taught pose: {why}"
-        if not rms <= self.config.hand_eye_model_max_rms_px:
-            return None, f"taught pose reprojects at {rms:.2f} px RMS (> {self.config.hand_eye_model_max_rms_px:g})"
+            return None, f"taught pose {why}" if why.startswith("reprojects") else f"taught pose: {why}"
         x = hand_eye_term(model, X_WF)[: inp.desired.num_points]
         if not np.all(np.isfinite(x)):
             return None, "a taught point is not modelled"

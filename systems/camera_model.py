@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from uvs.systems.immutable import Immutable
 
+from .features import ImageFeatures, servo_features
 from .vision_geometry import estimate_homography
 
 __all__ = [
@@ -817,6 +818,26 @@ def solve_tool_pose(
     rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
     if not (np.all(np.isfinite(X_WF)) and np.all(z[ok] > 0) and math.isfinite(rms)):
         return None, rms, "the pose puts a point behind the camera"
+    return X_WF, rms, ""
+
+
+def solve_marks_pose(
+    model: CameraModel, features: ImageFeatures, max_rms_px: float
+) -> tuple[np.ndarray | None, float, str]:
+    """The tool pose at which the model sees a view's marks (``solve_tool_pose``), or
+    (None, rms, why not): no pose, or one reprojecting the marks above ``max_rms_px``.
+
+    Only the marks are used: the rig edges' image midpoints slide along their edges
+    as the view changes, so the model holds only effective positions for them.
+    ``features`` are the view's ImageFeatures (marks first, as the model's points).
+    """
+    sf = servo_features(features)
+    marks = np.arange(sf.num_points) < features.num_points
+    X_WF, rms, why = solve_tool_pose(model, sf.points, sf.point_valid & marks)
+    if X_WF is None:
+        return None, rms, why
+    if not rms <= max_rms_px:
+        return None, rms, f"reprojects at {rms:.2f} px RMS (> {max_rms_px:g})"
     return X_WF, rms, ""
 
 

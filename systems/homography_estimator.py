@@ -16,8 +16,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from uvs.systems.ports import TypedInputPort
-from .camera_model import CameraModel, solve_tool_pose
-from .features import ImageFeatures, empty_features, servo_features
+from .camera_model import CameraModel, solve_marks_pose
+from .features import ImageFeatures, empty_features
 from .jacobian_estimator import JacobianEstimate
 from .vision_geometry import (
     fit_homography,
@@ -107,8 +107,7 @@ def model_infinite_homography(
     starts after IBUVS-R's calibration: the plan's largest error at a quarter,
     half and three quarters of the way 0.10-2.96 px, median ~0.3, against
     0.22-9.90, median ~1.9, from vanishing points; better on 15 of 16). Only the
-    marks are used: the rig edges' midpoints slide along their edges as the view
-    changes, so the model holds only effective positions for them.
+    marks are used (``solve_marks_pose``).
 
     Args:
         model: a fitted camera model.
@@ -117,13 +116,9 @@ def model_infinite_homography(
     """
     poses = []
     for name, f in (("current", current), ("desired", desired)):
-        sf = servo_features(f)
-        marks = np.arange(sf.num_points) < f.num_points
-        X_WF, rms, why = solve_tool_pose(model, sf.points, sf.point_valid & marks)
+        X_WF, _, why = solve_marks_pose(model, f, max_rms_px)
         if X_WF is None:
-            return None, f"{name} pose: {why}"
-        if not rms <= max_rms_px:
-            return None, f"{name} pose reprojects at {rms:.2f} px RMS (> {max_rms_px:g})"
+            return None, f"{name} pose {why}" if why.startswith("reprojects") else f"{name} pose: {why}"
         poses.append(X_WF @ model.X_FC)
     R = poses[0][:3, :3].T @ poses[1][:3, :3]
     H_inf = model.K @ R @ np.linalg.inv(model.K)
