@@ -289,3 +289,17 @@ def test_the_system_takes_the_model_from_its_jacobian_input(world_views) -> None
     assert n > 0 and HomographyEstimator().num_input_ports() == 2 and system.num_input_ports() == 3
     with pytest.raises(ValueError, match="model_max_rms_px"):
         HomographyEstimator(model_max_rms_px=0.0)
+
+
+def test_with_the_model_no_rig_edge_is_needed(world_views) -> None:
+    """The rig out of view (every edge invalid): no vanishing point, yet the model's poses
+    of the marks still give H_inf (the true one)."""
+    from test_supervision import _true_camera_model
+
+    world, current, desired, truth = world_views
+    no_rig = dataclasses.replace(current, segment_valid=np.zeros_like(current.segment_valid),
+                                 segments=np.full_like(current.segments, np.nan))
+    assert not estimate_homographies(no_rig, desired).quality.ok
+    est = estimate_homographies(no_rig, desired, camera_model=_true_camera_model(world))
+    assert est.quality.ok and est.quality.num_directions == 0
+    np.testing.assert_allclose(est.H_inf, truth, atol=1e-6 * np.abs(truth).max())
