@@ -280,9 +280,9 @@ class CalibrationPhase:
         if model is None:
             status = getattr(inp.jacobian, "model_status", "")
             return None, status or "the Jacobian estimator has no camera model"
-        X_WF, rms, why = solve_marks_pose(model, inp.desired, self.config.hand_eye_model_max_rms_px)
+        X_WF, rms, why = solve_marks_pose(model, inp.desired, self.config.hand_eye_model_max_rms_px, "taught pose")
         if X_WF is None:
-            return None, f"taught pose {why}" if why.startswith("reprojects") else f"taught pose: {why}"
+            return None, why
         x = hand_eye_term(model, X_WF)[: inp.desired.num_points]
         if not np.all(np.isfinite(x)):
             return None, "a taught point is not modelled"

@@ -822,10 +822,11 @@ def solve_tool_pose(
 
 
 def solve_marks_pose(
-    model: CameraModel, features: ImageFeatures, max_rms_px: float
+    model: CameraModel, features: ImageFeatures, max_rms_px: float, what: str = "pose"
 ) -> tuple[np.ndarray | None, float, str]:
     """The tool pose at which the model sees a view's marks (``solve_tool_pose``), or
-    (None, rms, why not): no pose, or one reprojecting the marks above ``max_rms_px``.
+    (None, rms, why not, naming ``what``, e.g. "taught pose"): no pose, or one
+    reprojecting the marks above ``max_rms_px``.
 
     Only the marks are used: the rig edges' image midpoints slide along their edges
     as the view changes, so the model holds only effective positions for them.
@@ -835,9 +836,9 @@ def solve_marks_pose(
     marks = np.arange(sf.num_points) < features.num_points
     X_WF, rms, why = solve_tool_pose(model, sf.points, sf.point_valid & marks)
     if X_WF is None:
-        return None, rms, why
+        return None, rms, f"{what}: {why}"
     if not rms <= max_rms_px:
-        return None, rms, f"reprojects at {rms:.2f} px RMS (> {max_rms_px:g})"
+        return None, rms, f"{what} reprojects at {rms:.2f} px RMS (> {max_rms_px:g})"
     return X_WF, rms, ""
 
 

@@ -22,6 +22,7 @@ from .jacobian_estimator import JacobianEstimate
 from .vision_geometry import (
     fit_homography,
     fit_infinite_homography,
+    normalize_infinite_homography,
     rotation_angle_deg,
     scale_homography,
     vanishing_point,
@@ -116,15 +117,15 @@ def model_infinite_homography(
     """
     poses = []
     for name, f in (("current", current), ("desired", desired)):
-        X_WF, _, why = solve_marks_pose(model, f, max_rms_px)
+        X_WF, _, why = solve_marks_pose(model, f, max_rms_px, f"{name} pose")
         if X_WF is None:
-            return None, f"{name} pose {why}" if why.startswith("reprojects") else f"{name} pose: {why}"
+            return None, why
         poses.append(X_WF @ model.X_FC)
     R = poses[0][:3, :3].T @ poses[1][:3, :3]
-    H_inf = model.K @ R @ np.linalg.inv(model.K)
-    if not np.all(np.isfinite(H_inf)):
-        return None, "the model's K is singular"
-    return H_inf / np.cbrt(np.linalg.det(H_inf)), ""
+    try:
+        return normalize_infinite_homography(model.K @ R @ np.linalg.inv(model.K)), ""
+    except (ValueError, np.linalg.LinAlgError) as e:
+        return None, f"the model's K: {e}"
 
 
 def estimate_homographies(
