@@ -23,6 +23,7 @@ from uvs.systems.feature_averager import FeatureAverager, FeatureAveragerConfig,
 from uvs.systems.feature_detector import FeatureDetector, FeatureExtractor
 from uvs.systems.feature_gate import FeatureGate
 from uvs.systems.features import ImageFeatures, MarkAppearance, servo_features
+from uvs.systems.frame_sampler import FrameSampler
 from uvs.systems.homography_estimator import HomographyEstimator
 from uvs.systems.jacobian_estimator import JacobianEstimate, JacobianEstimator
 from uvs.systems.robot_kinematics import RobotKinematics
@@ -147,8 +148,13 @@ class UncalibratedServo(Diagram):
     edges' midpoints); ``phase`` (1) the phase as a number (see Phase), for
     loggers.
 
+    The block reads its camera once per control period, ``FRAME_LEAD_S`` (1 µs)
+    before each tick (``frame_sampler``): every system of the tick works on that
+    one frame, detected once, however the user's plant orders its own updates at
+    the tick.
+
     Inside, each its own LeafSystem reachable by name (``GetSubsystemByName``):
-    ``feature_detector`` (when built from an image), ``feature_gate`` (plane marks
+    ``feature_detector`` (when built from an image), ``frame_sampler``, ``feature_gate`` (plane marks
     that do not fit the plane's homography are treated as not seen: outliers
     rejected, ``config.gate``), ``servo_feature_selector``, ``feature_averager``, ``homography_estimator`` and ``trajectory_generator``
     (IBUVS-C/R), ``jacobian_estimator``, ``servo_controller``, ``supervisor``,
@@ -263,12 +269,15 @@ class UncalibratedServo(Diagram):
 
             features = None  # the exported input "features", connected to the gate below
         _check_taught(taught, method, "taught_image" if from_image else "taught_features")
+        # One frame per tick, taken just before it: every system of the tick sees the same one.
+        sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(period, taught))
+        if features is None:
+            builder.ExportInput(sampler.get_input_port(), "features")
+        else:
+            builder.Connect(features, sampler.get_input_port())
         # Every system reads the gated features: outlier marks are not seen.
         gate = builder.AddNamedSystem("feature_gate", FeatureGate(taught, config.gate, period))
-        if features is None:
-            builder.ExportInput(gate.get_input_port(), "features")
-        else:
-            builder.Connect(features, gate.get_input_port())
+        builder.Connect(sampler.get_output_port(), gate.get_input_port())
         features = gate.get_output_port()
         selector = builder.AddNamedSystem(
             "servo_feature_selector", ServoFeatureSelector(taught.num_points, taught.num_segments, size)

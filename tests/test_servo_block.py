@@ -35,7 +35,7 @@ def test_the_block_has_the_public_ports_and_its_systems_by_name() -> None:
     assert inputs == {"features", "joint_state"}
     assert {"joint_velocity_command", "status", "reference_features", "feature_error_rms_px"} <= outputs
     for name in ("feature_averager", "homography_estimator", "trajectory_generator", "jacobian_estimator",
-                 "servo_controller", "supervisor", "servo_feature_selector"):
+                 "servo_controller", "supervisor", "servo_feature_selector", "frame_sampler"):
         assert servo.HasSubsystemNamed(name), name
     # The command is held: no input reaches it without a control tick in between.
     command = servo.GetOutputPort("joint_velocity_command").get_index()
@@ -108,3 +108,39 @@ def test_user_diagram_with_rendervtk_defaults_reaches_the_taught_pose() -> None:
     assert status.done and status.failure is None, status.failure
     err_m, err_rad = pose_error(world.X_WF_taught, X_WF)
     assert err_m <= 0.5e-3 and np.degrees(err_rad) <= 0.05, (err_m, np.degrees(err_rad))
+
+
+def test_the_block_reads_one_frame_per_control_tick_in_a_discrete_plant_world(monkeypatch) -> None:
+    # A discrete MultibodyPlant steps in the same batch as the servo's estimators (unrestricted
+    # updates at the tick); the command is latched after it (a discrete update). Read live, the
+    # user's camera was evaluated twice per TRACK tick, the second time with the arm one plant
+    # step on (a rendering camera rendered twice). The block now takes one frame per tick.
+    from user_diagram import ProjectingDetector
+    from pydrake.systems.analysis import Simulator
+
+    calls: list[tuple[float, bytes]] = []
+    calc = ProjectingDetector._calc
+
+    def counting(self, context, output) -> None:
+        calc(self, context, output)
+        calls.append((context.get_time(), output.get_value().points.tobytes()))
+
+    monkeypatch.setattr(ProjectingDetector, "_calc", counting)
+    world = build_user_world(UR10E, "idc", "features")
+    diagram, servo = servo_loop(world, "ibuvs-c")
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    world.place_arm(context, world.q_start)
+    simulator.Initialize()
+    period = servo.config.period_s
+    while servo.get_status(context).phase != "track":
+        assert context.get_time() < 10.0, servo.get_status(context).phase
+        simulator.AdvanceTo(context.get_time() + period)
+    calls.clear()
+    t0 = context.get_time()
+    simulator.AdvanceTo(t0 + 1.0)
+    assert servo.get_status(context).phase == "track"
+    ticks = round(1.0 / period)
+    frames = {frame for _, frame in calls}
+    assert len(frames) == ticks, (len(frames), ticks)  # one frame a tick, and the arm moves
+    assert len(calls) <= ticks + 1, (len(calls), ticks)
