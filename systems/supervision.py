@@ -40,7 +40,7 @@ from uvs.systems.supervisor_state import (
 
 __all__ = [
     "METHODS", "Motion", "SupervisorConfig", "SupervisorInputs", "SupervisorLogic", "SupervisorState",
-    "SupervisorStatus", "motion_command", "settle_test",
+    "SupervisorStatus", "motion_command", "probe_amplitudes_in_view", "settle_test",
 ]
 
 
@@ -76,6 +76,55 @@ def settle_test(
     allowance = 3.0 * math.sqrt(2.0) * (sigma if math.isfinite(sigma) else 0.0) / math.sqrt(n)
     at_rest = bool(np.all(np.abs(speeds.mean(axis=0)) < rest_speed_rad_s))
     return at_rest and rms <= tolerance_px + allowance, rms
+
+
+def probe_amplitudes_in_view(
+    points: np.ndarray, valid: np.ndarray, J_points: np.ndarray, image_size: tuple[int, int], margin_px: float,
+    wanted: float, least: float, room_up: np.ndarray, room_down: np.ndarray,
+) -> np.ndarray:
+    """Signed amplitude (rad) of each joint's probe, as large as ``wanted`` where the image allows.
+
+    The image Jacobian of an earlier probe predicts where the marks go when joint j
+    alone turns by a: ``p + a J_j``. Per joint the side (sign) whose largest amplitude
+    keeps every valid mark ``margin_px`` inside the image and the joint inside its
+    limits (``room_up`` / ``room_down``, rad) is larger is taken, and the amplitude is
+    ``wanted`` or that largest one, whichever is smaller, but never below ``least``
+    (the earlier probe's, which the marks survived) nor beyond the joint's room.
+
+    Args:
+        points: (N, 2) the marks at the probe's start (px).
+        valid: (N,) marks seen there.
+        J_points: (2N, n) their rows of the joint-space image Jacobian (px/rad), rows [u0, v0, ...].
+        image_size: (width, height).
+        margin_px: how far inside the image every mark must stay.
+        wanted: the amplitude asked for (rad, > 0).
+        least: the smallest amplitude given (rad, 0 < least <= wanted).
+        room_up, room_down: (n,) how far each joint may turn up / down (rad, >= 0).
+
+    Returns:
+        (n,) amplitudes (rad), each signed by its side.
+    """
+    p = np.asarray(points, dtype=float)
+    ok = np.asarray(valid, dtype=bool) & np.all(np.isfinite(p), axis=1)
+    J = np.asarray(J_points, dtype=float).reshape(p.shape[0], 2, -1)
+    lo = np.full(2, float(margin_px))
+    hi = np.asarray(image_size, dtype=float) - float(margin_px)
+    out = np.zeros(J.shape[2])
+    for j in range(J.shape[2]):
+        best = (-math.inf, 1.0)
+        for sign, room in ((1.0, float(room_up[j])), (-1.0, float(room_down[j]))):
+            d = sign * J[ok, :, j]
+            q = p[ok]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                limits = np.where(d > 0, (hi - q) / d, np.where(d < 0, (q - lo) / -d, math.inf))
+            view = float(np.min(limits, initial=math.inf)) if np.all(np.isfinite(d)) else 0.0
+            reach = min(wanted, max(view, 0.0), room)
+            if reach > best[0]:
+                best = (reach, sign)
+        reach, sign = best
+        room = float(room_up[j] if sign > 0 else room_down[j])
+        out[j] = sign * min(max(reach, least), max(room, 0.0))
+    return out
 
 
 SETTLE_PROGRESS = 0.8
@@ -353,7 +402,9 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         k = self.kinematics
         room_up = k.q_upper[joint] - state.q_start[joint]
         room_down = state.q_start[joint] - k.q_lower[joint]
-        if room_up < amplitude and room_down > room_up:
+        if state.probe_amplitudes:
+            amplitude = state.probe_amplitudes[joint]  # a repeated probe: sized to keep the marks in view
+        elif room_up < amplitude and room_down > room_up:
             amplitude = -amplitude
         # A repeated (larger) probe stretches its legs to keep the Supervisor's speed cap
         # (the sin^2 out-and-back peaks at pi a / leg); the first one keeps probe_leg_s.
@@ -366,20 +417,41 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         return replace(state, index=joint, motion=motion, step="probe", step_started=t)
 
     def _probe_again(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState | None:
-        """The probe repeated larger (PROBE again, the arm is back at its start) when its
+        """The probe repeated larger (PROBE again, the arm is back at its start), once, when its
         camera model reprojects the probe's samples worse than ``probe_noise_px``
-        (detector noise), once; None otherwise."""
+        (detector noise), or when the model could not be fitted to them at all (J then
+        comes from the probe's samples alone: under noise a poor J, measured to leave a
+        random start crawling from re-plan to re-plan until the time limit), at the
+        largest amplitude; None otherwise."""
         cfg = self.config
-        rms = float(getattr(inp.jacobian, "model_rms_px", math.nan))
-        if state.probe_scale != 1.0 or cfg.probe_noise_px <= 0 or not rms > cfg.probe_noise_px:
+        if state.probe_scale != 1.0 or cfg.probe_noise_px <= 0:
             return None
-        scale = min(rms / cfg.probe_noise_px, cfg.probe_max_step_deg / cfg.probe_step_deg)
+        jacobian = inp.jacobian
+        rms = float(getattr(jacobian, "model_rms_px", math.nan))
+        largest = cfg.probe_max_step_deg / cfg.probe_step_deg
+        if (getattr(jacobian, "method", "") == "model" and getattr(jacobian, "model_fits", 0) > 0
+                and getattr(jacobian, "source", "model") != "model"):
+            scale, why = largest, f"its camera model could not be fitted ({jacobian.model_status})"
+        elif rms > cfg.probe_noise_px:
+            scale = min(rms / cfg.probe_noise_px, largest)
+            why = f"its camera model reprojects at {rms:.2f} px, above probe_noise_px {cfg.probe_noise_px:g} (detector noise)"
+        else:
+            return None
         if scale <= 1.0:
             return None
-        state = self._event(
-            state, inp.t, f"probe repeated at {cfg.probe_step_deg * scale:.1f} deg: its camera model reprojects "
-                          f"at {rms:.2f} px, above probe_noise_px {cfg.probe_noise_px:g} (detector noise)")
-        return self._start_probe(self._enter(state, Phase.PROBE, inp.t, probe_scale=scale), 0, inp.t)
+        # Each joint's larger probe keeps the marks in view, as the first probe's J predicts
+        # (the largest one turned a start's mark out of the image at 1.0 px of noise).
+        k, f, q0 = self.kinematics, state.y_start, state.q_start
+        amplitudes = probe_amplitudes_in_view(
+            f.points, f.point_valid, np.asarray(jacobian.J, dtype=float)[: 2 * f.num_points], f.image_size,
+            cfg.left_image_px, math.radians(cfg.probe_step_deg * scale), math.radians(cfg.probe_step_deg),
+            k.q_upper - q0, q0 - k.q_lower,
+        )
+        lo, hi = np.degrees(np.abs(amplitudes)).min(), np.degrees(np.abs(amplitudes)).max()
+        size = f"{hi:.1f} deg" if hi - lo < 0.05 else f"{lo:.1f}-{hi:.1f} deg (in view; asked {cfg.probe_step_deg * scale:.1f})"
+        state = self._event(state, inp.t, f"probe repeated at {size}: {why}")
+        state = self._enter(state, Phase.PROBE, inp.t, probe_scale=scale, probe_amplitudes=tuple(float(a) for a in amplitudes))
+        return self._start_probe(state, 0, inp.t)
 
     def _probe(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t

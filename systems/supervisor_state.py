@@ -36,8 +36,13 @@ class SupervisorConfig:
             model's projections): planned-frame paths <= 1.05 x their line on
             20 -> 26 of 32, the frame's largest distance from its line 24 -> 16
             mm median (fixed 3, 4, 6 deg probes alone, 4 seeds: 5 -> 13, 12, 14
-            of 16). Noise-free probes reproject far below it (exact features:
-            0.000 px) and are never repeated. 0 disables it.
+            of 16). A model that could not be fitted to the probe at all (J then
+            comes from the probe's samples alone) repeats it at
+            ``probe_max_step_deg``. Each joint's repeated probe turns to the side,
+            and at most by the amount, that the first probe's J predicts keeps
+            every plane mark ``left_image_px`` inside the image (never less than
+            the first probe). Noise-free probes reproject far below it (exact
+            features: 0.000 px) and are never repeated. 0 disables it.
         probe_max_step_deg: the repeated probe's largest amplitude.
         calibration_axes: tool-frame axes of the pure calibration rotations
             (IBUVS-R), at least two different ones: H_r_inf - I has rank 2, so one
@@ -258,6 +263,7 @@ class SupervisorState(Immutable):
     index: int = 0
     q_start: np.ndarray | None = None
     probe_scale: float = 1.0  # the probe's amplitude over probe_step_deg (> 1: repeated under noise)
+    probe_amplitudes: tuple[float, ...] = ()  # a repeated probe's signed amplitude per joint (rad)
     y_start: ImageFeatures | None = None
     motion: Motion = field(default_factory=Motion)
     rotations: tuple[tuple[np.ndarray, np.ndarray], ...] = ()

@@ -214,6 +214,23 @@ def test_noisy_features_still_bring_the_arm_near_the_taught_pose(noise_px: float
     assert r["camera_path_ratio"] <= (1.15 if noise_px <= 0.5 else 1.6) and r["camera_rotation_ratio"] <= 1.05
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name, method", [("probe_model_not_fitted", "ibuvs-c"), ("probe_model_not_fitted", "ibuvs-r"),
+                                          ("probe_keeps_marks_in_view", "ibuvs-c")])
+def test_noisy_random_starts_where_the_probe_went_wrong_now_reach_the_taught_pose(name: str, method: str) -> None:
+    """Two starts of the noise study, with their noise draws (see the scenario files): the first
+    probe's camera model not fitted (before: IBUVS-C timed out in TRACK after 120 s, IBUVS-R
+    failed a calibration rotation), and a repeated probe that turned a mark out of view
+    (before: "feature lost: P3"). Measured now: 0.26 / 0.34 mm (IBUVS-C / -R at 0.5 px), 1.06 mm
+    (1.0 px); the planned frame's path 1.16 / 1.07 and 1.09."""
+    scenario = load_scenario(str(HERE / "scenarios" / f"{name}.yaml"))
+    r = run_servo_task(scenario, method, camera="ideal", arm="kinematic").report
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
+    assert any("probe repeated" in e for e in r["events"])
+    bound = 1.6e-3 * scenario.feature_noise_px  # as for Case II under noise (above)
+    assert r["final_translation_error_m"] <= bound and r["final_rotation_error_deg"] <= 0.1 * scenario.feature_noise_px
+
+
 def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
     # Case I: it converges, along a much longer path than the planned methods.
     _, result = ideal_run("case1", "ibuvs")

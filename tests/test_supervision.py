@@ -23,6 +23,7 @@ from uvs.systems.supervision import (
     SupervisorLogic,
     SupervisorState,
     motion_command,
+    probe_amplitudes_in_view,
     settle_test,
 )
 
@@ -144,6 +145,71 @@ def test_a_probe_whose_model_reprojects_at_the_detector_noise_is_repeated_larger
         assert len(repeated) == 1 and f"{1.5 * scale:.1f} deg" in repeated[0] and f"{rms_px:.2f} px" in repeated[0]
         assert state.probe_scale == pytest.approx(scale)
     np.testing.assert_allclose(q, q0, atol=1e-3)  # the servo starts from where it started
+
+
+@dataclass(frozen=True)
+class UnfittedModelJacobian:
+    """A JacobianEstimate of method "model" whose fit to the probe failed: J from the probe alone."""
+
+    J: np.ndarray
+    initialized: bool = True
+    condition_number: float = 10.0
+    method: str = "model"
+    source: str = "broyden"
+    model_fits: int = 1
+    model_rms_px: float = math.nan
+    model_status: str = "model fallback: the fitted camera puts a fixed point behind it"
+
+
+@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+def test_a_probe_whose_model_could_not_be_fitted_is_repeated_at_the_largest_amplitude(world, poses, method):
+    """No camera model (its fit to the probe failed, so no reprojection RMS either): the probe is
+    repeated once at probe_max_step_deg, saying why (measured: IBUVS-C on a random start at
+    0.5 px crawled from re-plan to re-plan until the time limit on the probe's J alone)."""
+    config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.3)
+    logic = SupervisorLogic(method, world.kinematics, config, DT)
+    q0 = poses[0].copy()
+    jac = UnfittedModelJacobian(world.image_jacobian(q0))
+
+    def servoing_next(s):
+        return s.phase == Phase.FAILED or s.plan_request >= 1 or (s.phase == Phase.CALIBRATE and s.step != "wait_jacobian")
+
+    state, q, t, trace = _run_until(logic, logic.initial_state(), world, q0, 0.0, servoing_next, jac=jac)
+    assert state.phase != Phase.FAILED, state.reason
+    assert [name for name, _ in state.history].count("probe") == 2
+    repeated = [e for e in state.events if "probe repeated" in e]
+    assert len(repeated) == 1 and "could not be fitted" in repeated[0] and "fixed point behind it" in repeated[0]
+    qs = np.array([x[2] for x in trace])
+    np.testing.assert_allclose(np.max(np.abs(qs - q0), axis=0), np.radians(6.0), rtol=0.1)
+    # A fitted model reprojecting within the noise threshold does not repeat it.
+    fitted = replace(jac, source="model", model_status="", model_rms_px=0.01)
+    state, *_ = _run_until(logic, logic.initial_state(), world, q0.copy(), 0.0, servoing_next, jac=fitted)
+    assert [name for name, _ in state.history].count("probe") == 1
+
+
+def test_the_repeated_probe_turns_each_joint_to_the_side_and_by_the_amount_that_keeps_the_marks_in_view():
+    size, margin = (640, 480), 15.0
+    p = np.array([[600.0, 240.0], [300.0, 240.0]])  # one mark 40 px from the right border
+    J = np.zeros((4, 1))
+    J[0::2, 0] = 100.0  # the joint moves both marks right, 100 px/rad
+    up, down = np.array([1.0]), np.array([1.0])
+    one = lambda wanted, least=0.01, up=up, down=down: float(probe_amplitudes_in_view(  # noqa: E731
+        p, np.ones(2, bool), J, size, margin, wanted, least, up, down)[0])
+    assert one(0.1) == pytest.approx(0.1)  # room on either side: as asked, the first side
+    assert one(0.5) == pytest.approx(-0.5)  # rightwards only 0.25 rad keep P0 in: it turns the other way
+    assert one(0.5, down=np.array([0.3])) == pytest.approx(-0.3)  # the joint limit caps that side
+    assert one(0.5, down=np.array([0.1])) == pytest.approx(0.25)  # ... below the view's cap on the other
+    assert one(0.5, least=0.4, down=np.array([0.1])) == pytest.approx(0.4)  # never below the first probe's
+    # Property: an amplitude above the least keeps every predicted mark the margin inside.
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        pts = rng.uniform([20, 20], [620, 460], size=(8, 2))
+        Jr = rng.normal(scale=300.0, size=(16, 6))
+        a = probe_amplitudes_in_view(pts, np.ones(8, bool), Jr, size, margin, 0.1, 0.02, np.full(6, 0.5), np.full(6, 0.05))
+        assert np.all(np.abs(a) <= 0.1 + 1e-12) and np.all(a <= 0.5) and np.all(a >= -0.05 - 1e-12)
+        for j in np.flatnonzero(np.abs(a) > 0.02 + 1e-12):
+            moved = pts + a[j] * Jr[:, j].reshape(8, 2)
+            assert np.all(moved >= margin - 1e-9) and np.all(moved <= np.array(size) - margin + 1e-9)
 
 
 def test_ibuvs_r_repeats_its_probe_only_before_calibrating_and_waits_for_the_new_fit(world, poses):
