@@ -429,8 +429,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         jacobian = inp.jacobian
         rms = float(getattr(jacobian, "model_rms_px", math.nan))
         largest = cfg.probe_max_step_deg / cfg.probe_step_deg
-        if (getattr(jacobian, "method", "") == "model" and getattr(jacobian, "model_fits", 0) > 0
-                and getattr(jacobian, "source", "model") != "model"):
+        if getattr(jacobian, "method", "") == "model" and getattr(jacobian, "source", "") not in ("", "model"):
+            # Fitted and refused, or not even initialised: J is the fallback's, from the probe alone.
             scale, why = largest, f"its camera model could not be fitted ({jacobian.model_status})"
         elif rms > cfg.probe_noise_px:
             scale = min(rms / cfg.probe_noise_px, largest)

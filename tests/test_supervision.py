@@ -156,7 +156,7 @@ class UnfittedModelJacobian:
     condition_number: float = 10.0
     method: str = "model"
     source: str = "broyden"
-    model_fits: int = 1
+    model_fits: int = 0  # its initialisation failed ("the points come out behind the camera"); 1: a refit refused
     model_rms_px: float = math.nan
     model_status: str = "model fallback: the fitted camera puts a fixed point behind it"
 
