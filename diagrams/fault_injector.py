@@ -11,6 +11,7 @@ from pydrake.systems.framework import LeafSystem
 
 from uvs.diagrams.scenario import FaultConfig
 from uvs.systems.features import ImageFeatures
+from uvs.systems.frame_sampler import FRAME_LEAD_S
 from uvs.systems.immutable import Immutable
 from uvs.systems.phase import Phase
 
@@ -118,7 +119,9 @@ class FaultInjector(LeafSystem):
         return context.get_abstract_state(self._state).get_value().windows
 
     def _active(self, st: _InjectorState, t: float) -> tuple[bool, ...]:
-        return tuple(w.start <= t + 1e-9 < w.end for w in st.windows)
+        # The servo takes each tick's frame FRAME_LEAD_S before the tick: that frame is the tick's.
+        t = t + FRAME_LEAD_S + 1e-9
+        return tuple(w.start <= t < w.end for w in st.windows)
 
     def _update(self, context, state) -> None:
         st: _InjectorState = context.get_abstract_state(self._state).get_value()

@@ -285,7 +285,9 @@ def run_servo_task(
             now = context.get_time()
             stop = min(now + progress_every_s, time_limit)
             if len(push_times) < len(pushes):
-                stop = min(stop, now + period)  # tick by tick until every push is done
+                # Half a period past each tick until every push is done: a push there is in the next
+                # frame and the next joint state alike (the servo takes its frame just before the tick).
+                stop = min(stop, (math.floor((now + 1e-9 - 0.5 * period) / period) + 1.5) * period)
             result = simulator.AdvanceTo(stop)
             status = loop.supervisor.get_status(supervisor_context)
             for i, fault in pushes.items():

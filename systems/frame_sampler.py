@@ -2,13 +2,18 @@
 
 A control tick is a batch of events at one time t_k: the servo's estimators update
 (unrestricted updates), then its command is latched (a discrete update). A
-discrete-time MultibodyPlant steps in the same unrestricted batch, so between the
-two the arm moves on by one plant step: a camera read live then gives the
-estimators one image and the command another, and a rendering camera renders
-twice per tick. Sampling the features ``lead_s`` before the tick gives every
-system of the tick the same frame, detected once, whatever the user's plant
-updates at t_k (with a discrete plant stepping at t_k the frame is exactly the
-image of the arm's state at t_k, before that step).
+discrete-time MultibodyPlant with sampled output ports (Drake's default) steps by an
+unrestricted update in the same batch, so between the two the arm moves on by one
+plant step: a camera read live then gives the estimators one image and the command
+another, and a rendering camera renders twice per tick. Sampling the features
+``lead_s`` before the tick gives every system of the tick the same frame, detected
+once, however the user's plant orders its updates at t_k. With a plant that steps at
+t_k and not within the ``lead_s`` before it, the frame is the image of the arm's
+state at t_k, before that step. (The joint state is read live, as before.)
+
+A Simulator initialised as usual takes a frame at once (an initialization event):
+after editing a Context between runs, initialise it again, or the first tick sees
+the previous run's last frame.
 """
 
 from __future__ import annotations
@@ -39,10 +44,12 @@ class FrameSampler(LeafSystem):
         output_ports:
         - features
 
-    A periodic unrestricted update at ``period_s - lead_s`` (mod ``period_s``), and
-    an initialization event, store the input; the output is the stored frame. Until
-    the first sample (a Context no Simulator has initialized, as in a unit test that
-    fixes the input and evaluates the output) the output is the input itself.
+    ``features`` in and out are ImageFeatures. A periodic unrestricted update at
+    ``k period_s - lead_s`` (k = 1, 2, ...), and an initialization event, store the
+    input; the output is the stored frame. Until the first sample (a Context no
+    Simulator has initialised, as in a unit test that fixes the input and evaluates
+    the output) the output is the input itself, so the output depends on the input
+    (direct feedthrough) as well as on the stored frame.
     """
 
     def __init__(self, period_s: float, features_model: ImageFeatures | None = None,

@@ -111,19 +111,20 @@ def probe_amplitudes_in_view(
     hi = np.asarray(image_size, dtype=float) - float(margin_px)
     out = np.zeros(J.shape[2])
     for j in range(J.shape[2]):
-        best = (-math.inf, 1.0)
-        for sign, room in ((1.0, float(room_up[j])), (-1.0, float(room_down[j]))):
+        sides = []
+        for sign, room in ((1.0, max(float(room_up[j]), 0.0)), (-1.0, max(float(room_down[j]), 0.0))):
             d = sign * J[ok, :, j]
             q = p[ok]
             with np.errstate(divide="ignore", invalid="ignore"):
                 limits = np.where(d > 0, (hi - q) / d, np.where(d < 0, (q - lo) / -d, math.inf))
+            # A mark whose rows J does not know (NaN) could go anywhere: no room in view.
             view = float(np.min(limits, initial=math.inf)) if np.all(np.isfinite(d)) else 0.0
             reach = min(wanted, max(view, 0.0), room)
-            if reach > best[0]:
-                best = (reach, sign)
-        reach, sign = best
-        room = float(room_up[j] if sign > 0 else room_down[j])
-        out[j] = sign * min(max(reach, least), max(room, 0.0))
+            sides.append((reach, min(max(reach, least), room), sign))
+        # The side that reaches farthest in view, then (ties, e.g. no room in view either way) the
+        # one whose joint has room for the least amplitude.
+        _, amplitude, sign = max(sides, key=lambda side: (side[0], side[1]))
+        out[j] = sign * amplitude
     return out
 
 
@@ -430,8 +431,9 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         rms = float(getattr(jacobian, "model_rms_px", math.nan))
         largest = cfg.probe_max_step_deg / cfg.probe_step_deg
         if getattr(jacobian, "method", "") == "model" and getattr(jacobian, "source", "") not in ("", "model"):
-            # Fitted and refused, or not even initialised: J is the fallback's, from the probe alone.
-            scale, why = largest, f"its camera model could not be fitted ({jacobian.model_status})"
+            # Not initialised, or fitted and refused: J is the fallback's, from the probe alone.
+            what = "could not be initialised" if getattr(jacobian, "model_fits", 0) == 0 else "was refused"
+            scale, why = largest, f"its camera model {what} ({jacobian.model_status})"
         elif rms > cfg.probe_noise_px:
             scale = min(rms / cfg.probe_noise_px, largest)
             why = f"its camera model reprojects at {rms:.2f} px, above probe_noise_px {cfg.probe_noise_px:g} (detector noise)"
@@ -442,8 +444,11 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         # Each joint's larger probe keeps the marks in view, as the first probe's J predicts
         # (the largest one turned a start's mark out of the image at 1.0 px of noise).
         k, f, q0 = self.kinematics, state.y_start, state.q_start
+        J = np.asarray(jacobian.J, dtype=float)[: 2 * f.num_points].copy()
+        known = np.asarray(getattr(jacobian, "row_valid", np.ones(len(J), dtype=bool)), dtype=bool)[: len(J)]
+        J[~known] = np.nan  # rows the probe did not estimate: no prediction for those marks
         amplitudes = probe_amplitudes_in_view(
-            f.points, f.point_valid, np.asarray(jacobian.J, dtype=float)[: 2 * f.num_points], f.image_size,
+            f.points, f.point_valid, J, f.image_size,
             cfg.left_image_px, math.radians(cfg.probe_step_deg * scale), math.radians(cfg.probe_step_deg),
             k.q_upper - q0, q0 - k.q_lower,
         )

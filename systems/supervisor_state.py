@@ -36,13 +36,14 @@ class SupervisorConfig:
             model's projections): planned-frame paths <= 1.05 x their line on
             20 -> 26 of 32, the frame's largest distance from its line 24 -> 16
             mm median (fixed 3, 4, 6 deg probes alone, 4 seeds: 5 -> 13, 12, 14
-            of 16). A model that could not be fitted to the probe at all (J then
-            comes from the probe's samples alone) repeats it at
-            ``probe_max_step_deg``. Each joint's repeated probe turns to the side,
-            and at most by the amount, that the first probe's J predicts keeps
-            every plane mark ``left_image_px`` inside the image (never less than
-            the first probe). Noise-free probes reproject far below it (exact
-            features: 0.000 px) and are never repeated. 0 disables it.
+            of 16). A model that could not be initialised from the probe, or
+            whose fit to it was refused (J then comes from the probe's samples
+            alone), repeats it at ``probe_max_step_deg``, with or without noise.
+            Each joint's repeated probe turns to the side, and at most by the
+            amount, that the first probe's J predicts keeps every plane mark
+            ``left_image_px`` inside the image (never less than the first
+            probe). Noise-free probes whose model fits reproject far below it
+            (exact features: 0.000 px) and are not repeated. 0 disables both.
         probe_max_step_deg: the repeated probe's largest amplitude.
         calibration_axes: tool-frame axes of the pure calibration rotations
             (IBUVS-R), at least two different ones: H_r_inf - I has rank 2, so one

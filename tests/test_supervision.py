@@ -178,7 +178,7 @@ def test_a_probe_whose_model_could_not_be_fitted_is_repeated_at_the_largest_ampl
     assert state.phase != Phase.FAILED, state.reason
     assert [name for name, _ in state.history].count("probe") == 2
     repeated = [e for e in state.events if "probe repeated" in e]
-    assert len(repeated) == 1 and "could not be fitted" in repeated[0] and "fixed point behind it" in repeated[0]
+    assert len(repeated) == 1 and "could not be initialised" in repeated[0] and "fixed point behind it" in repeated[0]
     qs = np.array([x[2] for x in trace])
     np.testing.assert_allclose(np.max(np.abs(qs - q0), axis=0), np.radians(6.0), rtol=0.1)
     # A fitted model reprojecting within the noise threshold does not repeat it.
@@ -200,6 +200,11 @@ def test_the_repeated_probe_turns_each_joint_to_the_side_and_by_the_amount_that_
     assert one(0.5, down=np.array([0.3])) == pytest.approx(-0.3)  # the joint limit caps that side
     assert one(0.5, down=np.array([0.1])) == pytest.approx(0.25)  # ... below the view's cap on the other
     assert one(0.5, least=0.4, down=np.array([0.1])) == pytest.approx(0.4)  # never below the first probe's
+    # No room in view either way (a mark whose rows J does not know): the side whose joint has room.
+    unknown = J.copy()
+    unknown[0, 0] = np.nan
+    a = probe_amplitudes_in_view(p, np.ones(2, bool), unknown, size, margin, 0.5, 0.05, np.array([0.0]), np.array([1.0]))
+    assert a[0] == pytest.approx(-0.05)
     # Property: an amplitude above the least keeps every predicted mark the margin inside.
     rng = np.random.default_rng(3)
     for _ in range(200):
