@@ -398,15 +398,16 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         return self._start_probe(self._enter(state, Phase.PROBE, inp.t), 0, inp.t)
 
     def _start_probe(self, state: SupervisorState, joint: int, t: float) -> SupervisorState:
-        # Out and back towards the side with room: a joint near its upper limit probes downwards.
-        amplitude = math.radians(self.config.probe_step_deg * state.probe_scale)
-        k = self.kinematics
-        room_up = k.q_upper[joint] - state.q_start[joint]
-        room_down = state.q_start[joint] - k.q_lower[joint]
         if state.probe_amplitudes:
             amplitude = state.probe_amplitudes[joint]  # a repeated probe: sized to keep the marks in view
-        elif room_up < amplitude and room_down > room_up:
-            amplitude = -amplitude
+        else:
+            # Out and back towards the side with room: a joint near its upper limit probes downwards.
+            amplitude = math.radians(self.config.probe_step_deg * state.probe_scale)
+            k = self.kinematics
+            room_up = k.q_upper[joint] - state.q_start[joint]
+            room_down = state.q_start[joint] - k.q_lower[joint]
+            if room_up < amplitude and room_down > room_up:
+                amplitude = -amplitude
         # A repeated (larger) probe stretches its legs to keep the Supervisor's speed cap
         # (the sin^2 out-and-back peaks at pi a / leg); the first one keeps probe_leg_s.
         leg = self.config.probe_leg_s
@@ -452,7 +453,8 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             cfg.left_image_px, math.radians(cfg.probe_step_deg * scale), math.radians(cfg.probe_step_deg),
             k.q_upper - q0, q0 - k.q_lower,
         )
-        lo, hi = np.degrees(np.abs(amplitudes)).min(), np.degrees(np.abs(amplitudes)).max()
+        degrees = np.degrees(np.abs(amplitudes))
+        lo, hi = degrees.min(), degrees.max()
         size = f"{hi:.1f} deg" if hi - lo < 0.05 else f"{lo:.1f}-{hi:.1f} deg (in view; asked {cfg.probe_step_deg * scale:.1f})"
         state = self._event(state, inp.t, f"probe repeated at {size}: {why}")
         state = self._enter(state, Phase.PROBE, inp.t, probe_scale=scale, probe_amplitudes=tuple(float(a) for a in amplitudes))

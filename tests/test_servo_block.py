@@ -118,12 +118,12 @@ def test_the_block_reads_one_frame_per_control_tick_in_a_discrete_plant_world(mo
     from user_diagram import ProjectingDetector
     from pydrake.systems.analysis import Simulator
 
-    calls: list[tuple[float, bytes]] = []
+    calls: list[bytes] = []  # each computed frame's points
     calc = ProjectingDetector._calc
 
     def counting(self, context, output) -> None:
         calc(self, context, output)
-        calls.append((context.get_time(), output.get_value().points.tobytes()))
+        calls.append(output.get_value().points.tobytes())
 
     monkeypatch.setattr(ProjectingDetector, "_calc", counting)
     world = build_user_world(UR10E, "idc", "features")
@@ -137,10 +137,9 @@ def test_the_block_reads_one_frame_per_control_tick_in_a_discrete_plant_world(mo
         assert context.get_time() < 10.0, servo.get_status(context).phase
         simulator.AdvanceTo(context.get_time() + period)
     calls.clear()
-    t0 = context.get_time()
-    simulator.AdvanceTo(t0 + 1.0)
+    simulator.AdvanceTo(context.get_time() + 1.0)
     assert servo.get_status(context).phase == "track"
     ticks = round(1.0 / period)
-    frames = {frame for _, frame in calls}
+    frames = set(calls)
     assert len(frames) == ticks, (len(frames), ticks)  # one frame a tick, and the arm moves
     assert len(calls) <= ticks + 1, (len(calls), ticks)
