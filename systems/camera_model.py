@@ -436,9 +436,10 @@ class _Problem:
         uv, _ = self.predict(x)
         return np.where(self.mask, uv - self.uv, 0.0)
 
-    def jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def jacobian(self, x: np.ndarray, shared: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
         """d residuals / d parameters in blocks: (S, P, 2, 11) for the shared
-        parameters and (S, P, 2, 3) for each point's own (u, v, rho).
+        parameters (None when ``shared`` is False: a step that holds them needs
+        only the points' blocks) and (S, P, 2, 3) for each point's own (u, v, rho).
 
         Analytic (a point's residuals depend only on its own (u, v, rho), so the
         point block is (S, P, 2, 3), not (S, P, 2, 3P)). With the ray
@@ -468,6 +469,11 @@ class _Problem:
             D[..., 1, 2] = -w[..., 1] * iz**2
         E = D @ K  # d pixel / d c
         EB = E @ B[:, None]  # d pixel / d q, (S, P, 2, 3)
+        mask = self.mask[..., None]
+        dq_point = np.stack([np.broadcast_to(Kinv[:, 0], (P, 3)), np.broadcast_to(Kinv[:, 1], (P, 3)), -q], axis=2)
+        Jp = np.where(mask, EB @ (dq_point / rho[:, None, None])[None], 0.0)  # (S, P, 2, 3)
+        if not shared:
+            return None, Jp
         S = c.shape[0]
         Jg = np.empty((S, P, 2, 11))
         # Intrinsics through the projection w = K c ...
@@ -486,15 +492,13 @@ class _Problem:
         Jr = _so3_right_jacobian(x[5:8])
         Jg[..., 5:8] = (np.cross(E, c[:, :, None, :]) - np.cross(EB, q[None, :, None, :])) @ Jr
         Jg[..., 8:11] = E @ (R.T @ A - R.T)[:, None]
-        dq_point = np.stack([np.broadcast_to(col0, (P, 3)), np.broadcast_to(col1, (P, 3)), -q], axis=2)
-        Jp = EB @ (dq_point / rho[:, None, None])[None]  # (S, P, 2, 3)
-        mask = self.mask[..., None]
-        return np.where(mask, Jg, 0.0), np.where(mask, Jp, 0.0)
+        return np.where(mask, Jg, 0.0), Jp
 
     def normal_equations(
-        self, Jg: np.ndarray, Jp: np.ndarray, r: np.ndarray, w: np.ndarray
+        self, Jg: np.ndarray | None, Jp: np.ndarray, r: np.ndarray, w: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(J^T W J, J^T W r) of the weighted problem, assembled from the blocks.
+        """(J^T W J, J^T W r) of the weighted problem, assembled from the blocks
+        (without ``Jg``, the shared rows and columns are left zero).
 
         The point blocks are block diagonal, so the products are small: the
         shared block is one (11 x 2SP) (2SP x 11) product, the point blocks are
@@ -503,21 +507,22 @@ class _Problem:
         """
         P = self.P
         n = 11 + 3 * P
-        Wg = Jg * w[:, :, None, None]
         Wp = Jp * w[:, :, None, None]
         A = np.zeros((n, n))
-        A[:11, :11] = Wg.reshape(-1, 11).T @ Jg.reshape(-1, 11)
+        g = np.zeros(n)
         Jp_points = Jp.transpose(1, 0, 2, 3).reshape(P, -1, 3)  # (P, 2S, 3)
-        gp = (Wg.transpose(1, 3, 0, 2).reshape(P, 11, -1) @ Jp_points).transpose(1, 0, 2)  # (11, P, 3)
         pp = Wp.transpose(1, 3, 0, 2).reshape(P, 3, -1) @ Jp_points  # (P, 3, 3)
         idx = 11 + np.arange(3)[:, None] * P + np.arange(P)[None, :]  # (3, P): column of (component, point)
-        A[:11, idx.T.reshape(-1)] = gp.reshape(11, 3 * P)
-        A[idx.T.reshape(-1), :11] = gp.reshape(11, 3 * P).T
+        if Jg is not None:
+            Wg = Jg * w[:, :, None, None]
+            A[:11, :11] = Wg.reshape(-1, 11).T @ Jg.reshape(-1, 11)
+            gp = (Wg.transpose(1, 3, 0, 2).reshape(P, 11, -1) @ Jp_points).transpose(1, 0, 2)  # (11, P, 3)
+            A[:11, idx.T.reshape(-1)] = gp.reshape(11, 3 * P)
+            A[idx.T.reshape(-1), :11] = gp.reshape(11, 3 * P).T
+            g[:11] = Wg.reshape(-1, 11).T @ r.reshape(-1)
         for c in range(3):
             for d in range(3):
                 A[idx[c], idx[d]] = pp[:, c, d]
-        g = np.zeros(n)
-        g[:11] = Wg.reshape(-1, 11).T @ r.reshape(-1)
         g[idx.T.reshape(-1)] = np.einsum("spak,spa->pk", Wp, r).reshape(-1)
         return A, g
 
@@ -575,7 +580,8 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
         return x, nfev, None, "the initial residuals are not finite"
     lam = 1e-3
     free = np.ones(x.size, dtype=bool) if free is None else np.asarray(free, dtype=bool)
-    A, g = problem.normal_equations(*problem.jacobian(x), r, w)
+    shared = bool(free[:11].any())  # with the shared parameters held, only the points' blocks are needed
+    A, g = problem.normal_equations(*problem.jacobian(x, shared), r, w)
     for _ in range(max_iterations):
         Af, gf = A[np.ix_(free, free)], g[free]
         d = np.maximum(np.diag(Af), 1e-300)
@@ -597,10 +603,10 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
             lam *= 10.0
         if not improved:
             break
-        small = cost - cost_new < 1e-10 * cost or np.all(np.abs(step) <= 1e-10 * (np.abs(x) + 1e-10))
+        small = cost - cost_new < 1e-8 * cost or np.all(np.abs(step) <= 1e-10 * (np.abs(x) + 1e-10))
         x, r, cost, w = x_new, r_new, cost_new, w_new
         lam = max(lam / 10.0, 1e-9)
-        A, g = problem.normal_equations(*problem.jacobian(x), r, w)
+        A, g = problem.normal_equations(*problem.jacobian(x, shared), r, w)
         if small:
             break
     return x, nfev, A, ""

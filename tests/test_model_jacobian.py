@@ -246,6 +246,23 @@ def test_fit_jacobian_is_the_derivative_of_the_reprojection_residuals(world):
         off_diagonal = own * (1 - np.eye(P))[None, :, None, :]
         assert np.abs(off_diagonal).max() == 0.0
     assert np.all(Jg[3, 1] == 0.0) and np.all(Jp[5, 4] == 0.0)
+    # A step that holds the shared parameters needs only the points' blocks: the same ones.
+    none, Jp_only = problem.jacobian(x, shared=False)
+    assert none is None
+    np.testing.assert_array_equal(Jp_only, Jp)
+    r = problem.residuals(x)
+    w = rng.uniform(0.5, 1.0, r.shape[:2])
+    A, g = problem.normal_equations(Jg, Jp, r, w)
+    A_points, g_points = problem.normal_equations(None, Jp, r, w)
+    # ... and the normal equations' point rows and columns are those of the full ones, from
+    # the central differences above (J^T W J, J^T W r over the points' parameters).
+    Jn = numeric.reshape(-1, x.size)[:, 11:]
+    wn = np.repeat(w.reshape(-1), 2)
+    np.testing.assert_allclose(A_points[11:, 11:], (Jn.T * wn) @ Jn, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(g_points[11:], (Jn.T * wn) @ r.reshape(-1), rtol=1e-4, atol=1e-3)
+    np.testing.assert_array_equal(A_points[11:, 11:], A[11:, 11:])
+    np.testing.assert_array_equal(g_points[11:], g[11:])
+    assert not A_points[:11].any() and not A_points[:, :11].any() and not g_points[:11].any()
 
 
 # --------------------------------------------------------------------------
