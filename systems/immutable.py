@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import re
 
 import numpy as np
 
@@ -19,8 +21,10 @@ class Immutable:
 
     The default ``__post_init__`` makes every numpy array among the fields (also
     inside tuples) read-only, so that a change in place fails loudly instead of
-    reaching the copies; a subclass with its own ``__post_init__`` freezes its
-    arrays itself (or calls :func:`freeze_arrays`). New values are made with
+    reaching the copies (fields declared to hold numbers and strings only, such as
+    ``tuple[int, ...]``, are not walked: keep the declared types true); a subclass
+    with its own ``__post_init__`` freezes its arrays itself (or calls
+    :func:`freeze_arrays`). New values are made with
     ``dataclasses.replace``.
     """
 
@@ -37,14 +41,37 @@ class Immutable:
 
 
 def freeze_arrays(obj: object) -> None:
-    """Makes the numpy arrays among a dataclass's fields (and in tuples there) read-only."""
-    for f in dataclasses.fields(obj):
-        _freeze(getattr(obj, f.name))
+    """Makes the numpy arrays among a dataclass's fields (and in tuples there) read-only.
+
+    Fields whose declared type holds numbers, strings and tuples of them only (e.g.
+    ``tuple[tuple[str, float], ...]``) are skipped: a state's growing histories are
+    replaced at every update, and walking them cost ~5 % of a fast-mode run.
+    """
+    for name in _fields_to_freeze(type(obj)):
+        _freeze(getattr(obj, name))
+
+
+# Words a declared type may consist of and hold no array (nor a mutable container).
+_SCALAR_TYPE_WORDS = frozenset({"tuple", "int", "float", "str", "bool", "None", "Phase"})
+
+
+@functools.cache
+def _fields_to_freeze(cls: type) -> tuple[str, ...]:
+    """The fields of a dataclass whose declared type may hold a numpy array."""
+    names = []
+    for f in dataclasses.fields(cls):
+        text = f.type if isinstance(f.type, str) else repr(f.type)
+        words = set(re.findall(r"[A-Za-z_][A-Za-z_0-9.]*", text))
+        if not words or not words <= _SCALAR_TYPE_WORDS:
+            names.append(f.name)
+    return tuple(names)
 
 
 def _freeze(value: object) -> None:
     if isinstance(value, np.ndarray):
         value.setflags(write=False)
     elif isinstance(value, tuple):
+        # The items are tested here, not by a call each: tuples of arrays grow with a state.
         for item in value:
-            _freeze(item)
+            if isinstance(item, (np.ndarray, tuple)):
+                _freeze(item)
