@@ -419,12 +419,13 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         return replace(state, index=joint, motion=motion, step="probe", step_started=t)
 
     def _probe_again(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState | None:
-        """The probe repeated larger (PROBE again, the arm is back at its start), once, when its
-        camera model reprojects the probe's samples worse than ``probe_noise_px``
-        (detector noise), or when the model could not be fitted to them at all (J then
-        comes from the probe's samples alone: under noise a poor J, measured to leave a
-        random start crawling from re-plan to re-plan until the time limit), at the
-        largest amplitude; None otherwise."""
+        """The probe repeated at the largest amplitude (PROBE again, the arm is back at its
+        start), once, when its camera model reprojects the probe's samples worse than
+        ``probe_noise_px`` (detector noise: the larger the probe, the smaller the error of
+        the model's weak directions), or when the model could not be fitted to them at all
+        (J then comes from the probe's samples alone: under noise a poor J, measured to
+        leave a random start crawling from re-plan to re-plan until the time limit); None
+        otherwise."""
         cfg = self.config
         if state.probe_scale != 1.0 or cfg.probe_noise_px <= 0:
             return None
@@ -436,7 +437,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             what = "could not be initialised" if getattr(jacobian, "model_fits", 0) == 0 else "was refused"
             scale, why = largest, f"its camera model {what} ({jacobian.model_status})"
         elif rms > cfg.probe_noise_px:
-            scale = min(rms / cfg.probe_noise_px, largest)
+            scale = largest
             why = f"its camera model reprojects at {rms:.2f} px, above probe_noise_px {cfg.probe_noise_px:g} (detector noise)"
         else:
             return None

@@ -27,16 +27,16 @@ class SupervisorConfig:
         probe_leg_s: duration of one joint's out-and-back motion.
         probe_noise_px: the probe's camera model (method "model") reprojects
             its own samples at about the detector's noise; above this RMS the
-            probe is repeated once (before calibrating or planning), its
-            amplitude scaled by RMS / ``probe_noise_px``, up to
+            probe is repeated once (before calibrating or planning) at
             ``probe_max_step_deg``: the model's weak directions (a tilt against a
-            sideways shift) are what bow the planned frame off its line under
-            noise, and a larger probe divides their error. Measured (Case I/II,
-            both methods, 0.5 px, ideal camera, 8 noise seeds, with J at the
-            model's projections): planned-frame paths <= 1.05 x their line on
-            20 -> 26 of 32, the frame's largest distance from its line 24 -> 16
-            mm median (fixed 3, 4, 6 deg probes alone, 4 seeds: 5 -> 13, 12, 14
-            of 16). A model that could not be initialised from the probe, or
+            sideways shift, which the image barely sees) are what bow the planned
+            frame off its line under noise, and a larger probe divides their
+            error. Measured at 0.5 px (ideal camera): the model J's error along
+            the two weakest directions of the true J, 56-62 % after a 3.7 deg
+            probe, 33-35 % after a 6 deg one (Case I IBUVS-C); planned-frame paths
+            <= 1.05 x their line on 13 -> 21 of 24 (Case I/II, both methods, 6
+            noise seeds; median 1.044 -> 1.028) against the earlier amplitude
+            RMS / ``probe_noise_px`` (3.7 deg at 0.6 px). A model that could not be initialised from the probe, or
             whose fit to it was refused (J then comes from the probe's samples
             alone), repeats it at ``probe_max_step_deg``, with or without noise.
             Each joint's repeated probe turns to the side, and at most by the

@@ -117,11 +117,11 @@ class ModelRmsJacobian:
 
 
 @pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
-@pytest.mark.parametrize("rms_px, scale", [(0.01, 1.0), (0.6, 0.6 / 0.25), (3.0, 6.0 / 1.5)])
+@pytest.mark.parametrize("rms_px, scale", [(0.01, 1.0), (0.3, 6.0 / 1.5), (0.6, 6.0 / 1.5), (3.0, 6.0 / 1.5)])
 def test_a_probe_whose_model_reprojects_at_the_detector_noise_is_repeated_larger_once(world, poses, method, rms_px,
                                                                                      scale):
-    """Under detector noise (the probe's camera model reprojects at 0.6 px, 3 px) the probe is
-    repeated before calibrating or planning, rms / probe_noise_px (0.25 px) times larger up to
+    """Under detector noise (the probe's camera model reprojects at 0.3, 0.6 or 3 px, above
+    probe_noise_px 0.25 px) the probe is repeated before calibrating or planning at
     probe_max_step_deg (6 deg), once, from the start; a noise-free probe (0.01 px) goes on."""
     config = SupervisorConfig(probe_step_deg=1.5, probe_leg_s=0.3)
     assert config.probe_noise_px == 0.25 and config.probe_max_step_deg == 6.0  # the product defaults
