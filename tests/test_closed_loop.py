@@ -201,10 +201,10 @@ def test_the_station_teaches_by_averaging_teach_frames_frames(frames: int) -> No
 def test_noisy_features_still_bring_the_arm_near_the_taught_pose(noise_px: float) -> None:
     """Gaussian noise on every feature (ideal camera): the task finishes (no false failure),
     REFINE averages its cycles once their error is noise, and the arm ends near the taught
-    pose. Measured on Case II (IBUVS-C, this seed): 0.25 mm / 0.009 deg at 0.5 px, 0.68 mm /
-    0.029 deg at 1.0 px (the issue's bounds: 0.5 mm and 1 mm; Case I/II, both methods, 4 seeds:
-    16 / 16 and 15 / 16 within them); path 1.04 and 1.16 x the
-    straight line. The error scales with the noise over the square root of the frames
+    pose. Measured on Case II (IBUVS-C, this seed): 0.22 mm / 0.009 deg at 0.5 px, 0.39 mm /
+    0.018 deg at 1.0 px (the issue's bounds: 0.5 mm and 1 mm; Case I/II, both methods, 4 seeds:
+    16 / 16 and 15 / 16 within them, an earlier version); path 1.023 and 1.058 x the
+    straight line (1.04 and 1.16 before a noisy probe was repeated at its largest amplitude). The error scales with the noise over the square root of the frames
     averaged (the taught ones and REFINE's); it spreads by ~2x over noise draws."""
     scenario = dataclasses.replace(load_scenario("case2"), feature_noise_px=noise_px)
     r = run_servo_task(scenario, "ibuvs-c", camera="ideal", arm="kinematic").report
@@ -330,10 +330,10 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
 # measured passing: ~0.23 mm, path 1.11) the whole suite took 14 min of the 15 allowed, so
 # the 1.0 px bound is checked rendered by measurement (README) and in fast mode above.
 @pytest.mark.slow
-# The issue asks 1.05 x the straight line at 0.5 px; this run's noise draw (its frames' times) gave
-# 1.034 and, once the block took its frames 1 us before each tick, 1.051: the bound is what the
-# measured draws meet, and the README says how often 1.05 is met (5 of 6 rendered runs).
-@pytest.mark.parametrize("name, method, noise_px, max_path_ratio", [("case2", "ibuvs-c", 0.5, 1.07)])
+# The issue asks 1.05 x the straight line at 0.5 px. This run gave 1.034, then 1.051 (a new noise
+# draw once the block took its frames 1 us before each tick), and 1.025 since a noisy probe is
+# repeated at its largest amplitude.
+@pytest.mark.parametrize("name, method, noise_px, max_path_ratio", [("case2", "ibuvs-c", 0.5, 1.05)])
 def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bounds(
     name: str, method: str, noise_px: float, max_path_ratio: float
 ) -> None:
@@ -344,9 +344,11 @@ def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bou
     straight line at 0.5 px). Measured rendered, noise seed 0 unless said: at 0.5 px Case I
     IBUVS-C 0.19 / 0.30 / 0.41 mm (seeds 0-2), path 1.016-1.042; Case I IBUVS-R 0.21 /
     0.505 mm (seeds 0, 1), path 1.006-1.047; Case II IBUVS-C 0.23 mm / 0.009 deg, path
-    1.034 (1.051 on this version's draw); Case II IBUVS-R 0.14 mm, path 1.047: 6 of 7 within 0.5 mm. At
-    1.0 px: Case I IBUVS-R 0.23 mm / 0.007 deg, path 1.111; Case II IBUVS-R 0.37 mm, path
-    1.146. About 70 simulated s (REFINE averages ~55 cycles), 4-7 min of wall each."""
+    1.034; Case II IBUVS-R 0.14 mm, path 1.047: 6 of 7 within 0.5 mm (earlier versions). Since
+    a noisy probe is repeated at 6 deg: Case II IBUVS-C 0.25 mm / 0.012 deg, path 1.025;
+    Case I IBUVS-R 0.35 mm / 0.017 deg, path 1.036. At 1.0 px (earlier): Case I IBUVS-R
+    0.23 mm / 0.007 deg, path 1.111; Case II IBUVS-R 0.37 mm, path 1.146. About 70
+    simulated s (REFINE averages ~55 cycles), 4-7 min of wall each."""
     scenario = dataclasses.replace(load_scenario(name), feature_noise_px=noise_px)
     r = run_servo_task(scenario, method, camera="rendered").report
     frame = "camera" if method == "ibuvs-c" else "ee"
