@@ -565,7 +565,9 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
     (~100x slower here), and to use the problem's block structure.
 
     Returns:
-        (x, residual evaluations, final normal matrix J^T W J, error text or "").
+        (x, residual evaluations, final normal matrix J^T W J, error text or ""); with the
+        shared parameters held (``free`` covers points only) its shared rows and columns
+        are zero, as only the points' blocks are built.
     """
 
     def cost_and_weights(r: np.ndarray) -> tuple[float, np.ndarray]:
@@ -586,6 +588,7 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
         Af, gf = A[np.ix_(free, free)], g[free]
         d = np.maximum(np.diag(Af), 1e-300)
         improved = False
+        predicted = math.inf  # what the Gauss-Newton model expects of this iteration's first step
         while lam < 1e8:
             try:
                 step = np.zeros(x.size)
@@ -593,6 +596,9 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
+            if not math.isfinite(predicted):
+                sf = step[free]
+                predicted = -(2.0 * float(gf @ sf) + float(sf @ Af @ sf))
             x_new = x + step
             r_new = problem.residuals(x_new)
             nfev += 1
@@ -603,7 +609,11 @@ def _robust_levenberg_marquardt(problem: _Problem, x0: np.ndarray, scale: float,
             lam *= 10.0
         if not improved:
             break
-        small = cost - cost_new < 1e-8 * cost or np.all(np.abs(step) <= 1e-10 * (np.abs(x) + 1e-10))
+        # Converged: the cost fell by less than 1e-8 of itself and the least damped step of the
+        # iteration was not expected to gain more than 1e-6 of it either (a step shortened by a
+        # raised lambda may gain little far from the minimum), or the step is negligible.
+        small = (cost - cost_new < 1e-8 * cost and predicted < 1e-6 * cost) or np.all(
+            np.abs(step) <= 1e-10 * (np.abs(x) + 1e-10))
         x, r, cost, w = x_new, r_new, cost_new, w_new
         lam = max(lam / 10.0, 1e-9)
         A, g = problem.normal_equations(*problem.jacobian(x, shared), r, w)

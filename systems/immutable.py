@@ -62,7 +62,8 @@ def _fields_to_freeze(cls: type) -> tuple[str, ...]:
     for f in dataclasses.fields(cls):
         text = f.type if isinstance(f.type, str) else repr(f.type)
         words = set(re.findall(r"[A-Za-z_][A-Za-z_0-9.]*", text))
-        if not words or not words <= _SCALAR_TYPE_WORDS:
+        bare_tuple = "tuple" in words and not re.search(r"tuple\[", text)  # items of any type
+        if bare_tuple or not words or not words <= _SCALAR_TYPE_WORDS:
             names.append(f.name)
     return tuple(names)
 

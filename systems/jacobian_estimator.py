@@ -866,8 +866,8 @@ class JacobianEstimator(LeafSystem):
             # model at the present pose, at the model's own projections and depths for its
             # rigid points. Not at the measured pixels: their noise moved J's weak directions
             # from tick to tick (J+ of the plan's 60 px/s), and the planned frame jittered off
-            # its line (Case I/II at 0.5 px, 8 noise seeds, with the repeated probe: path
-            # 1.040 -> 1.035 x the line, median;
+            # its line (Case I/II at 0.5 px, 8 noise seeds, with the repeated probe of its earlier
+            # rms / probe_noise_px size: path 1.040 -> 1.035 x the line, median;
             # noise-free runs unchanged: with exact features the model reprojects its samples
             # to 0.000 px, rendered in our station within the 0.25 px that would repeat a probe).
             # The rig edges' midpoints are no fixed points (the model holds an effective

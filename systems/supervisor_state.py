@@ -30,15 +30,19 @@ class SupervisorConfig:
             probe is repeated once (before calibrating or planning) at
             ``probe_max_step_deg``: the model's weak directions (a tilt against a
             sideways shift, which the image barely sees) are what bow the planned
-            frame off its line under noise, and a larger probe divides their
+            frame off its line under noise, and a larger probe reduces their
             error. Measured at 0.5 px (ideal camera): the model J's error along
             the two weakest directions of the true J, 56-62 % after a 3.7 deg
             probe, 33-35 % after a 6 deg one (Case I IBUVS-C); planned-frame paths
             <= 1.05 x their line on 13 -> 21 of 24 (Case I/II, both methods, 6
             noise seeds; median 1.044 -> 1.028) against the earlier amplitude
-            RMS / ``probe_noise_px`` (3.7 deg at 0.6 px). A model that could not be initialised from the probe, or
-            whose fit to it was refused (J then comes from the probe's samples
-            alone), repeats it at ``probe_max_step_deg``, with or without noise.
+            RMS / ``probe_noise_px`` (3.7 deg at 0.61 px). Any RMS above it repeats
+            the probe at the largest amplitude (a lower ``probe_max_step_deg``
+            limits it, e.g. for a camera whose lens distortion the pinhole model
+            leaves above it without noise). A model that could not be initialised
+            from the probe, or whose fit to it was refused (J then comes from the
+            probe's samples alone), repeats it at ``probe_max_step_deg``, with or
+            without noise.
             Each joint's repeated probe turns to the side, and at most by the
             amount, that the first probe's J predicts keeps every plane mark
             ``left_image_px`` inside the image (never less than the first
@@ -263,7 +267,7 @@ class SupervisorState(Immutable):
     step_started: float = 0.0
     index: int = 0
     q_start: np.ndarray | None = None
-    probe_scale: float = 1.0  # the probe's amplitude over probe_step_deg (> 1: repeated under noise)
+    probe_scale: float = 1.0  # the probe's amplitude over probe_step_deg (> 1: repeated, under noise or unfitted)
     probe_amplitudes: tuple[float, ...] = ()  # a repeated probe's signed amplitude per joint (rad)
     y_start: ImageFeatures | None = None
     motion: Motion = field(default_factory=Motion)

@@ -20,6 +20,7 @@ class _Value(Immutable):
     history: tuple[tuple[str, float], ...] = ()
     count: int = 0
     nested: ImageFeatures | None = None
+    anything: tuple = ()
 
 
 def test_every_array_of_a_field_is_read_only_also_inside_tuples():
@@ -45,10 +46,27 @@ def test_copies_are_the_value_itself():
 
 def test_only_fields_whose_type_holds_numbers_and_strings_are_skipped():
     names = _fields_to_freeze(_Value)
-    assert names == ("a", "pairs", "nested")
+    assert names == ("a", "pairs", "nested", "anything")
     kept = set(_fields_to_freeze(SupervisorState))
     for name in ("q_start", "rotations", "settle_window", "refine_samples", "last_seen", "frame", "frame_q",
                  "hand_eye_term", "y_start", "motion"):
         assert name in kept
-    for name in ("history", "events", "invalid_steps", "edge_invalid_steps", "calibration_angles_deg", "phase"):
+    for name in ("history", "events", "invalid_steps", "edge_invalid_steps", "calibration_angles_deg",
+                 "calibration_axes_used", "probe_amplitudes", "phase"):
         assert name not in kept
+
+
+def arrays_in_skipped_fields(value) -> list[str]:
+    """The fields :func:`freeze_arrays` skips that hold a numpy array anyway (none may)."""
+    import dataclasses
+
+    def holds_array(v) -> bool:
+        return isinstance(v, np.ndarray) or (isinstance(v, tuple) and any(holds_array(i) for i in v))
+
+    kept = set(_fields_to_freeze(type(value)))
+    return [f.name for f in dataclasses.fields(value) if f.name not in kept and holds_array(getattr(value, f.name))]
+
+
+def test_the_finder_of_arrays_in_skipped_fields_finds_them():
+    assert arrays_in_skipped_fields(_Value(history=(("a", 1.0),))) == []
+    assert arrays_in_skipped_fields(_Value(history=(("a", np.zeros(1)),))) == ["history"]

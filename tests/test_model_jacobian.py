@@ -315,6 +315,28 @@ def test_model_from_the_probe_gets_the_weak_directions_right(world, noise_px):
     assert angles[0] < 0.25 * batch_angle, (angles, batch_angle)
 
 
+@pytest.mark.parametrize("noise_px", [0.0, 0.5])
+def test_the_fit_stops_at_its_minimum(world, noise_px):
+    """From the probe's initial model (K ~15 % off) the fit stops where a second fit, started
+    from its result, finds nothing more to gain: its stopping rule is not fooled by a step that a
+    raised damping shortened."""
+    from uvs.systems.camera_model import _Problem
+
+    fit, _ = fit_from_probe(world, noise_px, seed=3)
+    assert fit.ok, fit.reason
+    samples = observe(world, probe_path(), noise_px, 3)
+    again = fit_camera_model(samples, fit.model, max_iterations=200)
+    assert again.ok, again.reason
+
+    def cost(model):
+        problem = _Problem(samples, np.ones(samples.num_points, dtype=bool), model.X_FC[:3, :3])
+        return float(np.sum(problem.residuals(problem.pack(model)) ** 2))
+
+    floor = 1e-20 * samples.num_samples * world.num_points  # exact features: round-off
+    assert cost(fit.model) - cost(again.model) <= 1e-6 * cost(fit.model) + floor
+    np.testing.assert_allclose(fit.model.intrinsics, again.model.intrinsics, atol=1e-3 + 0.05 * noise_px)
+
+
 def test_calibration_rotations_sharpen_the_model(world, kinematics):
     """Adding two 25 deg pure tool rotations (IBUVS-R's calibration) to the
     noisy probe improves the intrinsics and the far-away Jacobian."""

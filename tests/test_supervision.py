@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kinematic_world import KinematicWorld
+from test_immutable import arrays_in_skipped_fields
 from uvs.systems.camera_model import CameraModel
 from uvs.systems.features import ImageFeatures
 from pydrake.math import RigidTransform
@@ -68,6 +69,8 @@ def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None):
     for _ in range(max_steps):
         qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config)
         state = logic.step(state, _inputs(world, q, t, v=qdot, jac=jac))
+        # The fields Immutable does not walk (declared scalar-only) hold no array in any state.
+        assert not arrays_in_skipped_fields(state) and not arrays_in_skipped_fields(state.motion)
         trace.append((t, state.phase, q.copy()))
         if stop(state):
             return state, q, t, trace
