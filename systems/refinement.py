@@ -91,7 +91,11 @@ class RefinePhase:
         Y = np.where(used, np.where(rows, Y, 0.0) @ P.T, np.nan)
         J = P @ np.where(rows[:, None], J, 0.0)
         ref = P @ np.where(rows, ref, 0.0)
-        rows = used
+        # A row that J does not explain (its J row wrong: an edge midpoint the camera model
+        # placed badly) would pass the dither's motion off as noise and corrupt the cycle's.
+        unexplained = unexplained_rows(row_noise(Q, Y, J), kinds, used)
+        rows = used & ~unexplained
+        Y = np.where(rows, Y, np.nan)
         y_centre, noise_px = cycle_intercept(Q, Y, J, m.q_ref)
         e = np.where(rows, y_centre - ref, 0.0)
         # RMS per feature: a mark's 2-D error, an edge midpoint's (across and, where used, along).
@@ -104,6 +108,8 @@ class RefinePhase:
                            cfg.refine_noise_ratio)
         what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
                 f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
+        if unexplained.any():
+            what += f"; {int(unexplained.sum())} row(s) J does not explain left out"
         state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px ({what})")
         # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
         # estimated J is noise, and inverting it would move the tool.
@@ -177,6 +183,35 @@ def row_noise(Q: np.ndarray, Y: np.ndarray, J: np.ndarray) -> np.ndarray:
     residual = (Y - Y.mean(axis=0)) - (Q - Q.mean(axis=0)) @ np.asarray(J, dtype=float).T
     with np.errstate(invalid="ignore"):
         return np.sqrt(np.sum(residual**2, axis=0) / (n - 1))
+
+
+#: A row whose cycle residual (:func:`row_noise`) is above this many times its kind's median
+#: and above UNEXPLAINED_MIN_PX is one that J does not explain (Gaussian noise over a cycle's
+#: 16 samples spreads a row's residual by ~20 % around the others').
+UNEXPLAINED_FACTOR = 10.0
+#: ... and above this (px per frame): noise-free rows (a linear model's error, ~0.001-0.05 px)
+#: are never left out.
+UNEXPLAINED_MIN_PX = 1.0
+
+
+def unexplained_rows(noise: np.ndarray, kinds: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The used rows that J does not explain: their :func:`row_noise` is above
+    ``UNEXPLAINED_FACTOR`` times the median of their kind's used rows and above
+    ``UNEXPLAINED_MIN_PX``.
+
+    Measured (a noise-study start at 0.5 px, IBUVS-R): the camera model placed one rig
+    edge's midpoint so badly that its J row predicted +-270 px for a dither that moved it
+    +-3 px; its 150 px residual made the cycle's noise 24 px per frame, REFINE averaged
+    its 60 cycles as noise and ended 8 mm off.
+    """
+    noise = np.asarray(noise, dtype=float)
+    out = np.zeros(len(noise), dtype=bool)
+    ok = np.asarray(rows, dtype=bool) & np.isfinite(noise)
+    for kind in np.unique(kinds[ok]):
+        sel = ok & (kinds == kind)
+        limit = max(UNEXPLAINED_FACTOR * float(np.median(noise[sel])), UNEXPLAINED_MIN_PX)
+        out |= sel & (noise > limit)
+    return out
 
 
 def kind_weights(noise: np.ndarray, kinds: np.ndarray, rows: np.ndarray) -> np.ndarray:

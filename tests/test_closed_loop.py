@@ -231,6 +231,20 @@ def test_noisy_random_starts_where_the_probe_went_wrong_now_reach_the_taught_pos
     assert r["final_translation_error_m"] <= bound and r["final_rotation_error_deg"] <= 0.1 * scenario.feature_noise_px
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+def test_refine_leaves_out_a_row_that_j_does_not_explain(method: str) -> None:
+    """A noise-study start whose camera model placed a rig edge's midpoint badly (see the
+    scenario file): REFINE leaves that row out and ends within the issue's 0.5 px bounds.
+    Before: 1.15 mm (IBUVS-C) and 8.2 mm / 0.37 deg (IBUVS-R), the cycles' noise measured as
+    24 px per frame. Measured now: 0.23 mm / 0.009 deg and 0.27 mm / 0.011 deg."""
+    scenario = load_scenario(str(HERE / "scenarios" / "refine_row_j_does_not_explain.yaml"))
+    r = run_servo_task(scenario, method, camera="ideal", arm="kinematic").report
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
+    assert any("J does not explain left out" in e for e in r["events"])
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+
+
 def test_classical_ibuvs_is_the_baseline_it_is_reported_to_be() -> None:
     # Case I: it converges, along a much longer path than the planned methods.
     _, result = ideal_run("case1", "ibuvs")

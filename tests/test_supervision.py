@@ -1032,3 +1032,28 @@ def test_a_hold_while_settling_does_not_count_against_the_settle_timeout(world, 
         t += DT
         state = logic.step(state, _inputs(world, q, t, error=3.0))
     assert state.phase == Phase.FAILED and state.reason.startswith("did not settle: no progress for 1 s"), state.reason
+
+
+def test_rows_that_j_does_not_explain_are_found_and_noisy_rows_are_not() -> None:
+    """A cycle's row whose J row is wrong (it predicts +-100 px for a dither that moves it +-3 px)
+    is left out; Gaussian noise of any level in every row leaves none out (200 draws), and so do
+    noise-free rows whose linear model is off by a few hundredths of a pixel."""
+    from uvs.systems.refinement import ACROSS_EDGE, ALONG_EDGE, MARK, row_noise, unexplained_rows
+
+    rng = np.random.default_rng(11)
+    kinds = np.array([MARK] * 16 + [ACROSS_EDGE, ALONG_EDGE] * 4)
+    rows = np.ones(len(kinds), dtype=bool)
+    for draw in range(200):
+        Q = 0.01 * rng.standard_normal((16, 6))
+        J = rng.uniform(-300, 300, (len(kinds), 6))
+        noise = rng.choice([0.0, 0.1, 0.5, 1.0, 2.0])
+        Y = Q @ J.T + noise * rng.standard_normal((16, len(kinds)))
+        if noise == 0.0:
+            Y += 0.03 * rng.standard_normal(Y.shape)  # second-order terms of a noise-free cycle
+        assert not unexplained_rows(row_noise(Q, Y, J), kinds, rows).any(), (draw, noise)
+        wrong = J.copy()
+        wrong[17] *= 30.0  # an along-edge row's J, 30 x too large
+        found = unexplained_rows(row_noise(Q, Y, wrong), kinds, rows)
+        assert found[17] and found.sum() == 1, (draw, noise, np.flatnonzero(found))
+    # Rows not used are never reported.
+    assert not unexplained_rows(row_noise(Q, Y, wrong), kinds, rows & (np.arange(len(kinds)) != 17)).any()
