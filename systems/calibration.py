@@ -16,13 +16,13 @@ from the fitted camera model's taught pose, or from the rotations' homographies
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 
 from uvs.systems.camera_model import hand_eye_term, solve_marks_pose
 from uvs.systems.features import servo_features
 from uvs.systems.homography_estimator import estimate_homographies
+from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import twist_between
 from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState, _border_margin, _homogeneous

@@ -11,13 +11,14 @@ from __future__ import annotations
 import itertools
 import math
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from .features import ImageFeatures, empty_features
+from .immutable import replace
 from uvs.systems.ports import TypedInputPort
 
 __all__ = ["FeatureAveragerConfig", "FeatureAverager", "align_segments", "average_still_frames", "still_frames_noise_px"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -12,7 +12,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from uvs.systems.features import ImageFeatures
-from uvs.systems.immutable import Immutable
+from uvs.systems.immutable import Immutable, replace
 from uvs.systems.ports import TypedInputPort
 
 

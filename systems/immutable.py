@@ -24,8 +24,7 @@ class Immutable:
     reaching the copies (fields declared to hold numbers and strings only, such as
     ``tuple[int, ...]``, are not walked: keep the declared types true); a subclass
     with its own ``__post_init__`` freezes its arrays itself (or calls
-    :func:`freeze_arrays`). New values are made with
-    ``dataclasses.replace``.
+    :func:`freeze_arrays`). New values are made with :func:`replace`.
     """
 
     __slots__ = ()
@@ -38,6 +37,48 @@ class Immutable:
 
     def __post_init__(self) -> None:
         freeze_arrays(self)
+
+
+def replace(obj: object, /, **changes: object):
+    """``dataclasses.replace`` that is fast for an :class:`Immutable` value.
+
+    A value whose class keeps the default ``__post_init__`` (it validates nothing, it
+    only freezes) is copied field by field and only the changed fields are frozen:
+    the others are the original's, already read-only. The Supervisor's 40-field state
+    is replaced ~4.5 times a control tick, and ``dataclasses.replace`` (which runs
+    ``__init__`` and walks every field again) took 54 us of the 1.8 us this takes.
+    Any other dataclass (one with its own ``__post_init__``, or with slots) goes
+    through ``dataclasses.replace``. Unknown field names raise TypeError as there.
+    """
+    cls = type(obj)
+    names = _fast_replace_fields(cls)
+    if names is None:
+        return dataclasses.replace(obj, **changes)
+    unknown = changes.keys() - names
+    if unknown:
+        raise TypeError(f"{cls.__name__}.replace: no field {', '.join(sorted(unknown))}")
+    new = object.__new__(cls)
+    values = new.__dict__
+    values.update(obj.__dict__)
+    values.update(changes)
+    frozen = _fields_to_freeze(cls)
+    for name, value in changes.items():
+        if name in frozen:
+            _freeze(value)
+    return new
+
+
+@functools.cache
+def _fast_replace_fields(cls: type) -> frozenset[str] | None:
+    """The init fields of an Immutable dataclass :func:`replace` may copy (None: it may not)."""
+    if not (issubclass(cls, Immutable) and dataclasses.is_dataclass(cls)) or "__slots__" in cls.__dict__:
+        return None
+    if cls.__post_init__ is not Immutable.__post_init__:
+        return None
+    fields = dataclasses.fields(cls)
+    if any(not f.init for f in fields):
+        return None
+    return frozenset(f.name for f in fields)
 
 
 def freeze_arrays(obj: object) -> None:

@@ -28,7 +28,7 @@ camera model in ``camera_model``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -36,7 +36,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from .immutable import Immutable
+from .immutable import Immutable, replace
 from .camera_model import CameraModel, ModelSamples, fit_camera_model, initial_camera_model
 from .features import ImageFeatures, empty_features, same_frame
 from .phase import Phase

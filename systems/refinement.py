@@ -34,11 +34,12 @@ drive it there.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from uvs.systems.features import ImageFeatures, servo_features
+from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import TASK_DOF
 from uvs.systems.servo_controller import damped_pseudoinverse

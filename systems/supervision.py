@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import replace
 
 import numpy as np
 from pydrake.math import RigidTransform
@@ -24,6 +23,7 @@ from pydrake.math import RigidTransform
 from uvs.systems.calibration import CalibrationPhase
 from uvs.systems.features import same_frame, servo_features
 from uvs.systems.homography_estimator import estimate_homographies
+from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.refinement import RefinePhase
 from uvs.systems.robot_kinematics import RobotKinematics, twist_between

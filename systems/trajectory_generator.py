@@ -8,14 +8,14 @@ pure time-scaling functions below (tested without a simulator).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable, Literal
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from uvs.systems.immutable import Immutable
+from uvs.systems.immutable import Immutable, replace
 
 from .features import ImageFeatures, empty_features
 from .vision_geometry import (

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, replace
+import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from uvs.systems.features import ImageFeatures
-from uvs.systems.immutable import Immutable, _fields_to_freeze
+from uvs.systems.immutable import Immutable, _fields_to_freeze, replace
 from uvs.systems.supervisor_state import SupervisorState
 
 
@@ -58,8 +59,6 @@ def test_only_fields_whose_type_holds_numbers_and_strings_are_skipped():
 
 def arrays_in_skipped_fields(value) -> list[str]:
     """The fields :func:`freeze_arrays` skips that hold a numpy array anyway (none may)."""
-    import dataclasses
-
     def holds_array(v) -> bool:
         return isinstance(v, np.ndarray) or (isinstance(v, tuple) and any(holds_array(i) for i in v))
 
@@ -70,3 +69,46 @@ def arrays_in_skipped_fields(value) -> list[str]:
 def test_the_finder_of_arrays_in_skipped_fields_finds_them():
     assert arrays_in_skipped_fields(_Value(history=(("a", 1.0),))) == []
     assert arrays_in_skipped_fields(_Value(history=(("a", np.zeros(1)),))) == ["history"]
+
+
+@dataclass(frozen=True)
+class _Checked(Immutable):
+    """A value with its own __post_init__ (validation): replace must run it."""
+
+    a: np.ndarray
+    n: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n < 0:
+            raise ValueError("n: must be >= 0")
+        object.__setattr__(self, "a", np.array(self.a, dtype=float))
+        self.a.setflags(write=False)
+
+
+def test_replace_equals_the_dataclasses_one_and_shares_what_it_did_not_change():
+    v = _Value(a=np.zeros(3), pairs=((np.ones(2), np.ones(2)),), history=(("x", 1.0),), count=2)
+    changes = dict(count=3, pairs=v.pairs + ((np.arange(2.0), np.arange(3.0)),), history=v.history + (("y", 2.0),))
+    fast, slow = replace(v, **changes), dataclasses.replace(v, **changes)
+    assert type(fast) is _Value and fast is not v
+    for f in dataclasses.fields(_Value):
+        a, b = getattr(fast, f.name), getattr(slow, f.name)
+        assert repr(a) == repr(b), f.name
+    assert fast.a is v.a and fast.pairs is changes["pairs"]
+    assert v.count == 2 and len(v.pairs) == 1  # the original is untouched
+    with pytest.raises(ValueError):
+        fast.pairs[-1][1][0] = 1.0  # what it was given is frozen
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.count = 4
+
+
+def test_replace_rejects_unknown_fields_and_runs_a_values_own_checks():
+    v = _Value()
+    with pytest.raises(TypeError, match="nope"):
+        replace(v, nope=1)
+    c = _Checked(a=[1.0, 2.0])
+    with pytest.raises(ValueError, match="n: must be"):
+        replace(c, n=-1)
+    d = replace(c, a=[3, 4])
+    assert d.a.dtype == float and not d.a.flags.writeable  # its __post_init__ converted and froze it
+    s = SupervisorState()
+    assert replace(s, frame_time=2.0).frame_time == 2.0 and s.frame_time != 2.0
