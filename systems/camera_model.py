@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from uvs.systems.immutable import Immutable
 
@@ -73,6 +72,24 @@ def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) - (1.0 - math.cos(theta)) / theta**2 * W + (theta - math.sin(theta)) / theta**3 * (W @ W)
 
 
+def _so3_exp(phi: np.ndarray) -> np.ndarray:
+    """exp([phi]x), the rotation matrix of a rotation vector (Rodrigues' formula; ~30x
+    cheaper than scipy's Rotation for one vector, which the fit's every step needs)."""
+    phi = np.asarray(phi, dtype=float)
+    theta = math.sqrt(float(phi @ phi))
+    W = _skew(phi)
+    if theta < 1e-8:
+        return np.eye(3) + W + 0.5 * (W @ W)
+    return np.eye(3) + (math.sin(theta) / theta) * W + ((1.0 - math.cos(theta)) / theta**2) * (W @ W)
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcast): np.cross without its axis handling."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _invert(X: np.ndarray) -> np.ndarray:
     """Inverse of (..., 4, 4) rigid transforms."""
     R = X[..., :3, :3]
@@ -115,12 +132,18 @@ def point_tool_jacobian(
     B = np.zeros((N, 2, 3))
     B[:, 0, 0], B[:, 0, 1], B[:, 0, 2] = fx, s, cx - uv[:, 0]
     B[:, 1, 1], B[:, 1, 2] = fy, cy - uv[:, 1]
-    ray = np.linalg.solve(intrinsic_matrix((fx, fy, cx, cy, s)), np.column_stack([uv, np.ones(N)]).T).T
+    # K^-1 [u, v, 1] of the upper-triangular K, by back substitution.
+    ray = np.empty((N, 3))
+    ray[:, 1] = (uv[:, 1] - cy) / fy
+    ray[:, 0] = (uv[:, 0] - cx - s * ray[:, 1]) / fx
+    ray[:, 2] = 1.0
+    # As (2N x 3) products (B's rows e: e^T [ray]x = (e x ray)^T), not N stacked 2 x 3 ones:
+    # the model's J is evaluated at every control tick.
     with np.errstate(divide="ignore", invalid="ignore"):
-        L_v = -(B @ R_CF) / z[:, None, None]
-    L_w = B @ _skew(ray) @ R_CF - L_v @ _skew(p_FC)
-    L = np.concatenate([L_w, L_v], axis=2).reshape(2 * N, 6)
-    bad = ~((z > 0) & np.all(np.isfinite(uv), axis=1))
+        L_v = (B.reshape(2 * N, 3) @ R_CF) / -np.repeat(z, 2)[:, None]
+    L_w = _cross_rows(B, ray[:, None, :]).reshape(2 * N, 3) @ R_CF - L_v @ _skew(p_FC)
+    L = np.concatenate([L_w, L_v], axis=1)
+    bad = ~((z > 0) & np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1]))
     L[np.repeat(bad, 2)] = np.nan
     return L
 
@@ -157,8 +180,8 @@ class CameraModel(Immutable):
 
     def camera_points(self, X_WF: np.ndarray) -> np.ndarray:
         """(N, 3) points in the camera frame with the tool at X_WF (4, 4)."""
-        X_CW = _invert(np.asarray(X_WF, dtype=float) @ self.X_FC)
-        return self.p_W @ X_CW[:3, :3].T + X_CW[:3, 3]
+        X_WC = np.asarray(X_WF, dtype=float) @ self.X_FC
+        return (self.p_W - X_WC[:3, 3]) @ X_WC[:3, :3]  # R_WC^T (p_W - p_WC), row by row
 
     def project(self, X_WF: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((N, 2) pixels, (N,) depths) predicted with the tool at X_WF."""
@@ -412,7 +435,7 @@ class _Problem:
     def unpack(self, x: np.ndarray):
         P = self.P
         k = x[:5]
-        R_FC = self.R0_FC @ Rotation.from_rotvec(x[5:8]).as_matrix()
+        R_FC = self.R0_FC @ _so3_exp(x[5:8])
         p_FC = x[8:11]
         u, v, rho = x[11:11 + P], x[11 + P:11 + 2 * P], x[11 + 2 * P:11 + 3 * P]
         return k, R_FC, p_FC, u, v, rho
@@ -457,41 +480,49 @@ class _Problem:
         m = np.stack([u, v, np.ones_like(u)], axis=1) @ Kinv.T  # (P, 3), m_z = 1
         q = m / rho[:, None]
         A = self.T[:, :3, :3]
+        S = A.shape[0]
         B = R.T @ A @ R  # (S, 3, 3)
         o = (A @ p + self.T[:, :3, 3] - p) @ R  # (S, 3): R^T (A p + b - p)
-        c = q @ np.swapaxes(B, 1, 2) + o[:, None, :]  # (S, P, 3)
+        c = np.matmul(q[None], np.swapaxes(B, 1, 2)) + o[:, None, :]  # (S, P, 3)
         w = c @ K.T
         with np.errstate(divide="ignore", invalid="ignore"):
             iz = 1.0 / w[..., 2]
-            D = np.zeros(c.shape[:2] + (2, 3))  # d pixel / d w
-            D[..., 0, 0] = D[..., 1, 1] = iz
-            D[..., 0, 2] = -w[..., 0] * iz**2
-            D[..., 1, 2] = -w[..., 1] * iz**2
-        E = D @ K  # d pixel / d c
-        EB = E @ B[:, None]  # d pixel / d q, (S, P, 2, 3)
+            pu, pv = w[..., 0] * iz, w[..., 1] * iz
+        # d pixel / d c = D K with D = d pixel / d w = iz [[1, 0, -pu], [0, 1, -pv]]. The
+        # products below are batched per sample or per point (as (2P x 3) or (2S x 3)
+        # matrices), not per (sample, point) pair: numpy's matmul of (S, P) stacks of
+        # 2 x 3 matrices took most of the fit's time.
+        E = np.empty(c.shape[:2] + (2, 3))
+        E[..., 0, :] = iz[..., None] * (K[0] - pu[..., None] * K[2])
+        E[..., 1, :] = iz[..., None] * (K[1] - pv[..., None] * K[2])
+        EB = np.matmul(E.reshape(S, 2 * P, 3), B).reshape(S, P, 2, 3)  # d pixel / d q
+        EB_points = EB.transpose(1, 0, 2, 3).reshape(P, 2 * S, 3)
         mask = self.mask[..., None]
-        dq_point = np.stack([np.broadcast_to(Kinv[:, 0], (P, 3)), np.broadcast_to(Kinv[:, 1], (P, 3)), -q], axis=2)
-        Jp = np.where(mask, EB @ (dq_point / rho[:, None, None])[None], 0.0)  # (S, P, 2, 3)
+        dq_point = np.stack([np.broadcast_to(Kinv[:, 0], (P, 3)), np.broadcast_to(Kinv[:, 1], (P, 3)), -q],
+                            axis=2) / rho[:, None, None]
+        Jp = np.matmul(EB_points, dq_point).reshape(P, S, 2, 3).transpose(1, 0, 2, 3)
+        Jp = np.where(mask, Jp, 0.0)  # (S, P, 2, 3)
         if not shared:
             return None, Jp
-        S = c.shape[0]
-        Jg = np.empty((S, P, 2, 11))
+        Jg = np.zeros((S, P, 2, 11))
         # Intrinsics through the projection w = K c ...
-        Jg[..., 0] = D[..., 0] * c[..., None, 0]
-        Jg[..., 1] = D[..., 1] * c[..., None, 1]
-        Jg[..., 2] = D[..., 0] * c[..., None, 2]
-        Jg[..., 3] = D[..., 1] * c[..., None, 2]
-        Jg[..., 4] = D[..., 0] * c[..., None, 1]
+        izc = iz[..., None] * c
+        Jg[..., 0, 0] = izc[..., 0]
+        Jg[..., 1, 1] = izc[..., 1]
+        Jg[..., 0, 2] = izc[..., 2]
+        Jg[..., 1, 3] = izc[..., 2]
+        Jg[..., 0, 4] = izc[..., 1]
         # ... and through the ray: dq = -K^-1 (dK m) / rho, for (fx, fy, cx, cy, skew).
         col0, col1 = Kinv[:, 0], Kinv[:, 1]
         scale = np.stack([m[:, 0], m[:, 1], np.ones(P), np.ones(P), m[:, 1]], axis=1) / rho[:, None]  # (P, 5)
         dq = -np.where(np.array([True, False, True, False, True])[None, None, :], col0[None, :, None],
                        col1[None, :, None]) * scale[:, None, :]  # (P, 3, 5)
-        Jg[..., :5] += EB @ dq[None]
+        Jg[..., :5] += np.matmul(EB_points, dq).reshape(P, S, 2, 5).transpose(1, 0, 2, 3)
         # Rotation: e^T [c]x = (e x c)^T for each row e of E (and of EB with q).
         Jr = _so3_right_jacobian(x[5:8])
-        Jg[..., 5:8] = (np.cross(E, c[:, :, None, :]) - np.cross(EB, q[None, :, None, :])) @ Jr
-        Jg[..., 8:11] = E @ (R.T @ A - R.T)[:, None]
+        rot = _cross_rows(E, c[:, :, None, :]) - _cross_rows(EB, q[None, :, None, :])
+        Jg[..., 5:8] = (rot.reshape(-1, 3) @ Jr).reshape(S, P, 2, 3)
+        Jg[..., 8:11] = np.matmul(E.reshape(S, 2 * P, 3), R.T @ A - R.T).reshape(S, P, 2, 3)
         return np.where(mask, Jg, 0.0), Jp
 
     def normal_equations(
@@ -820,7 +851,7 @@ def solve_tool_pose(
     X_WF0 = X_WC0 @ X_CF
 
     def pose(x: np.ndarray) -> np.ndarray:
-        return _pose(X_WF0[:3, :3] @ Rotation.from_rotvec(x[:3]).as_matrix(), X_WF0[:3, 3] + x[3:])
+        return _pose(X_WF0[:3, :3] @ _so3_exp(x[:3]), X_WF0[:3, 3] + x[3:])
 
     def residuals(x: np.ndarray) -> np.ndarray:
         p, _ = model.project(pose(x))

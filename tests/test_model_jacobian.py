@@ -215,6 +215,18 @@ def test_point_tool_jacobian_marks_points_behind_the_camera():
     assert np.all(np.isfinite(L[:2])) and np.all(np.isnan(L[2:]))
 
 
+@pytest.mark.parametrize("angle", [0.0, 1e-10, 1e-7, 1e-3, 0.5, 2.0, math.pi - 1e-6])
+def test_rotation_vectors_give_scipys_rotation(angle):
+    """The fit's own exp map (Rodrigues) against scipy's, on random axes, tiny angles included."""
+    from uvs.systems.camera_model import _so3_exp
+
+    rng = np.random.default_rng(int(angle * 1e6) % 1000)
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        phi = angle * axis / np.linalg.norm(axis)
+        np.testing.assert_allclose(_so3_exp(phi), Rotation.from_rotvec(phi).as_matrix(), rtol=0, atol=1e-14)
+
+
 def test_fit_jacobian_is_the_derivative_of_the_reprojection_residuals(world):
     """The fit's analytic blocks equal central differences of its residuals, away
     from the initial guess (a turned mount, a skew, points unseen in some samples)."""
