@@ -46,9 +46,10 @@ def replace(obj: object, /, **changes: object):
     only freezes) is copied field by field and only the changed fields are frozen:
     the others are the original's, already read-only. The Supervisor's 40-field state
     is replaced ~4.5 times a control tick, and ``dataclasses.replace`` (which runs
-    ``__init__`` and walks every field again) took 54 us of the 1.8 us this takes.
-    Any other dataclass (one with its own ``__post_init__``, or with slots) goes
-    through ``dataclasses.replace``. Unknown field names raise TypeError as there.
+    ``__init__`` and walks every field again) took 54 us where this takes 1.8 us.
+    Any other dataclass (one with its own ``__post_init__``, with slots anywhere in its
+    bases, or with ``init=False`` fields) goes through ``dataclasses.replace``. Unknown
+    field names raise TypeError as there.
     """
     cls = type(obj)
     names = _fast_replace_fields(cls)
@@ -59,7 +60,8 @@ def replace(obj: object, /, **changes: object):
         raise TypeError(f"{cls.__name__}.replace: no field {', '.join(sorted(unknown))}")
     new = object.__new__(cls)
     values = new.__dict__
-    values.update(obj.__dict__)
+    old = obj.__dict__
+    values.update({name: old[name] for name in names})  # the fields only (no cached properties)
     values.update(changes)
     frozen = _fields_to_freeze(cls)
     for name, value in changes.items():
@@ -71,8 +73,10 @@ def replace(obj: object, /, **changes: object):
 @functools.cache
 def _fast_replace_fields(cls: type) -> frozenset[str] | None:
     """The init fields of an Immutable dataclass :func:`replace` may copy (None: it may not)."""
-    if not (issubclass(cls, Immutable) and dataclasses.is_dataclass(cls)) or "__slots__" in cls.__dict__:
+    if not (issubclass(cls, Immutable) and dataclasses.is_dataclass(cls)):
         return None
+    if any(vars(base).get("__slots__", ()) for base in cls.__mro__ if base not in (Immutable, object)):
+        return None  # a slot's field is not in __dict__
     if cls.__post_init__ is not Immutable.__post_init__:
         return None
     fields = dataclasses.fields(cls)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from uvs.systems.features import ImageFeatures
-from uvs.systems.immutable import Immutable, _fields_to_freeze, replace
+from uvs.systems.immutable import Immutable, _fast_replace_fields, _fields_to_freeze, replace
 from uvs.systems.supervisor_state import SupervisorState
 
 
@@ -112,3 +112,35 @@ def test_replace_rejects_unknown_fields_and_runs_a_values_own_checks():
     assert d.a.dtype == float and not d.a.flags.writeable  # its __post_init__ converted and froze it
     s = SupervisorState()
     assert replace(s, frame_time=2.0).frame_time == 2.0 and s.frame_time != 2.0
+
+
+def test_replace_copies_only_the_classes_it_may():
+    """The fast copy is taken where it is exact (a default __post_init__, no slots), and only then."""
+    import functools
+
+    assert _fast_replace_fields(_Value) is not None and _fast_replace_fields(SupervisorState) is not None
+    assert _fast_replace_fields(_Checked) is None  # its own checks must run
+
+    @dataclass(frozen=True, slots=True)
+    class Slotted:
+        x: int = 0
+
+    @dataclass(frozen=True)
+    class FromSlotted(Immutable, Slotted):
+        y: int = 0
+
+    assert _fast_replace_fields(FromSlotted) is None  # x lives in a slot, not in __dict__
+    b = replace(FromSlotted(x=3, y=4), y=7)
+    assert (b.x, b.y) == (3, 7)
+
+    @dataclass(frozen=True)
+    class Cached(Immutable):
+        a: np.ndarray
+
+        @functools.cached_property
+        def total(self) -> float:
+            return float(self.a.sum())
+
+    c = Cached(a=np.ones(2))
+    assert c.total == 2.0
+    assert replace(c, a=np.zeros(3)).total == 0.0  # a cached value is not carried over
