@@ -10,9 +10,11 @@ Under detector noise a fixed gain would leave the centre jittering at the noise 
 one cycle's mean. Each cycle therefore also measures the noise per frame, from what
 the linear model y = y_c + J (q - q_c) leaves in its own samples; once a cycle's
 error is within ``refine_noise_ratio`` standard errors of its mean, the error is
-noise and the k-th such cycle applies 1/k of the gain: the centre becomes the mean
-of the cycles' estimates of the goal, whose noise falls as 1/sqrt(k). REFINE ends
-when that estimate's standard error is within ``refine_tolerance_px`` (at once
+noise and the cycles are averaged: the centre goes on with the fixed gain, and the
+goal is the mean of the cycles' estimates of it (each centre plus its whole
+correction, the first few left out), whose noise falls as 1/sqrt(k)
+however wrong J is along its weak directions (:func:`refine_step`). REFINE ends,
+on that goal, when its standard error is within ``refine_tolerance_px`` (at once
 without noise) or after ``refine_cycles``.
 
 Each rig edge's midpoint counts across and along its edge apart (:func:`edge_rows`),
@@ -52,7 +54,8 @@ class RefinePhase:
     def _refine(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         """Dithered refinement: average the features over a known zero-mean joint motion
         (the taught reference was averaged over the same motion), correct the pose by
-        J+ of the averaged error, repeat; end at rest on the last centre."""
+        J+ of the averaged error, repeat; end at rest on the last centre (under noise, on the
+        averaged cycles' goal: :func:`refine_step`)."""
         cfg = self.config
         t = inp.t
         period = cfg.refine_samples * self.period_s
@@ -61,7 +64,7 @@ class RefinePhase:
             # One cycle to enter the orbit, then sample the next ones.
             motion = Motion(kind="dither", q_ref=np.array(inp.q, dtype=float), t0=t, duration=period,
                             amplitude=amplitude)
-            return replace(state, step="enter", step_started=t, motion=motion, refine_samples=())
+            return replace(state, step="enter", step_started=t, motion=motion, refine_samples=(), refine_goals=())
         m = state.motion
         if state.step == "enter":
             if t - m.t0 >= period - 1e-9:
@@ -105,25 +108,36 @@ class RefinePhase:
         # Holding still, the rows vary only by the arm's jitter, not by how they alias: equal weights.
         weight = kind_weights(row_noise(Q, Y, J), kinds, rows) if self.dithered_reference else np.ones(len(e))
         cycle = state.refine_cycle + 1
-        step = refine_step(weight[rows] * e[rows], noise_px, len(samples), state.refine_averaged, cfg.refine_gain,
-                           cfg.refine_noise_ratio)
-        what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
-                f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
+        informative = rows.sum() >= 8  # enough rows for J+ of the pose
+        if informative:
+            step = refine_step(weight[rows] * e[rows], noise_px, len(samples), len(state.refine_goals),
+                               cfg.refine_noise_ratio)
+            # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
+            # estimated J is noise, and inverting it would move the tool.
+            correction = (-damped_pseudoinverse(weight[rows, None] * J[rows], 0.0, 0.0, TASK_DOF)
+                          @ (weight[rows] * e[rows]))
+            centre = m.q_ref + cfg.refine_gain * correction
+            # Under noise the orbit goes on with the fixed gain, and this cycle's estimate of
+            # the goal (its centre plus the whole correction) joins the average.
+            goals = state.refine_goals + (m.q_ref + correction,) if step.averaged else ()
+            what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
+                    f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
+        else:  # nothing to correct by: the cycle neither counts nor ends the averaging
+            step = RefineStep(averaged=len(state.refine_goals), standard_error_px=math.inf)
+            centre, goals = m.q_ref, state.refine_goals
+            what = f"{int(rows.sum())} usable rows: no correction"
         if unexplained.any():
             what += f"; {int(unexplained.sum())} row(s) J does not explain left out"
         state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px ({what})")
-        # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
-        # estimated J is noise, and inverting it would move the tool.
-        dq = (-step.gain * damped_pseudoinverse(weight[rows, None] * J[rows], 0.0, 0.0, TASK_DOF)
-              @ (weight[rows] * e[rows]) if rows.sum() >= 8 else 0.0 * Q[0])
-        centre = m.q_ref + dq
-        done = (rms < cfg.refine_tolerance_px or step.standard_error_px < cfg.refine_tolerance_px
+        # (A cycle without rows has an RMS of 0: it says nothing of the pose.)
+        done = ((informative and rms < cfg.refine_tolerance_px) or step.standard_error_px < cfg.refine_tolerance_px
                 or cycle >= cfg.refine_cycles)
         if done:
+            goal = averaged_goal(goals) if goals else centre
             return replace(state, step="return", step_started=t, refine_cycle=cycle, refine_error_px=rms,
-                           refine_averaged=step.averaged, motion=Motion(kind="joint", q_ref=centre))
-        return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(),
-                       refine_averaged=step.averaged, motion=replace(m, q_ref=centre))
+                           refine_averaged=len(goals), refine_goals=goals, motion=Motion(kind="joint", q_ref=goal))
+        return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(), refine_goals=goals,
+                       refine_averaged=len(goals), motion=replace(m, q_ref=centre))
 
 
 MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
@@ -270,43 +284,71 @@ class RefineStep:
     """What one REFINE cycle does with its averaged error.
 
     Attributes:
-        gain: the fraction of the cycle's correction J+ e to apply.
-        averaged: the cycles averaged so far (0 while the error is above the noise).
+        averaged: the cycles averaged so far, this one included (0 while the error is
+            above the noise; the first few are not in the goal's mean, see
+            :func:`averaging_tail_start`).
         standard_error_px: the expected RMS (per point, px) of what the noise leaves in
-            the averaged estimate of the centre (inf while not averaging).
+            the averaged estimate of the goal (inf while not averaging).
     """
 
-    gain: float
     averaged: int
     standard_error_px: float
 
 
-def refine_step(e: np.ndarray, noise_px: float, samples: int, averaged: int, gain: float,
-                noise_ratio: float) -> RefineStep:
-    """The gain of a REFINE cycle: fixed while its error is signal, falling as 1/k once noise.
+#: At most this many of the first averaged REFINE cycles are left out of the goal's mean.
+AVERAGING_BURN_IN = 5
 
-    While the cycle's averaged error ``e`` (per coordinate RMS) is more than
-    ``noise_ratio`` times what the noise alone gives a mean of ``samples`` frames
-    (``noise_px / sqrt(samples)``), each cycle applies ``gain`` of its correction, as a
-    noise-free refinement always has. Once it is not, the error is mostly noise and a
-    fixed gain would keep the centre jittering at that level: the k-th such cycle
-    applies ``gain / k``, so the centre becomes the running mean of the cycles'
-    estimates of the goal and its noise falls as 1 / sqrt(k) (a stochastic
-    approximation; with gain 1 exactly the mean). A cycle whose error is signal again
-    (the arm was pushed) restarts the count.
+
+def averaging_tail_start(k: int) -> int:
+    """Of k averaged REFINE cycles, the first whose estimate of the goal the mean takes.
+
+    The first quarter, at most :data:`AVERAGING_BURN_IN`, are left out: the orbit was
+    still converging from where averaging began, and each estimate carries J's error
+    times that distance. At the fixed gain the orbit converges geometrically, by
+    1 - gain x a a cycle where J+ J_true is a along a direction (a = 1/3, J three times
+    too large there, at gain 0.8: 5 cycles leave a quarter of the offset, whose share in
+    the mean then falls as 1/n); leaving out more costs noise (a quarter of 60 cycles:
+    15 % more error at 1.0 px, measured on the noise study)."""
+    return min(k // 4, AVERAGING_BURN_IN)
+
+
+def averaged_goal(goals: tuple[np.ndarray, ...]) -> np.ndarray:
+    """The goal REFINE ends on under noise: the mean of the averaged cycles' estimates
+    (joint positions), from :func:`averaging_tail_start` on."""
+    return np.mean(np.asarray(goals[averaging_tail_start(len(goals)):], dtype=float), axis=0)
+
+
+def refine_step(e: np.ndarray, noise_px: float, samples: int, averaged: int, noise_ratio: float) -> RefineStep:
+    """Whether a REFINE cycle's error is noise, and then how good the averaged goal is.
+
+    Each cycle moves the dither's centre by ``refine_gain`` of its correction J+ e, as a
+    noise-free refinement always has. While the cycle's averaged error ``e`` (per
+    coordinate RMS) is more than ``noise_ratio`` times what the noise alone gives a
+    mean of ``samples`` frames (``noise_px / sqrt(samples)``), that is all. Once it is
+    not, the error is mostly noise, and the fixed gain keeps the centre jittering at that
+    level: the cycles are then averaged (Polyak-Ruppert), the goal being the mean of
+    the cycles' estimates of it (centre + J+ e each, the first few left out:
+    :func:`averaging_tail_start`), where REFINE ends. Its noise falls as 1 / sqrt(k)
+    whatever J's error. (A gain falling as 1/k, the centre the running mean from the
+    first noisy cycle on, does the same with an exact J, but J's error along a weak
+    direction, where J+ J_true is a, makes the start's offset decay only as k^-(gain a):
+    with the model J 2-3x too large along a shift against a tilt, a noise-study start
+    ended 0.5 mm off after 47 cycles, still falling.) A cycle whose error is signal
+    again (the arm was pushed) restarts the count; a cycle with too few rows to correct
+    by neither counts nor restarts it.
 
     Args:
         e: the cycle's averaged feature error on the rows it uses (px).
         noise_px: the noise per coordinate and frame (:func:`cycle_intercept`).
         samples: frames in the cycle.
-        averaged: the count so far (0 = not averaging).
-        gain: ``SupervisorConfig.refine_gain``.
+        averaged: the cycles averaged so far (0 = not averaging).
         noise_ratio: ``SupervisorConfig.refine_noise_ratio``.
     """
     e = np.asarray(e, dtype=float)
     per_coordinate = float(np.sqrt(np.mean(e**2))) if e.size else 0.0
     standard_error = noise_px / math.sqrt(max(samples, 1))
     if e.size == 0 or per_coordinate > noise_ratio * standard_error:
-        return RefineStep(gain=gain, averaged=0, standard_error_px=math.inf)
+        return RefineStep(averaged=0, standard_error_px=math.inf)
     k = averaged + 1
-    return RefineStep(gain=gain / k, averaged=k, standard_error_px=math.sqrt(2.0) * standard_error / math.sqrt(k))
+    used = k - averaging_tail_start(k)
+    return RefineStep(averaged=k, standard_error_px=math.sqrt(2.0) * standard_error / math.sqrt(used))

@@ -121,15 +121,16 @@ class SupervisorConfig:
             is within it or this many ran (60 cycles of 16 samples: 48 s).
         refine_samples: samples per dither cycle (one per control period).
         refine_amplitude_deg: amplitude of the joint dither (a pixel or two).
-        refine_gain: fraction of each cycle's correction applied while the
-            cycle's error is signal (see ``refine_noise_ratio``).
+        refine_gain: fraction of each cycle's correction applied to the dither's
+            centre.
         refine_tolerance_px: REFINE ends (done) when the cycle-averaged RMS error,
             or the standard error of the averaged estimate under noise, is below this.
         refine_noise_ratio: a cycle whose averaged error is within this many
             times the standard error of its mean (the noise per frame measured
             from its own samples, over sqrt(refine_samples)) is noise: from then
-            on the k-th such cycle applies refine_gain / k (the centre becomes the
-            mean of the cycles' estimates of the goal).
+            on the cycles are averaged, and REFINE ends on the mean of their
+            estimates of the goal, the first few left out (Polyak-Ruppert
+            averaging: its noise falls as 1 / sqrt(k) whatever J's error).
         hand_eye_source: IBUVS-R's hand-eye term x (eq. 20): "homography"
             (eq. 17-18 from the calibration rotations, the paper's way),
             "model" (from the JacobianEstimator's fitted camera model at the
@@ -290,6 +291,7 @@ class SupervisorState(Immutable):
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_averaged: int = 0  # REFINE cycles averaged (their error was noise), 0: none
+    refine_goals: tuple[np.ndarray, ...] = ()  # the averaged cycles' estimates of the goal (joints)
     refine_error_px: float = math.nan
     events: tuple[str, ...] = ()
     hold: str = ""  # why the arm holds still while tracking / settling ("" = it does not)

@@ -462,26 +462,46 @@ def _servo_vector(features: ImageFeatures) -> np.ndarray:
     return servo_features(features).points.reshape(-1)
 
 
-def _refine_from_offset(world, poses, config, measure, ref, dithered=True):
-    """Runs REFINE from a pose 1.5 mm / 0.1 deg off the goal with ``measure(q, t)`` as the
-    camera; returns (final state, final q, dither amplitudes seen)."""
+def _goal_jacobian(world, poses) -> np.ndarray:
+    """The true image Jacobian of the servo features at the goal (central differences)."""
+    return np.column_stack([
+        (_servo_vector(world.features(poses[1] + e)) - _servo_vector(world.features(poses[1] - e))) / 2e-6
+        for e in np.eye(6) * 1e-6
+    ])
+
+
+def _noisy_camera(world, sigma: float, seed: int):
+    """``measure(q, t)``: the world's features with Gaussian noise, each frame drawn anew."""
+    rng = np.random.default_rng(seed)
+
+    def measure(q, t=0.0):
+        f = world.features(q)
+        return replace(f, points=f.points + rng.normal(0.0, sigma, f.points.shape),
+                       segments=f.segments + rng.normal(0.0, sigma, f.segments.shape))
+
+    return measure
+
+
+def _refine_from_offset(world, poses, config, measure, ref, dithered=True, J=None, offset=None):
+    """Runs REFINE from a pose 1.5 mm / 0.1 deg off the goal (or ``offset`` in joints) with
+    ``measure(q, t)`` as the camera and ``J`` (an array or a function of t) as its Jacobian
+    (default: the true one at the goal); returns (final state, final q, dither amplitudes seen)."""
     logic = SupervisorLogic("ibuvs", world.kinematics, config, DT, dithered_reference=dithered)
     kin = world.kinematics
-    offset = np.linalg.solve(kin.tool_jacobian(poses[1]), [0.0015, -0.001, 0.0, 0.001, 0.0008, -0.001])
+    if offset is None:
+        offset = np.linalg.solve(kin.tool_jacobian(poses[1]), [0.0015, -0.001, 0.0, 0.001, 0.0008, -0.001])
     q = poses[1] + offset
     state = logic._enter(replace(logic.initial_state(), motion=Motion()), Phase.REFINE, 0.0)
     t = 0.0
-    jac = TrueJacobian(np.column_stack([
-        (_servo_vector(world.features(poses[1] + e)) - _servo_vector(world.features(poses[1] - e))) / 2e-6
-        for e in np.eye(6) * 1e-6
-    ]))
+    jac = TrueJacobian(_goal_jacobian(world, poses) if J is None or callable(J) else np.asarray(J, dtype=float))
     dither_amplitudes = set()
     for _ in range(4000):
         qdot = motion_command(state.motion, q, t, kin, config)
         if state.motion.kind == "dither":
             dither_amplitudes.add(state.motion.amplitude)
         inp = SupervisorInputs(t=t, features=measure(q, t), desired=world.features(poses[1]), q=q, v=qdot,
-                               jacobian=jac, error_rms_px=0.1, refined_reference=ref)
+                               jacobian=TrueJacobian(J(t)) if callable(J) else jac, error_rms_px=0.1,
+                               refined_reference=ref)
         state = logic.step(state, inp)
         if state.phase != Phase.REFINE:
             break
@@ -515,7 +535,7 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, d
     err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
     # Quantized to 1/8 px, one image leaves a dead zone: 0.33 mm measured, the issue's 0.5 mm bound.
     assert err_m < (0.3e-3 if dithered else 0.5e-3) and err_deg < 0.02, (err_m, err_deg, state.events)
-    # It ends at rest on its last centre, not somewhere on the dither orbit.
+    # It ends at rest where it aimed (its last centre, or the averaged goal), not on the dither orbit.
     assert np.max(np.abs(motion_command(state.motion, q, 0.0, kin, config))) == 0.0
     # Dithered against a dithered reference; with one taught image it holds still (no dither).
     assert dither_amplitudes == ({np.radians(config.refine_amplitude_deg)} if dithered else {0.0})
@@ -603,9 +623,9 @@ def test_kind_weights_follow_each_kinds_noise_and_are_one_when_all_agree() -> No
 def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_good(world, poses):
     """Under Gaussian detector noise (each frame drawn anew; an exact reference, to see REFINE's
     own averaging), REFINE measures the noise from its samples and, once a cycle's error is
-    noise, switches from its fixed gain to one falling as 1/k: the centre becomes the mean of
-    the cycles' estimates. Over three noise draws at 0.5 px and 20 cycles the final pose error
-    is a third of what the fixed gain leaves (measured on five draws: 0.18-0.61 mm against
+    noise, averages the cycles: it ends on the mean of their estimates of the goal. Over three
+    noise draws at 0.5 px and 20 cycles the final pose error is under half of what the fixed
+    gain alone leaves (measured on five draws with the earlier 1/k gain: 0.18-0.61 mm against
     0.87-1.42 mm at 30 cycles). With little noise (0.05 px) it stops as soon as the averaged
     estimate is within ``refine_tolerance_px``, as a noise-free refinement does."""
     from uvs.diagrams.metrics import pose_errors
@@ -615,22 +635,11 @@ def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_g
     ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
                    for tau in dither_phases(16)], axis=0)
     kin = world.kinematics
-
-    def noisy_camera(sigma: float, seed: int):
-        rng = np.random.default_rng(seed)
-
-        def measure(q, t=0.0):
-            f = world.features(q)
-            return replace(f, points=f.points + rng.normal(0.0, sigma, f.points.shape),
-                           segments=f.segments + rng.normal(0.0, sigma, f.segments.shape))
-
-        return measure
-
     errors = {"averaging": [], "fixed gain": []}
     for seed in (1, 2, 3):
         for name, noise_ratio in (("averaging", 3.0), ("fixed gain", 1e-9)):
             config = SupervisorConfig(refine_cycles=20, refine_noise_ratio=noise_ratio)
-            state, q, _ = _refine_from_offset(world, poses, config, noisy_camera(0.5, seed), ref)
+            state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, seed), ref)
             assert state.phase == Phase.DONE and state.refine_cycle == 20, (state.reason, state.events)
             errors[name].append(pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1])))
             cycles = [e for e in state.events if "refine cycle" in e]
@@ -645,10 +654,43 @@ def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_g
     assert averaged[:, 0].sum() < 0.5 * fixed[:, 0].sum(), errors
     assert np.all(averaged[:, 0] < 1.0e-3) and np.all(averaged[:, 1] < 0.05), errors
     # Little noise: done once the averaged estimate is within tolerance, in a few cycles.
-    state, q, _ = _refine_from_offset(world, poses, SupervisorConfig(refine_cycles=20), noisy_camera(0.05, 4), ref)
+    state, q, _ = _refine_from_offset(world, poses, SupervisorConfig(refine_cycles=20), _noisy_camera(world, 0.05, 4), ref)
     assert state.phase == Phase.DONE and state.refine_cycle <= 4, state.events
     err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
     assert err_m < 0.2e-3 and err_deg < 0.02, (err_m, err_deg)
+
+
+def test_refine_under_noise_reaches_the_goal_along_a_direction_j_overstates(world, poses):
+    """The model J can be 2-3x too large along the true J's weakest direction (a sideways
+    shift against a tilt). A REFINE that averaged with a gain falling as 1/k from its first
+    noisy cycle let the start's offset there decay only as k^-(gain a) (gain 0.8, a = 1/3
+    here: 40 cycles leave 37 %); averaging the cycles' estimates of the goal after the orbit converged at the
+    fixed gain leaves only the noise. From 1.5 mm along that direction, 0.5 px, 40 cycles, four
+    noise draws (an exact reference): 0.21-0.27 mm (mean 0.24), where the 1/k gain ended
+    0.35-0.70 mm (mean 0.58)."""
+    from uvs.diagrams.metrics import pose_errors
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
+                   for tau in dither_phases(16)], axis=0)
+    kin = world.kinematics
+    J = _goal_jacobian(world, poses)
+    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    S_model = S.copy()
+    S_model[-1] *= 3.0  # J+_model J_true = 1/3 along the weakest direction
+    J_model = U @ np.diag(S_model) @ Vt
+    weak = Vt[-1]
+    offset = weak * 0.0015 / np.linalg.norm(kin.tool_jacobian(poses[1])[3:] @ weak)  # 1.5 mm of the tool
+    config = SupervisorConfig(refine_cycles=40, refine_tolerance_px=1e-6)  # all 40 cycles
+    errors = []
+    for seed in (11, 12, 13, 14):
+        state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, seed), ref, J=J_model,
+                                          offset=offset)
+        assert state.phase == Phase.DONE and state.refine_cycle == 40, (state.reason, state.events)
+        assert state.refine_averaged >= 30, state.events
+        errors.append(pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))[0])
+    assert np.mean(errors) < 0.4e-3 and max(errors) < 0.5e-3, errors
 
 
 def test_cycle_intercept_recovers_the_centre_and_the_noise_of_a_lagging_dither() -> None:
@@ -673,21 +715,60 @@ def test_cycle_intercept_recovers_the_centre_and_the_noise_of_a_lagging_dither()
     assert noise < 1e-9
 
 
-def test_refine_step_keeps_its_gain_on_signal_and_averages_on_noise() -> None:
+def test_refine_step_averages_on_noise_only() -> None:
     from uvs.systems.refinement import refine_step
 
     big = np.full(40, 0.5)  # 0.5 px against a cycle's standard error of 0.4 / 4 = 0.1 px
-    step = refine_step(big, 0.4, 16, 3, 0.8, 3.0)
-    assert (step.gain, step.averaged, step.standard_error_px) == (0.8, 0, math.inf)
+    step = refine_step(big, 0.4, 16, 3, 3.0)
+    assert (step.averaged, step.standard_error_px) == (0, math.inf)  # signal: the count restarts
     small = np.full(40, 0.2)
-    steps = [refine_step(small, 0.4, 16, k, 0.8, 3.0) for k in range(4)]
-    assert [s_.averaged for s_ in steps] == [1, 2, 3, 4]
-    np.testing.assert_allclose([s_.gain for s_ in steps], [0.8, 0.4, 0.8 / 3, 0.2])
-    # The estimate's standard error (per point: sqrt(2) x per coordinate) falls as 1 / sqrt(k).
+    steps = [refine_step(small, 0.4, 16, k, 3.0) for k in range(8)]
+    assert [s_.averaged for s_ in steps] == [1, 2, 3, 4, 5, 6, 7, 8]
+    # The estimate's standard error (per point: sqrt(2) x per coordinate) falls as 1 / sqrt(n)
+    # of the n cycles the mean takes: all but the first quarter (at most 5).
     np.testing.assert_allclose([s_.standard_error_px for s_ in steps],
-                               [math.sqrt(2) * 0.1 / math.sqrt(k) for k in (1, 2, 3, 4)])
+                               [math.sqrt(2) * 0.1 / math.sqrt(n) for n in (1, 2, 3, 3, 4, 5, 6, 6)])
     # Without noise, any error is signal (a noise-free refinement keeps its gain).
-    assert refine_step(np.full(40, 1e-4), 0.0, 16, 0, 0.8, 3.0).averaged == 0
+    assert refine_step(np.full(40, 1e-4), 0.0, 16, 0, 3.0).averaged == 0
+
+
+def test_a_cycle_with_nothing_to_correct_by_keeps_the_average(world, poses):
+    """A REFINE cycle under noise whose rows J cannot give (here J unknown at its end) corrects
+    nothing and says so; it neither counts nor restarts the averaging of the others."""
+    from uvs.diagrams.metrics import pose_errors
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
+                   for tau in dither_phases(16)], axis=0)
+    J_true = _goal_jacobian(world, poses)
+
+    def J(t: float) -> np.ndarray:  # unknown over two cycles' ends, half way
+        return np.full_like(J_true, np.nan) if 12.0 <= t < 13.6 else J_true
+
+    config = SupervisorConfig(refine_cycles=30, refine_tolerance_px=1e-6)
+    state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, 21), ref, J=J)
+    cycles = [e for e in state.events if "refine cycle" in e]
+    blind = [e for e in cycles if "no correction" in e]
+    assert state.phase == Phase.DONE and state.refine_cycle == 30 and len(blind) == 2, cycles
+    assert state.refine_averaged == len(state.refine_goals) >= 30 - 2 - 2, cycles
+    kin = world.kinematics
+    err_m, err_deg = pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))
+    assert err_m < 0.5e-3 and err_deg < 0.05, (err_m, err_deg)
+
+
+def test_the_averaged_goal_leaves_out_the_first_few_cycles() -> None:
+    from uvs.systems.refinement import AVERAGING_BURN_IN, averaged_goal, averaging_tail_start
+
+    assert [averaging_tail_start(k) for k in (1, 3, 4, 12, 19, 20, 60)] == [0, 0, 1, 3, 4, 5, 5]
+    assert AVERAGING_BURN_IN == 5
+    # An orbit converging geometrically from 1 to 0 over its first cycles, then noise around the goal 0.
+    rng = np.random.default_rng(3)
+    goals = tuple(np.full(6, 0.3**k) + rng.normal(0.0, 1e-3, 6) for k in range(40))
+    mean = averaged_goal(goals)
+    np.testing.assert_allclose(mean, np.mean(goals[5:], axis=0))
+    assert np.abs(mean).max() < 2e-3 < np.abs(np.mean(goals, axis=0)).max()
+    np.testing.assert_array_equal(averaged_goal(goals[:3]), np.mean(goals[:3], axis=0))  # 3 // 4 = 0
 
 
 @dataclass(frozen=True)
