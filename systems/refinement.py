@@ -11,8 +11,8 @@ one cycle's mean. Each cycle therefore also measures the noise per frame, from w
 the linear model y = y_c + J (q - q_c) leaves in its own samples; once a cycle's
 error is within ``refine_noise_ratio`` standard errors of its mean, the error is
 noise and the cycles are averaged: the centre goes on with the fixed gain, and the
-goal is the mean of the cycles' estimates of it (each centre plus its whole
-correction, the first few left out), whose noise falls as 1/sqrt(k)
+goal is the mean of the centres it reaches (the first few left out), whose noise falls
+as 1/sqrt(k)
 however wrong J is along its weak directions (:func:`refine_step`). REFINE ends,
 on that goal, when its standard error is within ``refine_tolerance_px`` (at once
 without noise) or after ``refine_cycles``.
@@ -117,9 +117,9 @@ class RefinePhase:
             correction = (-damped_pseudoinverse(weight[rows, None] * J[rows], 0.0, 0.0, TASK_DOF)
                           @ (weight[rows] * e[rows]))
             centre = m.q_ref + cfg.refine_gain * correction
-            # Under noise the orbit goes on with the fixed gain, and this cycle's estimate of
-            # the goal (its centre plus the whole correction) joins the average.
-            goals = state.refine_goals + (m.q_ref + correction,) if step.averaged else ()
+            # Under noise the orbit goes on with the fixed gain, and its new centre joins the
+            # average (Polyak-Ruppert: the mean of the iterates).
+            goals = state.refine_goals + (centre,) if step.averaged else ()
             what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
                     f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
         else:  # nothing to correct by: the cycle neither counts nor ends the averaging
@@ -300,21 +300,21 @@ AVERAGING_BURN_IN = 5
 
 
 def averaging_tail_start(k: int) -> int:
-    """Of k averaged REFINE cycles, the first whose estimate of the goal the mean takes.
+    """Of k averaged REFINE cycles, the first whose centre the goal's mean takes.
 
     The first quarter, at most :data:`AVERAGING_BURN_IN`, are left out: the orbit was
-    still converging from where averaging began, and each estimate carries J's error
-    times that distance. At the fixed gain the orbit converges geometrically, by
+    still converging from where averaging began. At the fixed gain the orbit converges geometrically, by
     1 - gain x a a cycle where J+ J_true is a along a direction (a = 1/3, J three times
     too large there, at gain 0.8: 5 cycles leave a quarter of the offset, whose share in
     the mean then falls as 1/n); leaving out more costs noise (a quarter of 60 cycles:
-    15 % more error at 1.0 px, measured on the noise study)."""
+    15 % more error at 1.0 px, measured on the noise study with the mean of the cycles'
+    goal estimates)."""
     return min(k // 4, AVERAGING_BURN_IN)
 
 
 def averaged_goal(goals: tuple[np.ndarray, ...]) -> np.ndarray:
-    """The goal REFINE ends on under noise: the mean of the averaged cycles' estimates
-    (joint positions), from :func:`averaging_tail_start` on."""
+    """The goal REFINE ends on under noise: the mean of the centres the averaged cycles
+    reached (joint positions), from :func:`averaging_tail_start` on."""
     return np.mean(np.asarray(goals[averaging_tail_start(len(goals)):], dtype=float), axis=0)
 
 
@@ -327,9 +327,9 @@ def refine_step(e: np.ndarray, noise_px: float, samples: int, averaged: int, noi
     mean of ``samples`` frames (``noise_px / sqrt(samples)``), that is all. Once it is
     not, the error is mostly noise, and the fixed gain keeps the centre jittering at that
     level: the cycles are then averaged (Polyak-Ruppert), the goal being the mean of
-    the cycles' estimates of it (centre + J+ e each, the first few left out:
-    :func:`averaging_tail_start`), where REFINE ends. Its noise falls as 1 / sqrt(k)
-    whatever J's error. (A gain falling as 1/k, the centre the running mean from the
+    the centres the cycles reach (the first few left out: :func:`averaging_tail_start`),
+    where REFINE ends. Its noise falls as 1 / sqrt(k) whatever J's error, and a
+    refinement that averages one cycle ends where the fixed gain takes it. (A gain falling as 1/k, the centre the running mean from the
     first noisy cycle on, does the same with an exact J, but J's error along a weak
     direction, where J+ J_true is a, makes the start's offset decay only as k^-(gain a):
     with the model J 2-3x too large along a shift against a tilt, a noise-study start

@@ -128,8 +128,8 @@ class SupervisorConfig:
         refine_noise_ratio: a cycle whose averaged error is within this many
             times the standard error of its mean (the noise per frame measured
             from its own samples, over sqrt(refine_samples)) is noise: from then
-            on the cycles are averaged, and REFINE ends on the mean of their
-            estimates of the goal, the first few left out (Polyak-Ruppert
+            on the cycles are averaged, and REFINE ends on the mean of the
+            centres they reach, the first few left out (Polyak-Ruppert
             averaging: its noise falls as 1 / sqrt(k) whatever J's error).
         hand_eye_source: IBUVS-R's hand-eye term x (eq. 20): "homography"
             (eq. 17-18 from the calibration rotations, the paper's way),
@@ -291,7 +291,7 @@ class SupervisorState(Immutable):
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_averaged: int = 0  # REFINE cycles averaged (their error was noise), 0: none
-    refine_goals: tuple[np.ndarray, ...] = ()  # the averaged cycles' estimates of the goal (joints)
+    refine_goals: tuple[np.ndarray, ...] = ()  # the centres the averaged cycles reached (joints)
     refine_error_px: float = math.nan
     events: tuple[str, ...] = ()
     hold: str = ""  # why the arm holds still while tracking / settling ("" = it does not)

@@ -623,7 +623,7 @@ def test_kind_weights_follow_each_kinds_noise_and_are_one_when_all_agree() -> No
 def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_good(world, poses):
     """Under Gaussian detector noise (each frame drawn anew; an exact reference, to see REFINE's
     own averaging), REFINE measures the noise from its samples and, once a cycle's error is
-    noise, averages the cycles: it ends on the mean of their estimates of the goal. Over three
+    noise, averages the cycles: it ends on the mean of the centres they reach. Over three
     noise draws at 0.5 px and 20 cycles the final pose error is under half of what the fixed
     gain alone leaves (measured on five draws with the earlier 1/k gain: 0.18-0.61 mm against
     0.87-1.42 mm at 30 cycles). With little noise (0.05 px) it stops as soon as the averaged
@@ -664,9 +664,9 @@ def test_refine_under_noise_reaches_the_goal_along_a_direction_j_overstates(worl
     """The model J can be 2-3x too large along the true J's weakest direction (a sideways
     shift against a tilt). A REFINE that averaged with a gain falling as 1/k from its first
     noisy cycle let the start's offset there decay only as k^-(gain a) (gain 0.8, a = 1/3
-    here: 40 cycles leave 37 %); averaging the cycles' estimates of the goal after the orbit converged at the
-    fixed gain leaves only the noise. From 1.5 mm along that direction, 0.5 px, 40 cycles, four
-    noise draws (an exact reference): 0.21-0.27 mm (mean 0.24), where the 1/k gain ended
+    here: 40 cycles leave 37 %); averaging the centres the orbit reaches at the fixed gain,
+    once it converged, leaves only the noise. From 1.5 mm along that direction, 0.5 px, 40
+    cycles, four noise draws (an exact reference): 0.20-0.27 mm (mean 0.24), where the 1/k gain ended
     0.35-0.70 mm (mean 0.58)."""
     from uvs.diagrams.metrics import pose_errors
     from uvs.systems.dither import dither_offsets, dither_phases
