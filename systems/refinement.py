@@ -110,7 +110,7 @@ class RefinePhase:
         cycle = state.refine_cycle + 1
         informative = rows.sum() >= 8  # enough rows for J+ of the pose
         if informative:
-            step = refine_step(weight[rows] * e[rows], noise_px, len(samples), len(state.refine_goals),
+            step = refine_step(weight[rows] * e[rows], noise_px, len(samples), state.refine_averaged,
                                cfg.refine_noise_ratio)
             # Rank 6 (the camera's pose), as the servo law: a redundant arm's 7th direction of an
             # estimated J is noise, and inverting it would move the tool.
@@ -123,7 +123,7 @@ class RefinePhase:
             what = (f"averaging cycle {step.averaged}, noise {noise_px:.3f} px per frame, estimate "
                     f"+-{step.standard_error_px:.4f} px" if step.averaged else f"noise {noise_px:.3f} px per frame")
         else:  # nothing to correct by: the cycle neither counts nor ends the averaging
-            step = RefineStep(averaged=len(state.refine_goals), standard_error_px=math.inf)
+            step = RefineStep(averaged=state.refine_averaged, standard_error_px=math.inf)
             centre, goals = m.q_ref, state.refine_goals
             what = f"{int(rows.sum())} usable rows: no correction"
         if unexplained.any():
@@ -135,9 +135,9 @@ class RefinePhase:
         if done:
             goal = averaged_goal(goals) if goals else centre
             return replace(state, step="return", step_started=t, refine_cycle=cycle, refine_error_px=rms,
-                           refine_averaged=len(goals), refine_goals=goals, motion=Motion(kind="joint", q_ref=goal))
+                           refine_goals=goals, motion=Motion(kind="joint", q_ref=goal))
         return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(), refine_goals=goals,
-                       refine_averaged=len(goals), motion=replace(m, q_ref=centre))
+                       motion=replace(m, q_ref=centre))
 
 
 MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2

@@ -596,7 +596,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if settled:
                 if cfg.refine_cycles > 0 and inp.refined_reference is not None:
                     return self._enter(state, Phase.REFINE, t, motion=Motion(), refine_cycle=0, refine_samples=(),
-                                       refine_averaged=0, refine_goals=())
+                                       refine_goals=())
                 why = ("refine_cycles is 0" if cfg.refine_cycles <= 0
                        else "no refined reference is connected")
                 state = self._event(state, t, f"settled at {rms:.3f} px; REFINE skipped ({why})")

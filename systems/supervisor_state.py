@@ -290,7 +290,6 @@ class SupervisorState(Immutable):
     settle_progress_t: float = math.nan  # ... and when it last fell by SETTLE_PROGRESS (or SETTLE began)
     refine_cycle: int = 0
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
-    refine_averaged: int = 0  # REFINE cycles averaged (their error was noise), 0: none
     refine_goals: tuple[np.ndarray, ...] = ()  # the centres the averaged cycles reached (joints)
     refine_error_px: float = math.nan
     events: tuple[str, ...] = ()
@@ -302,6 +301,11 @@ class SupervisorState(Immutable):
     frame_time: float = math.nan  # when the last frame was new (or consistent with a still arm)
     stale_said: bool = False  # the stale frames were said (an event)
     refusal_said: int = 0  # the last plan request whose refusal was said
+
+    @property
+    def refine_averaged(self) -> int:
+        """REFINE cycles averaged so far (their error was noise), 0: none."""
+        return len(self.refine_goals)
 
 
 @dataclass(frozen=True)
