@@ -752,17 +752,21 @@ def test_dense_camera_path_is_the_true_camera_trajectory() -> None:
 
 
 def _true_peak_image_speed(scene: syn.Scene, X_WC0: syn.Pose, X_WC1: syn.Pose) -> float:
-    """max over s and points of |dP/ds| on the true camera path: chord speeds on
-    1001 samples locate the peak, central differences (h = 1e-6) on a fine grid
-    round it measure it."""
+    """max over s and points of |dP/ds| on the true camera path, by differences
+    (h = 1e-6, one-sided at the ends) of the true path: on 1001 samples to locate
+    the peak, then on a fine grid around it to measure it. (Chord speeds would
+    not do: on a steep flank at an end of [0, 1] a chord averages the peak away,
+    and they can point at the wrong end.)"""
+
+    def speed(s: np.ndarray) -> np.ndarray:
+        lo, hi = np.maximum(s - 1e-6, 0.0), np.minimum(s + 1e-6, 1.0)
+        v = (_dense_camera_path(scene, X_WC0, X_WC1, hi) - _dense_camera_path(scene, X_WC0, X_WC1, lo)) / (hi - lo)[:, None, None]
+        return np.linalg.norm(v, axis=2).max(axis=1)
+
     dense = np.linspace(0.0, 1.0, 1001)
-    P = _dense_camera_path(scene, X_WC0, X_WC1, dense)
-    chord = (np.linalg.norm(np.diff(P, axis=0), axis=2) / np.diff(dense)[:, None]).max(axis=1)
-    k = int(np.argmax(chord))
-    s = np.linspace(dense[max(k - 2, 0)], dense[min(k + 3, dense.size - 1)], 201)
-    lo, hi = np.maximum(s - 1e-6, 0.0), np.minimum(s + 1e-6, 1.0)
-    v = (_dense_camera_path(scene, X_WC0, X_WC1, hi) - _dense_camera_path(scene, X_WC0, X_WC1, lo)) / (hi - lo)[:, None, None]
-    return float(max(chord.max(), np.linalg.norm(v, axis=2).max()))
+    k = int(np.argmax(speed(dense)))
+    fine = np.linspace(dense[max(k - 2, 0)], dense[min(k + 2, dense.size - 1)], 201)
+    return float(speed(fine).max())
 
 
 def _case_from(seed_angle: tuple[int, float | None]) -> syn.Case:
