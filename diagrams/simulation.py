@@ -5,7 +5,7 @@ Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
   input  ``joint_velocity_command`` (n)  held between control ticks, turned into a
                                           desired joint trajectory (ramped within an
                                           acceleration limit, 97 % of the speed limits)
-                                          for an InverseDynamicsController
+                                          for an inverse-dynamics controller
   output ``color_image``   (ImageRgba8U)  what the camera sees (sensor resolution)
   output ``joint_state``   (2n)           [q, v] of the arm
   output ``X_WF``, ``X_WC`` (RigidTransform) true tool and camera poses, for metrics
@@ -14,8 +14,9 @@ Ground truth lives here. The Diagram built by :func:`build_simulation` exposes
 Two arms stand behind those ports (``arm=``):
 
 - ``"dynamic"`` (the product): a MultibodyPlant stepped at ``simulation.time_step_s``,
-  torque-driven by an InverseDynamicsController tracking the desired trajectory (its
-  acceleration fed forward), rendered by RenderEngineVtk.
+  torque-driven by inverse dynamics with a PD law tracking the desired trajectory (its
+  acceleration fed forward; Drake's InverseDynamicsController's law without its integral
+  state, so the Diagram is discrete), rendered by RenderEngineVtk.
 - ``"kinematic"`` (a labelled stand-in for fast studies): the desired trajectory *is*
   the joint state (perfect tracking, the same ramps and limits),
   the frames' poses are the plant's forward kinematics, and there is no scene and no
@@ -32,6 +33,8 @@ from pydrake.geometry import (
     Box,
     ClippingRange,
     DepthRange,
+    GeometryInstance,
+    MakePhongIllustrationProperties,
     LightParameter,
     MakeRenderEngineVtk,
     MeshcatVisualizer,
@@ -44,7 +47,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import FixedOffsetFrame, Frame, ModelInstanceIndex
-from pydrake.systems.controllers import InverseDynamicsController
+from pydrake.systems.controllers import InverseDynamics
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
@@ -54,6 +57,7 @@ from uvs.models import resolve_model_file
 from uvs.models.target_model import TargetModel, load_target_model
 from uvs.diagrams.frame_pose_sensor import FramePoseSensor
 from uvs.diagrams.image_binning import ImageBinning
+from uvs.diagrams.joint_pd_acceleration import JointPdAcceleration
 from uvs.diagrams.joint_velocity_integrator import JointVelocityIntegrator
 from uvs.diagrams.kinematic_frame_poses import KinematicFramePoses
 
@@ -74,6 +78,29 @@ def _soft_lights() -> list[LightParameter]:
     return lights
 
 
+def _head_on_shade(diffuse: list[float], lights: list[LightParameter]) -> list[float]:
+    """The colour RenderEngineVtk gives a matte surface of ``diffuse`` facing the camera
+    under camera-frame directional ``lights`` (Lambert: diffuse x sum of intensity x
+    cos of each light's angle to the view axis)."""
+    gain = sum(
+        light.intensity * max(0.0, light.direction[2] / float(np.linalg.norm(light.direction))) for light in lights
+    )
+    return [min(1.0, c * gain) for c in diffuse[:3]]
+
+
+def _add_scenery(plant: MultibodyPlant, body, X_BG: RigidTransform, shape, name: str, rgba: list[float]) -> None:
+    """Registers a visual for Meshcat only (the illustration role), not for the camera.
+
+    The floor and the pedestal are scenery: matte grey, no feature. Rendered, the floor
+    fills most of every frame, and at supersampling 2 its shading was half of each
+    frame's render time; the camera sees the renderer's background instead, set to the
+    floor's head-on shade (``_head_on_shade``), so frames look the same to the detector.
+    """
+    instance = GeometryInstance(X_BG, shape, name)
+    instance.set_illustration_properties(MakePhongIllustrationProperties(np.asarray(rgba, dtype=float)))
+    plant.RegisterVisualGeometry(body, instance)
+
+
 def _add_arm(plant: MultibodyPlant, scenario: Scenario) -> ModelInstanceIndex:
     robot = scenario.robot
     (arm,) = Parser(plant).AddModels(str(resolve_model_file(robot.model)))
@@ -81,12 +108,32 @@ def _add_arm(plant: MultibodyPlant, scenario: Scenario) -> ModelInstanceIndex:
     return arm
 
 
-def _arm_control_plant(scenario: Scenario) -> MultibodyPlant:
-    """The controller's copy of the arm (same model, no scene)."""
-    plant = MultibodyPlant(0.0)
-    _add_arm(plant, scenario)
-    plant.Finalize()
-    return plant
+def _inverse_dynamics_controller(plant: MultibodyPlant, scenario: Scenario) -> Diagram:
+    """The arm's torque controller: PD on the desired state with the desired acceleration
+    fed forward (``simulation.position_gain``, ``velocity_gain``), through the inverse
+    dynamics of ``plant`` (finalized; the arm's joints are its only degrees of freedom). The law of Drake's InverseDynamicsController with no integral gain,
+    built without its integrator's continuous state, so the station's Diagram is discrete
+    and the Simulator steps from event to event (see JointPdAcceleration).
+
+    Ports: inputs ``estimated_state``, ``desired_state`` (2n), ``desired_acceleration``
+    (n); output ``generalized_force`` (n).
+    """
+    n = plant.num_velocities()
+    sim = scenario.simulation
+    builder = DiagramBuilder()
+    pd = builder.AddSystem(JointPdAcceleration(np.full(n, sim.position_gain), np.full(n, sim.velocity_gain)))
+    pd.set_name("joint_pd_acceleration")
+    dynamics = builder.AddSystem(InverseDynamics(plant))
+    dynamics.set_name("inverse_dynamics")
+    builder.ExportInput(pd.GetInputPort("estimated_state"), "estimated_state")
+    builder.ExportInput(pd.GetInputPort("desired_state"), "desired_state")
+    builder.ExportInput(pd.GetInputPort("desired_acceleration"), "desired_acceleration")
+    builder.ConnectInput("estimated_state", dynamics.get_input_port_estimated_state())
+    builder.Connect(pd.GetOutputPort("commanded_acceleration"), dynamics.get_input_port_desired_acceleration())
+    builder.ExportOutput(dynamics.get_output_port_generalized_force(), "generalized_force")
+    controller = builder.Build()
+    controller.set_name("inverse_dynamics_controller")
+    return controller
 
 
 def _joint_velocity_integrator(
@@ -212,10 +259,11 @@ def build_simulation(
         MultibodyPlantConfig(time_step=scenario.simulation.time_step_s), builder
     )
     params = RenderEngineVtkParams()
-    params.default_clear_color = [0.30, 0.30, 0.30]
     # Diffuse light from several directions around the view: no visible side of a
     # mark is left dark, so its whole outline has colour.
     params.lights = _soft_lights()
+    # The background is the floor as it looks head-on (the floor itself is not rendered).
+    params.default_clear_color = _head_on_shade(_GREY_FLOOR, params.lights)
     scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
 
     arm = _add_arm(plant, scenario)
@@ -233,12 +281,12 @@ def build_simulation(
     target_link = plant.GetBodyByName("target", target_instance)
     plant.WeldFrames(plant.world_frame(), target_link.body_frame(), X_WT)
     floor_z = X_WT.translation()[2] - 0.011
-    plant.RegisterVisualGeometry(
-        plant.world_body(), RigidTransform([0.5, 0.0, floor_z - 0.01]), Box(4.0, 4.0, 0.02), "floor", _GREY_FLOOR
+    _add_scenery(
+        plant, plant.world_body(), RigidTransform([0.5, 0.0, floor_z - 0.01]), Box(4.0, 4.0, 0.02), "floor", _GREY_FLOOR
     )
     if floor_z < -0.02:
-        plant.RegisterVisualGeometry(
-            plant.world_body(), RigidTransform([0.0, 0.0, floor_z / 2]), Box(0.3, 0.3, -floor_z), "pedestal",
+        _add_scenery(
+            plant, plant.world_body(), RigidTransform([0.0, 0.0, floor_z / 2]), Box(0.3, 0.3, -floor_z), "pedestal",
             _GREY_STAND,
         )
     plant.Finalize()
@@ -246,23 +294,11 @@ def build_simulation(
     sim = scenario.simulation
     integrator = builder.AddSystem(_joint_velocity_integrator(plant, scenario, control_period_s))
     integrator.set_name("joint_velocity_integrator")
-    n = plant.num_positions(arm)
-    controller = builder.AddSystem(
-        InverseDynamicsController(
-            _arm_control_plant(scenario),
-            np.full(n, sim.position_gain),
-            np.zeros(n),
-            np.full(n, sim.velocity_gain),
-            True,  # the desired acceleration is fed forward
-        )
-    )
-    controller.set_name("inverse_dynamics_controller")
-    builder.Connect(plant.get_state_output_port(arm), controller.get_input_port_estimated_state())
-    builder.Connect(integrator.get_desired_state_output_port(), controller.get_input_port_desired_state())
-    builder.Connect(
-        integrator.get_desired_acceleration_output_port(), controller.get_input_port_desired_acceleration()
-    )
-    builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(arm))
+    controller = builder.AddSystem(_inverse_dynamics_controller(plant, scenario))
+    builder.Connect(plant.get_state_output_port(arm), controller.GetInputPort("estimated_state"))
+    builder.Connect(integrator.get_desired_state_output_port(), controller.GetInputPort("desired_state"))
+    builder.Connect(integrator.get_desired_acceleration_output_port(), controller.GetInputPort("desired_acceleration"))
+    builder.Connect(controller.GetOutputPort("generalized_force"), plant.get_actuation_input_port(arm))
 
     color_camera, depth_camera = _render_camera(scenario)
     sensor = builder.AddSystem(

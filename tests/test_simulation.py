@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydrake.geometry import PerceptionProperties, RenderLabel
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput, TrajectorySource
@@ -134,6 +135,28 @@ def test_headless_rendering_shows_the_target_where_the_projection_says(sim, desi
     assert chroma.max() < DetectorConfig().min_chroma / 2
 
 
+def test_the_floor_is_scenery_and_the_background_is_its_head_on_shade(sim, desired_image) -> None:
+    # The floor is drawn in Meshcat only; rendered into the camera (its perception role
+    # assigned here) it looks head-on exactly as the background the camera sees instead.
+    sg = sim.scene_graph
+    inspector = sg.model_inspector()
+    (floor,) = [g for g in inspector.GetAllGeometryIds() if inspector.GetName(g).endswith("floor")]
+    assert inspector.GetPerceptionProperties(floor) is None
+    assert inspector.GetIllustrationProperties(floor) is not None
+    context = sim.diagram.CreateDefaultContext()
+    sim.diagram.GetInputPort("joint_velocity_command").FixValue(context, np.zeros(sim.num_joints))
+    sim.set_arm_positions(context, sim.desired_positions())
+    rgba = inspector.GetIllustrationProperties(floor).GetProperty("phong", "diffuse")
+    properties = PerceptionProperties()
+    properties.AddProperty("phong", "diffuse", rgba)
+    properties.AddProperty("label", "id", RenderLabel(1))
+    sg.AssignRole(sg.GetMyMutableContextFromRoot(context), sim.plant.get_source_id(), floor, properties)
+    with_floor = np.asarray(sim.diagram.GetOutputPort("color_image").Eval(context).data)
+    corners = (slice(0, 40), slice(0, 40)), (slice(-40, None), slice(-40, None))
+    for rows, cols in corners:  # the floor fills the image's corners at the taught pose
+        assert np.abs(with_floor[rows, cols, :3].astype(int) - desired_image[rows, cols, :3]).max() <= 1
+
+
 def test_ik_poses_are_exact_and_within_limits(sims) -> None:
     for sim in sims.values():
         lower, upper, _ = sim.joint_limits()
@@ -228,7 +251,7 @@ def test_a_bang_bang_command_keeps_the_measured_speeds_and_torques_within_the_ar
     torque = []
     for t in np.arange(1e-3, ticks[-1] + period, 1e-3):
         simulator.AdvanceTo(t)
-        torque.append(controller.get_output_port_control().Eval(controller.GetMyContextFromRoot(context)))
+        torque.append(controller.GetOutputPort("generalized_force").Eval(controller.GetMyContextFromRoot(context)))
     v = state_log.FindLog(context).data()[sim.num_joints:].T
     assert np.max(np.abs(v) / v_limit) <= 1.0
     assert np.max(np.abs(v[:, 0])) >= 0.99 * sim.scenario.simulation.speed_limit_fraction * v_limit[0]  # full speed
