@@ -17,6 +17,7 @@ dies loses only its run: it is retried once on another worker, then recorded as
 from __future__ import annotations
 
 import csv
+import gc
 import json
 import math
 import os
@@ -89,6 +90,7 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
             meshcat = Meshcat()
         result = run_servo_task(scenario, method, camera=camera, arm=arm, meshcat=meshcat)
         report = result.report
+        _collect_render_garbage()
     except ConfigError as err:  # e.g. the start pose is out of the arm's reach
         return dict(row, status="refused", failure=str(err), wall_time_s=time.perf_counter() - wall0)
     except Exception as err:  # noqa: BLE001 - a run that raises is a failed row, never a dead sweep
@@ -105,7 +107,22 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
             row.update(after_run(result, scenario, meshcat) or {})
         except Exception as err:  # noqa: BLE001 - saving must not cost the measured row
             row["after_run_error"] = f"{type(err).__name__}: {err}"
+    del result
+    _collect_render_garbage()
     return row
+
+
+def _collect_render_garbage() -> None:
+    """Frees the run's unreachable Drake objects now, in the thread that rendered them.
+
+    A rendering Context holds its own RenderEngineVtk, whose GL context is current in the
+    thread that rendered. Left to Python's cyclic collector, the teach's scratch contexts
+    and a finished run's Diagram are freed wherever the collector happens to run next: in
+    a dask worker, often its event-loop thread, where VTK cannot make their GL context
+    current to release it (hundreds of "Unable to eglMakeCurrent" warnings per run, and
+    the GL objects left behind).
+    """
+    gc.collect()
 
 
 def _row_head(case: SweepCase, method: str, camera: str, arm: str) -> dict:

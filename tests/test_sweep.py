@@ -226,3 +226,20 @@ def test_resuming_a_folder_with_other_columns_names_them(tmp_path):
         ResultsFile(path, ["scenario", "method", "status", "max_joint_speed_ratio", "wall_time_s"], resume=True)
     resumed = ResultsFile(path, ["scenario", "method", "status", "wall_time_s"], resume=True)
     assert list(resumed.done) == [("s0", "ibuvs")]
+
+
+@pytest.mark.slow
+def test_a_rendered_run_in_a_worker_releases_its_renderers_where_it_rendered(tmp_path, capfd):
+    """A rendered run saved in a dask worker (as uvs demo does): the run's contexts and
+    their GL contexts are freed in the thread that rendered, so VTK warns of nothing
+    (left to the collector they were freed in the worker's event-loop thread, where VTK
+    could not make them current: hundreds of 'Unable to eglMakeCurrent' warnings)."""
+    from uvs.demo import SaveDemoRun
+
+    spec = spec_from_mapping({"name": "t", "methods": ["ibuvs"], "scenarios": ["case2"]})
+    outcome = run_sweep(spec, tmp_path / "sweep", workers=1, camera="rendered", arm="dynamic",
+                        after_run=SaveDemoRun(str(tmp_path), replay=False))
+    (row,) = outcome.rows
+    assert row["failure"].startswith("Jacobian singular")  # classical IBUVS fails Case II, as rendered
+    assert (tmp_path / "case2_ibuvs" / "report.json").exists()
+    assert "eglMakeCurrent" not in capfd.readouterr().err
