@@ -205,30 +205,42 @@ class FeatureExtractor:
         self._to_opp = np.zeros((2, 4), dtype=np.float32)
         self._to_opp[:, :3] = _OPP / 255.0
         self._cos_tol2 = float(np.cos(self._tol) ** 2)
+        # Largest channel spread (uint8 levels) of a pixel below min_chroma (see _classify).
+        self._min_spread = int(np.floor(config.min_chroma * 255.0 / np.sqrt(2.0 / 3.0))) - 1
         self._max_area = config.max_area_fraction * self.image_size[0] * self.image_size[1]
 
-    def _classify(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
-        """Per pixel of a uint8 image: the matching mark class (-1 for none) and the opponent vector;
-        and the (rows, columns, classes) of the labelled pixels, in raster order."""
-        opp = cv2.transform(rgb.astype(np.float32), self._to_opp[:, : rgb.shape[2]])  # (H, W, 2)
-        chroma2 = opp[..., 0] ** 2 + opp[..., 1] ** 2
+    def _opponent(self, rgb: np.ndarray) -> np.ndarray:
+        """Opponent-plane vectors (..., 2) of uint8 RGB(A) pixels (..., C), on the 0..1 RGB scale."""
+        return cv2.transform(rgb.astype(np.float32), self._to_opp[:, : rgb.shape[-1]])
+
+    def _classify(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """Per pixel of a uint8 image: the matching mark class (-1 for none); and the
+        (rows, columns, classes) of the labelled pixels, in raster order."""
+        # Marks cover a small part of the image: classify only the pixels that may be
+        # coloured. A pixel's chroma is at most sqrt(2/3) x its channel spread (max - min),
+        # so a spread of min_chroma / sqrt(2/3) or less is grey, whatever the hue.
+        r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+        spread = cv2.subtract(cv2.max(cv2.max(r, g), b), cv2.min(cv2.min(r, g), b))
+        rows, cols = np.nonzero(spread > self._min_spread)
+        pixels = rgb[rows, cols]
+        o = self._opponent(pixels[:, None, :])[:, 0, :]
+        chroma2 = o[:, 0] ** 2 + o[:, 1] ** 2
         # Chroma both absolute and relative to the brightest channel (shading scales both).
-        value = cv2.max(cv2.max(rgb[..., 0], rgb[..., 1]), rgb[..., 2]).astype(np.float32)
+        value = pixels[:, :3].max(axis=1).astype(np.float32)
         value *= self.config.min_saturation / 255.0
         floor = np.maximum(value, np.float32(self.config.min_chroma))
+        coloured = chroma2 > floor * floor
+        rows, cols, o = rows[coloured], cols[coloured], o[coloured]
         labels = np.full(rgb.shape[:2], -1, dtype=np.int16)
-        # Marks cover a small part of the image: classify only the coloured pixels.
-        rows, cols = np.nonzero(chroma2 > floor * floor)
-        o = opp[rows, cols]
         hue = np.arctan2(o[:, 1], o[:, 0])
         diff = np.abs((hue[:, None] - self._hues[None, :] + np.pi) % (2.0 * np.pi) - np.pi)
         best = np.argmin(diff, axis=1).astype(np.int16)
         ok = diff[np.arange(best.size), best] < self._tol
         rows, cols, best = rows[ok], cols[ok], best[ok]
         labels[rows, cols] = best
-        return labels, opp, (rows, cols, best)
+        return labels, (rows, cols, best)
 
-    def _blobs(self, labels: np.ndarray, opp: np.ndarray, k: int, rows: np.ndarray, cols: np.ndarray) -> list[_Blob]:
+    def _blobs(self, labels: np.ndarray, rgb: np.ndarray, k: int, rows: np.ndarray, cols: np.ndarray) -> list[_Blob]:
         """Blobs of class k that may be marks (inside the image, not huge), given its pixels."""
         r = self.config.weight_radius_px
         m = r + 2  # margin around a blob: its rim (one pixel) and the weighed pixels beyond
@@ -253,7 +265,7 @@ class FeatureExtractor:
                 continue
             x0, y0 = max(0, x - m), max(0, y - m)
             x1, y1 = min(sw, x + bw + m), min(sh, y + bh + m)
-            o = opp[by0 + y0 : by0 + y1, bx0 + x0 : bx0 + x1]
+            o = self._opponent(rgb[by0 + y0 : by0 + y1, bx0 + x0 : bx0 + x1])
             along = o @ self._axes[k]
             chroma2 = o[..., 0] ** 2 + o[..., 1] ** 2
             coloured = chroma2 > min_chroma2
@@ -344,7 +356,7 @@ class FeatureExtractor:
             )
         if rgb.dtype != np.uint8:
             rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
-        labels, opp, (rows, cols, classes) = self._classify(rgb)
+        labels, (rows, cols, classes) = self._classify(rgb)
         points = np.full((self.num_points, 2), np.nan)
         point_valid = np.zeros(self.num_points, dtype=bool)
         segments = np.full((self.num_segments, 2, 2), np.nan)
@@ -356,7 +368,7 @@ class FeatureExtractor:
         for k, cls in enumerate(self._classes):
             if starts[k] == starts[k + 1]:
                 continue
-            blobs = self._blobs(labels, opp, k, rows[starts[k]:starts[k + 1]], cols[starts[k]:starts[k + 1]])
+            blobs = self._blobs(labels, rgb, k, rows[starts[k]:starts[k + 1]], cols[starts[k]:starts[k + 1]])
             if cls.points:
                 (index,) = cls.points
                 # Candidates by shape; among them a second sizeable one makes the identity ambiguous.
