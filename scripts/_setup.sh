@@ -39,10 +39,15 @@ uvs_check_egl() {
     local missing=()
     ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || missing+=(libegl1)
     ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
-    if ! ls /usr/lib/*/dri/swrast_dri.so /usr/lib/dri/swrast_dri.so >/dev/null 2>&1 \
-        && ! ls /usr/lib/*/dri/libdril_dri.so >/dev/null 2>&1; then
-        missing+=(libgl1-mesa-dri)
-    fi
+    # Mesa's software rasterizer: swrast_dri.so (Mesa < 24) or libdril_dri.so (Mesa >= 24),
+    # under a multiarch folder or /usr/lib/dri. (One ls of all the paths fails when any is
+    # absent, which made every set-up reinstall the package.)
+    local dri found=0
+    for dri in /usr/lib/*/dri/swrast_dri.so /usr/lib/dri/swrast_dri.so /usr/lib/*/dri/libdril_dri.so \
+        /usr/lib/dri/libdril_dri.so; do
+        [ -e "$dri" ] && found=1 && break
+    done
+    [ "$found" = 1 ] || missing+=(libgl1-mesa-dri)
     [ ${#missing[@]} -eq 0 ] && return 0
     local cmd="apt-get update && apt-get install -y --no-install-recommends ${missing[*]}"
     if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then

@@ -2,6 +2,7 @@
 
 import importlib
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -88,3 +89,20 @@ def test_a_uvs_python_older_than_3_11_is_refused_naming_it(tmp_path: Path) -> No
 def test_a_good_uvs_python_is_used(tmp_path: Path) -> None:
     result = _pick_python(tmp_path, sys.executable)
     assert result.returncode == 0 and result.stdout.strip() == sys.executable
+
+
+def test_the_set_up_finds_the_installed_mesa_and_installs_nothing(tmp_path: Path) -> None:
+    # This suite renders, so Mesa EGL is here; the check must say so without apt-get
+    # (kept off PATH: a wrong "missing" would print how to install instead of installing).
+    # A single ls of several candidate paths once failed whenever one was absent, so every
+    # scripts/demo and scripts/test ran apt-get install libgl1-mesa-dri.
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for tool in ("ldconfig", "grep", "id", "dirname", "ls"):
+        found = shutil.which(tool) or shutil.which(tool, path="/sbin:/usr/sbin")
+        assert found, tool
+        (bin_dir / tool).symlink_to(found)
+    script = f'source "{REPO / "scripts" / "_setup.sh"}"; uvs_check_egl'
+    result = subprocess.run(["/bin/bash", "-c", script], capture_output=True, text=True,
+                            env={"PATH": str(bin_dir), "HOME": str(tmp_path)}, cwd=tmp_path)
+    assert result.returncode == 0 and result.stderr == "", result.stderr
