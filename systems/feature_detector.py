@@ -44,7 +44,7 @@ class DetectorConfig:
 
     Attributes:
         min_chroma: opponent-plane chroma (0..~0.8 for 0..1 RGB) a pixel needs to
-            count as part of a mark; greys (the arm, the plate, the floor) have ~0.
+            count as part of a mark; greys (the arm, the plate, a floor) have ~0.
         min_saturation: chroma relative to the pixel's brightest channel (0..~0.8)
             a pixel needs as well. Shading scales both, so a mark keeps its value
             (0.55..0.71 for the target's colours) in light and shadow, while a pale,
@@ -205,8 +205,10 @@ class FeatureExtractor:
         self._to_opp = np.zeros((2, 4), dtype=np.float32)
         self._to_opp[:, :3] = _OPP / 255.0
         self._cos_tol2 = float(np.cos(self._tol) ** 2)
-        # Largest channel spread (uint8 levels) of a pixel below min_chroma (see _classify).
+        # Channel spreads (uint8 levels) a pixel must exceed to pass min_chroma and, per
+        # level of its brightest channel, min_saturation, a level low (see _classify).
         self._min_spread = int(np.floor(config.min_chroma * 255.0 / np.sqrt(2.0 / 3.0))) - 1
+        self._spread_per_value = float(config.min_saturation / np.sqrt(2.0 / 3.0))
         self._max_area = config.max_area_fraction * self.image_size[0] * self.image_size[1]
 
     def _opponent(self, rgb: np.ndarray) -> np.ndarray:
@@ -216,12 +218,16 @@ class FeatureExtractor:
     def _classify(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Per pixel of a uint8 image: the matching mark class (-1 for none); and the
         (rows, columns, classes) of the labelled pixels, in raster order."""
-        # Marks cover a small part of the image: classify only the pixels that may be
-        # coloured. A pixel's chroma is at most sqrt(2/3) x its channel spread (max - min),
-        # so a spread of min_chroma / sqrt(2/3) or less is grey, whatever the hue.
+        # Marks cover a small part of the image: classify only the pixels that may pass
+        # both chroma thresholds. On the 0..255 scale a pixel's chroma is at most
+        # sqrt(2/3) x its channel spread (max - min), so it needs a spread above
+        # min_chroma x 255 / sqrt(2/3) and above min_saturation x max / sqrt(2/3) (a pale,
+        # tinted background fails the second). Both bounds are taken a level low.
         r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-        spread = cv2.subtract(cv2.max(cv2.max(r, g), b), cv2.min(cv2.min(r, g), b))
-        rows, cols = np.nonzero(spread > self._min_spread)
+        brightest = cv2.max(cv2.max(r, g), b)
+        spread = cv2.subtract(brightest, cv2.min(cv2.min(r, g), b))
+        relative = cv2.convertScaleAbs(brightest, alpha=self._spread_per_value, beta=-1.0)
+        rows, cols = np.nonzero((spread > self._min_spread) & (spread > relative))
         pixels = rgb[rows, cols]
         o = self._opponent(pixels[:, None, :])[:, 0, :]
         chroma2 = o[:, 0] ** 2 + o[:, 1] ** 2

@@ -540,3 +540,41 @@ def test_noise_leaves_invalid_features_invalid(extractor) -> None:
     f = extractor.detect(np.full((480, 640, 3), 128, dtype=np.uint8))
     noisy = add_feature_noise(f, 0.5, np.random.default_rng(0))
     assert not noisy.point_valid.any() and np.all(np.isnan(noisy.points))
+
+
+def _labels_of_every_pixel(extractor: FeatureExtractor, rgb: np.ndarray) -> np.ndarray:
+    """The colour classes by the thresholds applied to every pixel (float32, as the
+    detector computes them), without the detector's pre-filter on channel spreads."""
+    import cv2
+
+    cfg = extractor.config
+    opp = cv2.transform(rgb.astype(np.float32), extractor._to_opp[:, : rgb.shape[2]])
+    chroma2 = opp[..., 0] ** 2 + opp[..., 1] ** 2
+    value = rgb[..., :3].max(axis=2).astype(np.float32)
+    value *= cfg.min_saturation / 255.0
+    floor = np.maximum(value, np.float32(cfg.min_chroma))
+    hue = np.arctan2(opp[..., 1], opp[..., 0])
+    diff = np.abs((hue[..., None] - extractor._hues + np.pi) % (2.0 * np.pi) - np.pi)
+    best = np.argmin(diff, axis=2)
+    ok = (chroma2 > floor * floor) & (np.take_along_axis(diff, best[..., None], axis=2)[..., 0] < extractor._tol)
+    return np.where(ok, best, -1).astype(np.int16)
+
+
+@pytest.mark.parametrize("background", ["pale sky", "beige wall", "grey", "noise"])
+def test_the_pixels_skipped_by_the_spread_bound_are_none_a_threshold_would_keep(sims, background) -> None:
+    # Any background and any thresholds: the labels equal those of every pixel classified.
+    rng = np.random.default_rng(len(background))
+    appearance = sims["case1"].target.appearance()
+    base = {"pale sky": (204, 229, 255), "beige wall": (150, 130, 110), "grey": (90, 90, 90)}.get(background)
+    for trial in range(6):
+        config = DetectorConfig(min_chroma=float(rng.uniform(0.02, 0.2)), min_saturation=float(rng.uniform(0.05, 0.6)))
+        extractor = FeatureExtractor(appearance, (64, 48), config)
+        if base is None:
+            image = rng.integers(0, 256, (48, 64, 4), dtype=np.uint8)
+        else:
+            image = np.clip(np.array(base + (255,)) + rng.integers(-25, 26, (48, 64, 4)), 0, 255).astype(np.uint8)
+            for mark in appearance[:6]:  # patches of mark colours, shaded
+                y, x = rng.integers(0, 40), rng.integers(0, 56)
+                image[y:y + 8, x:x + 8, :3] = np.clip(np.array(mark.rgba[:3]) * 255 * rng.uniform(0.3, 1.0), 0, 255)
+        labels, _ = extractor._classify(image)
+        np.testing.assert_array_equal(labels, _labels_of_every_pixel(extractor, image))
