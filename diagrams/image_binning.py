@@ -9,8 +9,10 @@ from pydrake.systems.sensors import ImageRgba8U
 from pydrake.common.value import Value
 
 
-#: Factors whose block means OpenCV's INTER_AREA resize rounds exactly as bin_image does.
+#: Factors and channel counts for which OpenCV's INTER_AREA resize rounds block means
+#: exactly as bin_image does.
 _CV2_EXACT_FACTORS = (2, 3)
+_CV2_EXACT_CHANNELS = (1, 3, 4)
 
 
 def bin_image(rgba: np.ndarray, factor: int) -> np.ndarray:
@@ -27,10 +29,12 @@ def bin_image(rgba: np.ndarray, factor: int) -> np.ndarray:
     h, w = rgba.shape[0] // factor, rgba.shape[1] // factor
     if (h * factor, w * factor) != rgba.shape[:2]:
         raise ValueError(f"image {rgba.shape[1]}x{rgba.shape[0]} is not a multiple of factor {factor}")
-    if factor in _CV2_EXACT_FACTORS and rgba.dtype == np.uint8:
-        # OpenCV's area resize of an integer factor sums each block and rounds half up,
-        # as below (exact to the level for 2 and 3, tested; not for 4 or 6): ~15x faster
-        # at factor 2 (0.4 against 6.7 ms for a 1280x960 RGBA frame).
+    channels = 1 if rgba.ndim == 2 else rgba.shape[2]
+    if factor in _CV2_EXACT_FACTORS and rgba.dtype == np.uint8 and channels in _CV2_EXACT_CHANNELS:
+        # OpenCV's area resize of an integer factor gives the block means rounded half up,
+        # as below, for these factors and channel counts (tested; at factor 2 with 2 or 5+
+        # channels it rounds ties to even, at 4 and 6 it is a level off): ~15x faster at
+        # factor 2 (0.4 against 6.7 ms for a 1280x960 RGBA frame).
         return cv2.resize(rgba, (w, h), interpolation=cv2.INTER_AREA).reshape((h, w) + rgba.shape[2:])
     blocks = rgba.reshape(h, factor, w, factor, -1)
     # In-place adds of the f x f sample planes: ~10x faster than one strided

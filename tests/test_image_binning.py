@@ -37,11 +37,12 @@ def test_each_pixel_is_the_rounded_mean_of_its_block(factor: int) -> None:
             np.testing.assert_array_equal(out[j, i], np.floor(mean + 0.5).astype(np.uint8))
 
 
-def test_a_reference_block_mean_on_a_large_random_image() -> None:
+@pytest.mark.parametrize("channels", [1, 2, 3, 4, 5, 8])
+def test_a_reference_block_mean_on_a_large_random_image(channels: int) -> None:
     rng = np.random.default_rng(9)
-    for factor in (2, 3, 17):
-        image = random_image(rng, 12 * factor, 10 * factor, 3)
-        reference = image.reshape(12, factor, 10, factor, 3).astype(np.float64).mean(axis=(1, 3))
+    for factor in (2, 3, 4, 6, 17):
+        image = random_image(rng, 12 * factor, 10 * factor, channels)
+        reference = image.reshape(12, factor, 10, factor, channels).astype(np.float64).mean(axis=(1, 3))
         np.testing.assert_array_equal(bin_image(image, factor), np.floor(reference + 0.5).astype(np.uint8))
 
 
