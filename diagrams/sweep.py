@@ -55,6 +55,9 @@ WORKER_DIED = "worker died"
 def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Callable | None = None) -> dict:
     """Runs one (scenario, method) and returns its row (never raises for a bad run).
 
+    With the rendered camera, the run's Drake objects are freed before it returns, in
+    this thread (see ``_collect_render_garbage``), however the run ended.
+
     This is what a dask worker executes; it imports the simulator lazily so that
     the function pickles by reference.
 
@@ -67,6 +70,20 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
             returns (a dict) is added to the row; an error in it is the row's
             ``after_run_error``, the run's row is kept.
     """
+    rendered = camera == "rendered"
+    automatic = gc.isenabled()
+    if rendered:
+        gc.disable()  # no collection in another thread (the worker's event loop) meanwhile
+    try:
+        return _run_case(case, method, camera, arm, after_run)
+    finally:
+        if rendered:
+            _collect_render_garbage()
+            if automatic:
+                gc.enable()
+
+
+def _run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Callable | None) -> dict:
     row = _row_head(case, method, camera, arm)
     if case.refused is not None:
         return dict(row, status="refused", failure=case.refused)
@@ -90,7 +107,6 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
             meshcat = Meshcat()
         result = run_servo_task(scenario, method, camera=camera, arm=arm, meshcat=meshcat)
         report = result.report
-        _collect_render_garbage()
     except ConfigError as err:  # e.g. the start pose is out of the arm's reach
         return dict(row, status="refused", failure=str(err), wall_time_s=time.perf_counter() - wall0)
     except Exception as err:  # noqa: BLE001 - a run that raises is a failed row, never a dead sweep
@@ -107,8 +123,6 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
             row.update(after_run(result, scenario, meshcat) or {})
         except Exception as err:  # noqa: BLE001 - saving must not cost the measured row
             row["after_run_error"] = f"{type(err).__name__}: {err}"
-    del result
-    _collect_render_garbage()
     return row
 
 
@@ -120,7 +134,8 @@ def _collect_render_garbage() -> None:
     and a finished run's Diagram are freed wherever the collector happens to run next: in
     a dask worker, often its event-loop thread, where VTK cannot make their GL context
     current to release it (hundreds of "Unable to eglMakeCurrent" warnings per run, and
-    the GL objects left behind).
+    the GL objects left behind). A collection costs 20-40 ms, so fast-mode runs, which
+    render nothing, skip it.
     """
     gc.collect()
 
