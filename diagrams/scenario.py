@@ -182,7 +182,7 @@ class SimulationConfig:
     """Plant and actuation settings (simulator side only)."""
 
     time_step_s: float = 1e-3
-    position_gain: float = 400.0  # InverseDynamicsController kp (1/s^2)
+    position_gain: float = 400.0  # the station's inverse-dynamics PD controller: kp (1/s^2)
     velocity_gain: float = 40.0  # kd (1/s)
     command_ramp_s: float = 0.0  # a new joint-velocity command is reached over at least this time (at most a period)
     acceleration_limit: float = 10.0  # rad/s^2, every joint: the commanded speed changes no faster

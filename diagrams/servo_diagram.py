@@ -166,7 +166,7 @@ def build_servo_loop(
         camera: "rendered" (RenderEngineVtk image + FeatureDetector, the product) or
             "ideal" (IdealFeatureCamera: exact projections with the scenario's noise, a
             labelled stand-in for fast studies; the servo systems are the same).
-        arm: "dynamic" (MultibodyPlant + InverseDynamicsController, the product) or
+        arm: "dynamic" (MultibodyPlant + inverse-dynamics PD controller, the product) or
             "kinematic" (the integrated command is the joint state: the fast
             stand-in, with ``camera="ideal"`` only). Together, ``camera="ideal",
             arm="kinematic"`` is the fast mode of studies.

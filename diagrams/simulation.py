@@ -52,6 +52,7 @@ from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from uvs.diagrams.arm_kinematics import solve_frame_ik
+from uvs.diagrams.config_io import ConfigError
 from uvs.diagrams.scenario import Scenario
 from uvs.models import resolve_model_file
 from uvs.models.target_model import TargetModel, load_target_model
@@ -108,17 +109,27 @@ def _add_arm(plant: MultibodyPlant, scenario: Scenario) -> ModelInstanceIndex:
     return arm
 
 
-def _inverse_dynamics_controller(plant: MultibodyPlant, scenario: Scenario) -> Diagram:
+def _inverse_dynamics_controller(plant: MultibodyPlant, arm: ModelInstanceIndex, scenario: Scenario) -> Diagram:
     """The arm's torque controller: PD on the desired state with the desired acceleration
     fed forward (``simulation.position_gain``, ``velocity_gain``), through the inverse
-    dynamics of ``plant`` (finalized; the arm's joints are its only degrees of freedom). The law of Drake's InverseDynamicsController with no integral gain,
-    built without its integrator's continuous state, so the station's Diagram is discrete
-    and the Simulator steps from event to event (see JointPdAcceleration).
+    dynamics of ``plant`` (finalized; the arm's joints must be its only degrees of
+    freedom). The law of Drake's InverseDynamicsController with no integral gain, built
+    without its integrator's continuous state, so the station's Diagram is discrete and
+    the Simulator steps from event to event (see JointPdAcceleration).
+
+    Raises:
+        ConfigError: the world has degrees of freedom besides the arm's (e.g. a target
+            model with a joint): ``target.model`` names the model.
 
     Ports: inputs ``estimated_state``, ``desired_state`` (2n), ``desired_acceleration``
     (n); output ``generalized_force`` (n).
     """
     n = plant.num_velocities()
+    if n != plant.num_velocities(arm):
+        raise ConfigError(
+            f"target.model: {scenario.target.model!r} adds {n - plant.num_velocities(arm)} degrees of freedom "
+            "to the world; the target must be rigid (its links welded, no joints)"
+        )
     sim = scenario.simulation
     builder = DiagramBuilder()
     pd = builder.AddSystem(JointPdAcceleration(np.full(n, sim.position_gain), np.full(n, sim.velocity_gain)))
@@ -294,7 +305,7 @@ def build_simulation(
     sim = scenario.simulation
     integrator = builder.AddSystem(_joint_velocity_integrator(plant, scenario, control_period_s))
     integrator.set_name("joint_velocity_integrator")
-    controller = builder.AddSystem(_inverse_dynamics_controller(plant, scenario))
+    controller = builder.AddSystem(_inverse_dynamics_controller(plant, arm, scenario))
     builder.Connect(plant.get_state_output_port(arm), controller.GetInputPort("estimated_state"))
     builder.Connect(integrator.get_desired_state_output_port(), controller.GetInputPort("desired_state"))
     builder.Connect(integrator.get_desired_acceleration_output_port(), controller.GetInputPort("desired_acceleration"))

@@ -36,9 +36,12 @@ uvs_pick_python() {
 
 uvs_check_egl() {
     # RenderEngineVtk renders headless through Mesa EGL.
-    local missing=()
-    ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || missing+=(libegl1)
-    ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
+    local missing=() libs
+    # Read ldconfig's list once: piped into grep -q, ldconfig could die of SIGPIPE once its
+    # output outgrew the pipe, and under pipefail that would read as "missing".
+    libs="$(ldconfig -p 2>/dev/null || true)"
+    grep -q 'libEGL.so.1' <<<"$libs" || missing+=(libegl1)
+    grep -q 'libEGL_mesa.so.0' <<<"$libs" || missing+=(libegl-mesa0)
     # Mesa's software rasterizer: swrast_dri.so (Mesa < 24) or libdril_dri.so (Mesa >= 24),
     # under a multiarch folder or /usr/lib/dri. (One ls of all the paths fails when any is
     # absent, which made every set-up reinstall the package.)

@@ -5,8 +5,8 @@ Measured in one run (``python -m uvs.bench_simulation --help``):
 * render time per frame (median) for each supersampling factor at the scenario's
   resolution, split into the VTK render and the pixel-area binning;
 * detector time per frame (median);
-* the real-time factor (simulated s / wall s) of (a) the bare plant +
-  InverseDynamicsController loop with no camera evaluated and (b) the plant +
+* the real-time factor (simulated s / wall s) of (a) the bare plant + its
+  inverse-dynamics controller ("IDC") loop with no camera evaluated and (b) the plant +
   camera loop rendering and detecting at 20 Hz, both over a few simulated seconds
   with the arm moving under a constant small joint-velocity command.
 """

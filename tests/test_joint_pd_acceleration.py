@@ -6,6 +6,8 @@ arm (the law the station's controller replaces), and the PD law written out.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -67,3 +69,23 @@ def test_the_station_is_discrete_and_its_torques_are_drakes_inverse_dynamics_con
         got = controller.GetOutputPort("generalized_force").Eval(ctl_context)
         want = reference.get_output_port_control().Eval(ref_context)
         assert np.allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+
+
+def test_a_target_with_a_joint_is_refused_naming_the_model(tmp_path) -> None:
+    from importlib.resources import files
+
+    from uvs.diagrams.config_io import ConfigError
+
+    sdf = (files("uvs.models") / "target.sdf").read_text()
+    flap = """    <link name="flap"><pose>0 0 0.2 0 0 0</pose>
+      <visual name="flap_visual"><geometry><box><size>0.05 0.05 0.01</size></box></geometry></visual>
+    </link>
+    <joint name="hinge" type="revolute"><parent>target</parent><child>flap</child>
+      <axis><xyz>1 0 0</xyz></axis></joint>
+  </model>"""
+    path = tmp_path / "hinged_target.sdf"
+    path.write_text(sdf.replace("  </model>", flap))
+    scenario = load_scenario("case1")
+    scenario = scenario.with_changes(target=dataclasses.replace(scenario.target, model=str(path)))
+    with pytest.raises(ConfigError, match=r"target.model: .*hinged_target.sdf.* adds 1 degrees of freedom"):
+        build_simulation(scenario)

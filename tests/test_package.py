@@ -98,7 +98,7 @@ def test_the_set_up_finds_the_installed_mesa_and_installs_nothing(tmp_path: Path
     # scripts/demo and scripts/test ran apt-get install libgl1-mesa-dri.
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
-    for tool in ("ldconfig", "grep", "id", "dirname", "ls"):
+    for tool in ("ldconfig", "grep", "id", "dirname"):
         found = shutil.which(tool) or shutil.which(tool, path="/sbin:/usr/sbin")
         assert found, tool
         (bin_dir / tool).symlink_to(found)
