@@ -512,6 +512,10 @@ def run_sweep(
             from dask.distributed import as_completed
             from distributed.scheduler import KilledWorker
 
+            # The caller's own unreachable Drake objects (a script or test that rendered
+            # before) are freed here, in its thread: the client's event-loop thread would
+            # free them where VTK cannot make their GL contexts current.
+            _collect_render_garbage()
             client, cluster = _client(workers, scheduler)
             futures = {}
             for case, method in runnable:

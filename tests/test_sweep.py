@@ -228,24 +228,33 @@ def test_resuming_a_folder_with_other_columns_names_them(tmp_path):
     assert list(resumed.done) == [("s0", "ibuvs")]
 
 
-@pytest.mark.slow
-def test_a_rendered_run_in_a_worker_releases_its_renderers_where_it_rendered(tmp_path, capfd):
-    """A rendered run saved in a dask worker (as uvs demo does): the run's contexts and
-    their GL contexts are freed in the thread that rendered, so VTK warns of nothing
-    (left to the collector they were freed in the worker's event-loop thread, where VTK
-    could not make them current: hundreds of 'Unable to eglMakeCurrent' warnings)."""
-    from uvs.demo import SaveDemoRun
+_RENDERED_SWEEP = """
+import sys
+from uvs.demo import SaveDemoRun
+from uvs.diagrams.sweep import run_sweep
+from uvs.diagrams.sweep_spec import spec_from_mapping
+out = sys.argv[1]
+spec = spec_from_mapping({"name": "t", "methods": ["ibuvs"], "scenarios": ["case2"]})
+outcome = run_sweep(spec, __import__("pathlib").Path(out) / "sweep", workers=1, camera="rendered", arm="dynamic",
+                    after_run=SaveDemoRun(out, replay=False))
+print(outcome.rows[0]["status"], outcome.rows[0]["failure"])
+"""
 
-    spec = spec_from_mapping({"name": "t", "methods": ["ibuvs"], "scenarios": ["case2"]})
-    outcome = run_sweep(spec, tmp_path / "sweep", workers=1, camera="rendered", arm="dynamic",
-                        after_run=SaveDemoRun(str(tmp_path), replay=False))
-    (row,) = outcome.rows
-    assert row["failure"].startswith("Jacobian singular")  # classical IBUVS fails Case II, as rendered
+
+@pytest.mark.slow
+def test_a_rendered_run_in_a_worker_releases_its_renderers_where_it_rendered(tmp_path):
+    """A rendered run saved in a dask worker (as uvs demo does), in a process of its own:
+    the run's contexts and their GL contexts are freed in the thread that rendered, so VTK
+    warns of nothing (left to the collector they were freed in the worker's event-loop
+    thread, where VTK could not make them current: 300-400 'Unable to eglMakeCurrent'
+    warnings for this run). Under a heavily loaded machine a stray few were seen once in ~14
+    tries: a handful is tolerated, the flood is not."""
+    result = subprocess.run([sys.executable, "-c", _RENDERED_SWEEP, str(tmp_path)], capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip().startswith("failed Jacobian singular")  # classical IBUVS fails Case II, as rendered
     assert (tmp_path / "case2_ibuvs" / "report.json").exists()
-    # Without the collection in the task thread: 300-400 warnings for this run. Under a
-    # heavily loaded machine a stray one was seen once in ~14 tries (its cause not found):
-    # a handful is tolerated, the flood is not.
-    err = capfd.readouterr().err
+    err = result.stderr
     i = err.find("eglMakeCurrent")
     assert err.count("eglMakeCurrent") <= 3, (
         f"{err.count('eglMakeCurrent')} warnings; before the first: {err[max(0, i - 600):i]!r}")
