@@ -70,17 +70,11 @@ def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Cal
             returns (a dict) is added to the row; an error in it is the row's
             ``after_run_error``, the run's row is kept.
     """
-    rendered = camera == "rendered"
-    automatic = gc.isenabled()
-    if rendered:
-        gc.disable()  # no collection in another thread (the worker's event loop) meanwhile
     try:
         return _run_case(case, method, camera, arm, after_run)
     finally:
-        if rendered:
+        if camera == "rendered":
             _collect_render_garbage()
-            if automatic:
-                gc.enable()
 
 
 def _run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Callable | None) -> dict:
@@ -107,6 +101,8 @@ def _run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Ca
             meshcat = Meshcat()
         result = run_servo_task(scenario, method, camera=camera, arm=arm, meshcat=meshcat)
         report = result.report
+        if camera == "rendered":
+            _collect_render_garbage()  # what the run left, before after_run allocates
     except ConfigError as err:  # e.g. the start pose is out of the arm's reach
         return dict(row, status="refused", failure=str(err), wall_time_s=time.perf_counter() - wall0)
     except Exception as err:  # noqa: BLE001 - a run that raises is a failed row, never a dead sweep
