@@ -131,7 +131,9 @@ def _collect_render_garbage() -> None:
     a dask worker, often its event-loop thread, where VTK cannot make their GL context
     current to release it (hundreds of "Unable to eglMakeCurrent" warnings per run, and
     the GL objects left behind). A collection costs 20-40 ms, so fast-mode runs, which
-    render nothing, skip it.
+    render nothing, skip it. (This removes the warnings in most runs, not all: in some
+    runs one window warns on every frame anyway, images unaffected; the cause of those is
+    not known.)
     """
     gc.collect()
 
