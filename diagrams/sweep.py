@@ -126,14 +126,12 @@ def _collect_render_garbage() -> None:
     """Frees the run's unreachable Drake objects now, in the thread that rendered them.
 
     A rendering Context holds its own RenderEngineVtk, whose GL context is current in the
-    thread that rendered. Left to Python's cyclic collector, the teach's scratch contexts
-    and a finished run's Diagram are freed wherever the collector happens to run next: in
-    a dask worker, often its event-loop thread, where VTK cannot make their GL context
-    current to release it (hundreds of "Unable to eglMakeCurrent" warnings per run, and
-    the GL objects left behind). A collection costs 20-40 ms, so fast-mode runs, which
-    render nothing, skip it. (This removes the warnings in most runs, not all: in some
-    runs one window warns on every frame anyway, images unaffected; the cause of those is
-    not known.)
+    thread that rendered; freed from another thread (the worker's event loop), VTK cannot
+    make it current ("Unable to eglMakeCurrent", hundreds per run). Collecting in the task
+    thread after the run and at its end took a demo's ~700 warnings to none in fresh-clone
+    runs; in some single runs one window still warns on every frame (images unaffected),
+    so the mechanism is inferred, not known. A collection costs 20-40 ms, so fast-mode
+    runs, which render nothing, skip it.
     """
     gc.collect()
 
@@ -510,10 +508,6 @@ def run_sweep(
             from dask.distributed import as_completed
             from distributed.scheduler import KilledWorker
 
-            # The caller's own unreachable Drake objects (a script or test that rendered
-            # before) are freed here, in its thread: the client's event-loop thread would
-            # free them where VTK cannot make their GL contexts current.
-            _collect_render_garbage()
             client, cluster = _client(workers, scheduler)
             futures = {}
             for case, method in runnable:

@@ -232,7 +232,7 @@ class FeatureExtractor:
         o = self._opponent(pixels[:, None, :])[:, 0, :]
         chroma2 = o[:, 0] ** 2 + o[:, 1] ** 2
         # Chroma both absolute and relative to the brightest channel (shading scales both).
-        value = pixels[:, :3].max(axis=1).astype(np.float32)
+        value = brightest[rows, cols].astype(np.float32)
         value *= self.config.min_saturation / 255.0
         floor = np.maximum(value, np.float32(self.config.min_chroma))
         coloured = chroma2 > floor * floor
