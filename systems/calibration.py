@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pydrake.math import RigidTransform
 
 from uvs.systems.camera_model import hand_eye_term, solve_marks_pose
 from uvs.systems.features import servo_features
@@ -187,12 +188,21 @@ class CalibrationPhase:
             pinned = np.flatnonzero(((inp.q <= k.q_lower + JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q < state.q_start))
                                     | ((inp.q >= k.q_upper - JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q > state.q_start)))
             floor = self._view_floor(state)
-            # At rest short of the target for a second, or still not there at half the move
-            # timeout (creeping near a stretched-out arm): the arm cannot go on (a singularity).
-            stalled = (t - state.step_started > 1.0 and self._at_rest(inp) and not self._arrived(state, inp))
+            # At rest within 1 % of the turn is the end of the move: the proportional command
+            # k * error falls below the rest speed there (0.02 deg short of 25 deg at the
+            # defaults), well before the point-to-point tolerance; the angle reached is what
+            # counts (measured below).
+            at_rest = self._at_rest(inp)
+            arrived = self._arrived(state, inp)
+            X_target = RigidTransform(state.motion.X_target)
+            turn = np.linalg.norm(twist_between(k.tool_pose(state.q_start), X_target)[:3])
+            short = np.linalg.norm(twist_between(k.tool_pose(inp.q), X_target)[:3])
+            there = arrived or (at_rest and short <= 0.01 * turn)
+            # At rest short of that for a second, or still not there at half the move timeout
+            # (creeping near a stretched-out arm): the arm cannot go on (a singularity).
+            stalled = t - state.step_started > 1.0 and at_rest and not there
             blocked = bool(margin < floor or pinned.size or stalled)
-            creeping = (not blocked and t - state.step_started > 0.5 * cfg.move_timeout_s
-                        and not self._arrived(state, inp))
+            creeping = not blocked and t - state.step_started > 0.5 * cfg.move_timeout_s and not there
             if state.motion.kind == "tool" and (blocked or creeping):
                 # Stop where we are: the features stay in view, the joints inside their limits.
                 why = (f"a feature is {margin:.0f} px from the border" if margin < floor
@@ -208,8 +218,10 @@ class CalibrationPhase:
                 here = self.kinematics.tool_pose(inp.q)
                 state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
                 return state
-            if not self._arrived(state, inp):
+            if not there:
                 return state
+            if not arrived:
+                state = replace(state, motion=replace(state.motion, X_target=_homogeneous(k.tool_pose(inp.q))))
             state = replace(state, step="hold_rotated")
         if state.step == "hold_rotated":
             if not self._arrived(state, inp):

@@ -290,6 +290,10 @@ def test_calibration_recovers_the_true_hand_eye_term(world, poses):
     assert rel < 1e-4, rel
     # Every feature stayed in view through the rotations and the arm came back.
     np.testing.assert_allclose(q, poses[0], atol=1e-4)
+    # Each rotation ended as a move ends: at rest on its proportional tail (0.02 deg short),
+    # not "stopped early ... near a singularity" (which every IBUVS-R run used to report).
+    assert not [e for e in state.events if "stopped early" in e], state.events
+    assert [e for e in state.events if "done: 24.9" in e or "done: 25.0" in e], state.events
 
 
 def test_a_feature_lost_inside_the_image_fails_the_task_naming_it(world, poses):
@@ -939,6 +943,34 @@ def test_a_calibration_axis_that_cannot_turn_is_replaced_by_one_that_can() -> No
     assert abs(achieved[2]) < 1e-6 and np.degrees(np.linalg.norm(achieved[:3])) == pytest.approx(25.0, abs=1e-6)
     assert "instead of [0.0, 0.0, 1.0]" in new.events[-1]
     assert new.calibration_axes_used[-1] != (0.0, 0.0, 1.0)
+
+
+def test_a_calibration_rotation_at_rest_short_of_its_turn_is_a_stall_said_so() -> None:
+    """At rest 5 deg short of the 25 deg turn for over a second: the arm cannot go on; the
+    rotation stops there and says why. At rest 0.1 deg short it is done (no event)."""
+    config = SupervisorConfig(calibration_axes=((0.0, 0.0, 1.0), (1.0, 0.0, 0.0)), calibration_angle_deg=25.0)
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+    kin, rotating = _calibration_step(config, q0, {2: 50.0}, MARKS_CENTRED)
+    assert rotating.step == "rotate"
+    logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
+    X_target = RigidTransform(rotating.motion.X_target)
+    turn = np.degrees(twist_between(kin.tool_pose(q0), X_target)[2])  # about tool z: the last joint
+    assert abs(turn) == pytest.approx(25.0, abs=1e-6)
+    jac = JacobianEstimate(J=np.zeros((8, 6)), row_valid=np.ones(8, bool), initialized=True, singular_values=np.ones(6),
+                           condition_number=10.0, updates=0, space="tool", method="model")
+
+    def at_rest_short_by(short_deg: float):
+        q = q0.copy()
+        q[5] += np.radians(np.sign(turn) * (abs(turn) - short_deg))
+        assert np.degrees(np.linalg.norm(twist_between(kin.tool_pose(q), X_target)[:3])) == pytest.approx(short_deg, abs=1e-3)
+        return logic.step(rotating, SupervisorInputs(t=2.2, features=rotating.y_start, desired=rotating.y_start, q=q,
+                                                     v=np.zeros(6), jacobian=jac, error_rms_px=10.0))
+
+    stalled = at_rest_short_by(5.0)
+    assert stalled.step == "hold_rotated"
+    assert "stopped early: the arm stopped short of it" in stalled.events[-1]
+    done = at_rest_short_by(0.1)
+    assert done.step != "rotate" and not [e for e in done.events if "stopped early" in e], done.events
 
 
 def test_a_calibration_rotation_that_creeps_stops_where_it_is_at_half_the_move_timeout() -> None:
