@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Callable, Literal
 
 import numpy as np
+import scipy.optimize
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
@@ -24,7 +25,6 @@ from .vision_geometry import (
     VISIBILITY_LAGS,
     VISIBILITY_RETREATS,
     make_visible_trajectory_plan,
-    max_image_speed,
 )
 from uvs.systems.ports import TypedInputPort
 
@@ -33,6 +33,7 @@ __all__ = [
     "TimeScaling",
     "TrajectoryGenerator",
     "TrajectoryGeneratorConfig",
+    "peak_image_rate",
     "plan_duration",
     "reference_velocity",
     "time_scaling",
@@ -152,15 +153,41 @@ def reference_velocity(
     return plan.derivative_at(s0) * ((s1 - s0) / period_s)
 
 
+def peak_image_rate(plan: ImageTrajectoryPlan, kind: TimeScaling, num_samples: int = 257) -> float:
+    """The fastest feature's image speed over the playback, in px per unit of
+    normalized time: max over tau of max_i |dP_i/ds| at s(tau), times ds/dtau.
+
+    A playback of duration T moves no feature faster than this / T px/s. The
+    feature speed |dP/ds| and the time scaling's rate ds/dtau peak at different
+    places in general (a turn's outer marks are fastest where the plan starts
+    or ends, ds/dtau at tau = 1/2), so this is up to ``time_scaling_peak_rate``
+    times ``max_image_speed`` and often less. A grid of ``num_samples`` values
+    of tau, then a bounded scalar refinement around the best sample.
+    """
+    if num_samples < 3:
+        raise ValueError("num_samples must be at least 3")
+    tau = np.linspace(0.0, 1.0, int(num_samples))
+    s, rate = np.array([time_scaling(kind, ti) for ti in tau]).T
+    speed = np.linalg.norm(plan.derivative(s), axis=2).max(axis=1) * rate
+    k = int(np.argmax(speed))
+    best = float(speed[k])
+
+    def neg_rate(ti: float) -> float:
+        si, ri = time_scaling(kind, ti)
+        return -float(np.linalg.norm(plan.derivative_at(si), axis=1).max()) * ri
+
+    lo, hi = tau[max(k - 1, 0)], tau[min(k + 1, tau.size - 1)]
+    res = scipy.optimize.minimize_scalar(neg_rate, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+    if np.isfinite(res.fun):
+        best = max(best, -float(res.fun))
+    return best
+
+
 def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:
-    """max(min_duration, peak ds/dtau * max |dP/ds| / max image speed): the
-    shortest duration for which no feature exceeds the speed bound (the
-    bound multiplies the two maxima, so it is conservative)."""
-    speed = max_image_speed(plan)
-    return max(
-        config.min_duration_s,
-        time_scaling_peak_rate(config.time_scaling) * speed / config.max_image_speed_px_per_s,
-    )
+    """max(min_duration, ``peak_image_rate`` / max image speed): the shortest
+    duration for which no feature exceeds the speed bound at any time."""
+    return max(config.min_duration_s,
+               peak_image_rate(plan, config.time_scaling) / config.max_image_speed_px_per_s)
 
 
 @dataclass(frozen=True)

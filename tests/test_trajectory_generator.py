@@ -13,6 +13,7 @@ import synthetic as syn
 from uvs.systems import (
     TrajectoryGenerator,
     TrajectoryGeneratorConfig,
+    peak_image_rate,
     reference_velocity,
     time_scaling,
     time_scaling_peak_rate,
@@ -188,15 +189,36 @@ def test_duration_respects_the_image_speed_bound(truth) -> None:
     fix(system, context, H, H_inf, desired_features(v1), request=1.0)
     simulator.Initialize()
     T = outputs(system, context)[2].duration
-    speeds = [np.linalg.norm(outputs(system, context, t)[1], axis=1).max() for t in np.linspace(0, T, 201)]
-    assert max(speeds) <= CONFIG.max_image_speed_px_per_s * (1 + 1e-9)
-    assert max(speeds) >= 0.5 * CONFIG.max_image_speed_px_per_s  # and is not needlessly slow
+    # The planned features' speed: y*(t) differenced every T / 2000.
+    t = np.linspace(0, T, 2001)
+    y = np.array([outputs(system, context, ti)[0] for ti in t])
+    speeds = np.linalg.norm(np.diff(y, axis=0), axis=2).max(axis=1) / np.diff(t)
+    assert speeds.max() <= CONFIG.max_image_speed_px_per_s * (1 + 1e-6)
+    # ... and is the shortest that does: the fastest feature reaches the bound.
+    assert speeds.max() >= (1 - 1e-4) * CONFIG.max_image_speed_px_per_s
     # A generous bound leaves the minimum duration.
     fast = TrajectoryGeneratorConfig(max_image_speed_px_per_s=1e6, min_duration_s=2.5)
     system, simulator, context = build(config=fast)
     fix(system, context, H, H_inf, desired_features(v1), request=1.0)
     simulator.Initialize()
     assert outputs(system, context)[2].duration == 2.5
+
+
+@pytest.mark.parametrize("kind", ["quintic", "cubic"])
+@pytest.mark.parametrize("angle", [30.0, 120.0, 170.0])
+def test_peak_image_rate_is_that_of_the_true_motion_played_back(kind: str, angle: float) -> None:
+    """The fastest true image point over a playback in normalized time (the true camera
+    motion at s(tau), differenced on a dense grid), not the product of the two maxima."""
+    case = syn.random_large_rotation_case(np.random.default_rng(int(angle)), angle)
+    H, H_inf = syn.true_homographies(case.scene, case.X_WC0, case.X_WC1)
+    plan = vg.make_trajectory_plan(H, H_inf, syn.view(case.scene, case.X_WC1).points)
+    tau = np.linspace(0.0, 1.0, 4001)
+    s = np.array([time_scaling(kind, t)[0] for t in tau])
+    P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, s)
+    rate_true = (np.linalg.norm(np.diff(P_true, axis=0), axis=2) / np.diff(tau)[:, None]).max()
+    rate = peak_image_rate(plan, kind)
+    assert rate == pytest.approx(rate_true, rel=1e-4)
+    assert rate <= time_scaling_peak_rate(kind) * vg.max_image_speed(plan) * (1 + 1e-9)
 
 
 def test_tool_plan_plays_the_true_tool_motion(case, truth) -> None:
