@@ -79,7 +79,15 @@ uvs_ensure_venv() {
     if [ ! -f "$stamp" ] || ! grep -qxF "$want" "$stamp" ; then
         echo "uvs: installing uvs$extras into $UVS_VENV" >&2
         "$UVS_VENV/bin/python" -m pip install -q --upgrade pip >&2
-        "$UVS_VENV/bin/python" -m pip install -q -e "$UVS_ROOT$extras" >&2
+        "$UVS_VENV/bin/python" -m pip install -q --no-compile -e "$UVS_ROOT$extras" >&2
+        # Byte-compile on every core (pip compiles one file after another: two thirds of a
+        # fresh set-up), leaving out what is never imported: the packages' own test suites
+        # and MOSEK's 3.5 MB Python API (drake links the solver's library, not its Python).
+        # A file left out is compiled when imported, as always.
+        local site
+        site="$("$UVS_VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+        "$UVS_VENV/bin/python" -m compileall -q -j 0 -x '/(tests?|mosek)/' "$site" >/dev/null ||
+            echo "uvs: some files in $site did not byte-compile (they compile when imported)" >&2
         echo "$want" >> "$stamp"
     fi
 }

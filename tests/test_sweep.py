@@ -19,8 +19,10 @@ import pytest
 from uvs.diagrams.config_io import ConfigError
 from uvs.diagrams.runner import run_servo_task
 from uvs.diagrams.scenario import scenario_from_mapping
-from uvs.diagrams.sweep import WORKER_DIED, ResultsFile, failure_reason, read_results, run_sweep, summarize
-from uvs.diagrams.sweep_spec import spec_from_mapping, study_cases
+from uvs.diagrams.sweep import (
+    WORKER_DIED, ResultsFile, failure_reason, read_results, run_sweep, submission_order, summarize,
+)
+from uvs.diagrams.sweep_spec import SweepCase, spec_from_mapping, study_cases
 
 SPEC = {
     "name": "t",
@@ -180,6 +182,30 @@ def test_failures_group_by_cause_and_the_summary_counts_them():
     assert s["failed_by_reason"] == {"Jacobian singular": 2}
     assert s["convergence_rate"] == pytest.approx(1 / 3)
     assert failure_reason("feature left the image: P3 at t=3.2 s") == "feature left the image: P# at t=# s"
+
+
+def test_runs_go_to_the_workers_case_by_case_the_longest_preparation_first():
+    """On two workers the demo's order (case1: IBUVS 11.6 s simulated, IBUVS-C 13.9,
+    IBUVS-R 21.4; case2: 3.8, 17.0, 25.2) in the spec's method order ends after 58.2 s of
+    the slower worker; each case's IBUVS-R first, then IBUVS-C, then IBUVS: 46.6 s, the
+    best split of the six."""
+    a, b = (SweepCase(n, {}, {}) for n in ("case1", "case2"))
+    methods = ["ibuvs", "ibuvs-c", "pbvs", "ibuvs-r"]
+    order = submission_order([(c, m) for c in (a, b) for m in methods])
+    assert [(c.name, m) for c, m in order] == [(c, m) for c in ("case1", "case2")
+                                               for m in ("ibuvs-r", "ibuvs-c", "ibuvs", "pbvs")]
+    sim_s = {("case1", "ibuvs"): 11.6, ("case1", "ibuvs-c"): 13.85, ("case1", "ibuvs-r"): 21.35,
+             ("case2", "ibuvs"): 3.8, ("case2", "ibuvs-c"): 17.0, ("case2", "ibuvs-r"): 25.2}
+
+    def makespan(runs) -> float:  # two workers, each taking the next run when it is free
+        free = [0.0, 0.0]
+        for case, method in runs:
+            free[free.index(min(free))] += sim_s[(case.name, method)]
+        return max(free)
+
+    demo = [(c, m) for c in (a, b) for m in ("ibuvs", "ibuvs-c", "ibuvs-r")]
+    assert makespan(demo) == pytest.approx(58.15)
+    assert makespan(submission_order(demo)) == pytest.approx(46.55)
 
 
 def test_the_demo_runs_its_tasks_in_parallel_and_saves_each_run(tmp_path):
