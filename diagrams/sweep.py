@@ -25,6 +25,7 @@ import re
 import statistics
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -529,13 +530,26 @@ def run_sweep(
             from distributed.scheduler import KilledWorker
 
             client, cluster = _client(workers, scheduler)
-            futures = {}
-            for case, method in submission_order(runnable):
-                fut = client.submit(run_case, case, method, camera, arm, after_run, pure=False,
-                                    key=f"uvs-{case.name}-{method}-{time.monotonic_ns()}")
-                futures[fut] = (case, method)
-            for fut in as_completed(futures):
-                case, method = futures[fut]
+            # One run per worker thread in flight, the next submitted as one finishes: each
+            # free worker takes the next run in submission_order. (Handed all at once, dask
+            # places a few tasks on workers up front by its own estimates: the demo's six
+            # then ran 4 + 2, 154 s against 124 s of runs on the two workers.)
+            queue = deque(submission_order(runnable))
+            futures: dict = {}
+            running = as_completed()
+
+            def submit_more() -> None:
+                slots = max(1, sum(client.nthreads().values()))  # workers may join a cluster later
+                while queue and len(futures) < slots:
+                    case, method = queue.popleft()
+                    fut = client.submit(run_case, case, method, camera, arm, after_run, pure=False,
+                                        key=f"uvs-{case.name}-{method}-{time.monotonic_ns()}")
+                    futures[fut] = (case, method)
+                    running.add(fut)
+
+            submit_more()
+            for fut in running:
+                case, method = futures.pop(fut)
                 try:
                     row = fut.result()
                 except KilledWorker:
@@ -545,6 +559,7 @@ def run_sweep(
                                failure=f"{type(err).__name__}: {err}")
                 record(row)
                 fut.release()
+                submit_more()
     except KeyboardInterrupt:
         interrupted = "interrupted (Ctrl-C)"
     finally:

@@ -135,6 +135,26 @@ def test_a_sweep_through_a_real_scheduler_and_worker_matches_direct_runs(cluster
 
 
 @pytest.mark.slow
+def test_the_sweep_hands_each_free_worker_the_next_run_in_order(cluster, tmp_path):
+    """One run per worker thread is with the scheduler at a time (the next goes when one
+    finishes), so the runs are taken in submission_order: by a single worker, case by
+    case, IBUVS-R before IBUVS."""
+    from dask.distributed import Client
+
+    spec = spec_from_mapping(dict(SPEC, methods=["ibuvs", "ibuvs-r"]))
+    seen: list[tuple[str, str, int]] = []
+    with Client(cluster.address, timeout="30s") as observer:
+        def on_row(row, done, total):
+            tasks = observer.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+            seen.append((row["scenario"], row["method"], tasks))
+
+        outcome = run_sweep(spec, tmp_path / "out", scheduler=cluster.address, on_row=on_row)
+    assert outcome.interrupted is None
+    assert [(name, method) for name, method, _ in seen] == [
+        ("t_0000", "ibuvs-r"), ("t_0000", "ibuvs"), ("t_0001", "ibuvs-r"), ("t_0001", "ibuvs")]
+    assert [tasks for *_, tasks in seen] == [1, 1, 1, 1]  # the finished run's, nothing queued behind it
+
+
 def test_a_worker_that_dies_loses_only_its_run(cluster, tmp_path):
     """Killed once, the run is retried on a new worker and converges; killed twice,
     it is a failed row 'worker died' and the sweep goes on to the end."""
