@@ -1,7 +1,7 @@
 """CALIBRATE (IBUVS-R): the pure tool rotations for the hand-eye term of eq. 20, and that term.
 
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
-``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_probe_again`` and ``period_s``).
+``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_returned``, ``_probe_again`` and ``period_s``).
 For each configured tool axis the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
 edge in view (predicted from the estimated Jacobian) and every joint inside its
 limits (the rotation's joint path, from the arm's kinematics) is made, about another
@@ -250,7 +250,7 @@ class CalibrationPhase:
             )
             return self._event(state, t, f"calibration rotation {state.index} done: {angle_deg:.2f} deg")
         if state.step == "return":
-            if not self._arrived(state, inp):
+            if not self._returned(state, inp):
                 return state
             return replace(state, step="next", index=state.index + 1, step_started=t, motion=Motion())
         raise AssertionError(f"unknown calibration step {state.step!r}")

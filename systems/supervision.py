@@ -211,6 +211,11 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             )
         return True
 
+    def _returned(self, state: SupervisorState, inp: SupervisorInputs) -> bool:
+        """A joint move back to the start pose is done: at rest within ``return_tol_rad``."""
+        m = state.motion
+        return bool(self._at_rest(inp) and np.all(np.abs(m.q_ref - inp.q) <= self.config.return_tol_rad))
+
     def _check_features(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str, str]:
         """Counts missing features: (state, failure reason when one is gone for good, why to hold still)."""
         f = inp.features
@@ -469,7 +474,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             if state.index + 1 < self.kinematics.num_joints:
                 return self._start_probe(state, state.index + 1, t)
             return replace(state, step="return", step_started=t, motion=Motion(kind="joint", q_ref=state.q_start))
-        if not self._arrived(state, inp):
+        if not self._returned(state, inp):
             return state
         if self.method == "ibuvs-r":
             return self._enter(state, Phase.CALIBRATE, t, step="wait_jacobian", index=0, motion=Motion())

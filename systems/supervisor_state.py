@@ -63,6 +63,12 @@ class SupervisorConfig:
         rest_speed_rad_s: joints slower than this count as at rest.
         rest_joint_tol_rad, rest_pose_tol_m, rest_angle_tol_rad: how close a
             point-to-point move must end before it counts as arrived.
+        return_tol_rad: a return to the start pose (after the probe, after each
+            calibration rotation) is done at rest with every joint within this of
+            it: what follows measures from where the arm stands (the rotations'
+            angles and images from the start pose and image taught together, the
+            plan from the image then), so waiting for the move's last 1e-3 rad at
+            its proportional pace (0.6 s at motion_gain 5) would buy nothing.
         move_timeout_s: a point-to-point move that takes longer fails the task.
         min_visible_points: while tracking, settling and refining, a plane mark not
             seen (occluded, rejected as an outlier, out of view) does not stop
@@ -159,6 +165,7 @@ class SupervisorConfig:
     rest_joint_tol_rad: float = 5e-5
     rest_pose_tol_m: float = 2e-5
     rest_angle_tol_rad: float = 5e-5
+    return_tol_rad: float = 1e-3
     move_timeout_s: float = 10.0
     min_visible_points: int = 5
     lost_hold_s: float = 3.0
@@ -207,6 +214,8 @@ class SupervisorConfig:
         need(0 < self.min_calibration_angle_deg <= self.calibration_angle_deg < 90, "calibration_angle_deg",
              "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
         need(self.calibration_rate_deg_per_s > 0, "calibration_rate_deg_per_s", "must be positive")
+        need(self.rest_joint_tol_rad <= self.return_tol_rad < 0.1, "return_tol_rad",
+             "must be in [rest_joint_tol_rad, 0.1) rad")
         need(self.motion_gain > 0, "motion_gain", "must be positive")
         need(self.max_motion_speed_rad_s > 0, "max_motion_speed_rad_s", "must be positive")
         need(self.converged_rms_px > 0, "converged_rms_px", "must be positive")

@@ -104,8 +104,10 @@ def test_probe_moves_each_joint_out_and_back(world, poses):
     # Each joint went out by the probe step and came back; the zero-order hold of the
     # command over 10 steps per leg overshoots the sine profile by a few percent.
     np.testing.assert_allclose(excursion, np.radians(1.5), rtol=0.1)
-    np.testing.assert_allclose(q, q0, atol=1e-4)
-    assert 6 * 0.5 <= t <= 6 * 0.5 + 1.0  # six legs, then the return to rest
+    # Back at rest within return_tol_rad (the proportional move's tail below the rest speed
+    # is 4e-4 rad at the defaults), and promptly.
+    np.testing.assert_allclose(q, q0, atol=config.return_tol_rad)
+    assert 6 * 0.5 <= t <= 6 * 0.5 + 0.5  # six legs, then the return to rest
 
 
 class ModelRmsJacobian:
@@ -288,8 +290,9 @@ def test_calibration_recovers_the_true_hand_eye_term(world, poses):
     truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
     rel = np.linalg.norm(state.hand_eye_term - truth) / np.linalg.norm(truth)
     assert rel < 1e-4, rel
-    # Every feature stayed in view through the rotations and the arm came back.
-    np.testing.assert_allclose(q, poses[0], atol=1e-4)
+    # Every feature stayed in view through the rotations and the arm came back (at rest
+    # within return_tol_rad: the term above is exact whatever the returns left).
+    np.testing.assert_allclose(q, poses[0], atol=config.return_tol_rad)
     # Each rotation ended as a move ends: at rest on its proportional tail (0.02 deg short),
     # not "stopped early ... near a singularity" (which every IBUVS-R run used to report).
     assert not [e for e in state.events if "stopped early" in e], state.events
@@ -430,6 +433,8 @@ def test_config_errors_name_the_field():
         SupervisorConfig(probe_step_deg=0.0)
     with pytest.raises(ValueError, match="settle_enter_px"):
         SupervisorConfig(settle_enter_px=0.01, converged_rms_px=0.05)
+    with pytest.raises(ValueError, match="^return_tol_rad: "):
+        SupervisorConfig(return_tol_rad=1e-6)  # finer than a move's own arrival
     with pytest.raises(ValueError, match="method must be one of"):
         SupervisorLogic("pbvs", None, SupervisorConfig(), DT)
 
