@@ -52,6 +52,18 @@ STATUSES = ("converged", "failed", "refused")
 RATIO_KEYS = ("ee_path_ratio", "ee_rotation_ratio", "camera_path_ratio", "camera_rotation_ratio")
 WORKER_DIED = "worker died"
 
+#: The dask configuration our workers run with (set for the LocalCluster; a user's own
+#: workers take it as ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``). The worker's
+#: statistical profiler takes the running task's frames (``sys._current_frames()``) every
+#: 10 ms in the worker's event-loop thread; a frame it holds while the task returns from it
+#: is freed there, and with it the frame's locals: a rendering Context's RenderEngineVtk,
+#: whose EGL context is current in the task thread, then fails to make it current ("Unable
+#: to eglMakeCurrent: 12290", EGL_BAD_ACCESS, once per GL resource: 279 lines when the
+#: teach-by-showing scratch context went that way, in about 1 of 4 demos). Traced with a
+#: libEGL shim logging each call's thread and the Python stack of the thread that
+#: destroyed the context: the event loop's profile callback.
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
 
 def run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Callable | None = None) -> dict:
     """Runs one (scenario, method) and returns its row (never raises for a bad run).
@@ -126,13 +138,12 @@ def _run_case(case: SweepCase, method: str, camera: str, arm: str, after_run: Ca
 def _collect_render_garbage() -> None:
     """Frees the run's unreachable Drake objects now, in the thread that rendered them.
 
-    A rendering Context holds its own RenderEngineVtk, whose GL context is current in the
-    thread that rendered; freed from another thread (the worker's event loop), VTK cannot
-    make it current ("Unable to eglMakeCurrent", hundreds per run). Collecting in the task
-    thread after the run and at its end took a demo's ~700 warnings to none in fresh-clone
-    runs; in some single runs one window still warns on every frame (images unaffected),
-    so the mechanism is inferred, not known. A collection costs 20-40 ms, so fast-mode
-    runs, which render nothing, skip it.
+    A rendering Context holds its own RenderEngineVtk, whose EGL context is current in the
+    thread that rendered; freed from another thread, VTK cannot make it current ("Unable
+    to eglMakeCurrent"), so a run's cyclic garbage is collected here rather than wherever
+    the collector next runs (the other way such objects ended in the event-loop thread, the
+    worker's profiler, is off: ``WORKER_CONFIG``). A collection costs 20-40 ms, so
+    fast-mode runs, which render nothing, skip it.
     """
     gc.collect()
 
@@ -439,9 +450,10 @@ def _client(workers: int, scheduler: str | None):
 
     if scheduler:
         return Client(scheduler, timeout="20s"), None
-    # A worker that dies mid-run: its run is retried once, then KilledWorker.
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1, "distributed.worker.daemon": False}), \
-            warnings.catch_warnings():
+    # A worker that dies mid-run: its run is retried once, then KilledWorker. No statistical
+    # profiler in the workers (WORKER_CONFIG).
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1, "distributed.worker.daemon": False,
+                          **WORKER_CONFIG}), warnings.catch_warnings():
         # The scheduler's HTTP endpoint takes another port when 8787 is busy: not our concern.
         warnings.filterwarnings("ignore", message="Port .* is already in use")
         cluster = LocalCluster(

@@ -51,7 +51,8 @@ class Cluster:
     def __init__(self, tmp: Path) -> None:
         self.port = _free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
-        self.env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="1", OPENBLAS_NUM_THREADS="1")
+        self.env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="1", OPENBLAS_NUM_THREADS="1",
+                        DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED="False")
         self.tmp = tmp
         self.scheduler = subprocess.Popen(
             [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
@@ -153,6 +154,26 @@ def test_the_sweep_hands_each_free_worker_the_next_run_in_order(cluster, tmp_pat
     assert [(name, method) for name, method, _ in seen] == [
         ("t_0000", "ibuvs-r"), ("t_0000", "ibuvs"), ("t_0001", "ibuvs-r"), ("t_0001", "ibuvs")]
     assert [tasks for *_, tasks in seen] == [1, 1, 1, 1]  # the finished run's, nothing queued behind it
+
+
+def test_the_local_workers_run_without_the_statistical_profiler():
+    """dask's profiler samples the task's frames from the worker's event loop; a rendering
+    Context freed there with a frame it held made VTK warn "Unable to eglMakeCurrent" 279
+    times (1 in ~4 demos, traced to the profile callback). The LocalCluster's workers run
+    without it."""
+    import dask
+
+    from uvs.diagrams.sweep import _client
+
+    client, cluster = _client(1, None)
+    try:
+        enabled = client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+        callbacks = client.run(lambda dask_worker: sorted(dask_worker.periodic_callbacks))
+    finally:
+        client.close()
+        cluster.close()
+    assert list(enabled.values()) == [False]
+    assert [c for c in next(iter(callbacks.values())) if "profile" in c] == []
 
 
 def test_a_worker_that_dies_loses_only_its_run(cluster, tmp_path):
@@ -290,10 +311,9 @@ print(outcome.rows[0]["status"], outcome.rows[0]["failure"])
 @pytest.mark.slow
 def test_a_rendered_run_in_a_worker_is_saved_as_the_demo_saves_it(tmp_path):
     """A rendered run saved in a dask worker (as uvs demo does), in a process of its own:
-    the row says how the run ended and the run's files are written. (VTK's 'Unable to
-    eglMakeCurrent' warnings, 300-400 for this run before the workers freed each run's
-    objects in the task thread, are now absent in most runs but not all: the count is
-    reported, not asserted.)"""
+    the row says how the run ended, the run's files are written, and VTK printed no
+    'Unable to eglMakeCurrent' (279-367 lines in about 1 of 4 such runs while the workers'
+    profiler could free a renderer in the event-loop thread)."""
     result = subprocess.run([sys.executable, "-c", _RENDERED_SWEEP, str(tmp_path)], capture_output=True, text=True,
                             timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -301,4 +321,4 @@ def test_a_rendered_run_in_a_worker_is_saved_as_the_demo_saves_it(tmp_path):
     report = json.loads((tmp_path / "case2_ibuvs" / "report.json").read_text())
     assert report["method"] == "ibuvs" and not report["converged"]
     assert (tmp_path / "case2_ibuvs" / "errors.png").stat().st_size > 10_000
-    print(f"eglMakeCurrent warnings: {result.stderr.count('eglMakeCurrent')}")
+    assert result.stderr.count("eglMakeCurrent") == 0, result.stderr[-2000:]
