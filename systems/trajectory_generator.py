@@ -74,6 +74,13 @@ class TrajectoryGeneratorConfig:
     Attributes:
         max_image_speed_px_per_s: bound on every feature's image speed; the
             duration is the shortest that respects it (see ``plan_duration``).
+            90 px/s (4.5 px per 20 Hz period). Against 60 px/s, side by side: on
+            100 random admissible starts with exact features every run converged
+            either way, the planned frame's path p95 1.0020 / 1.0023 (IBUVS-C / -R;
+            at 60: 1.0015 / 1.0011) and max 1.0048 / 1.0077 (1.0034 / 1.0034); at
+            0.5 and 1.0 px of noise on 30 other starts 113 of 120 runs within the
+            error bounds either way, final errors within 0.1 mm (median); TRACK a
+            third shorter.
         min_duration_s: the duration is never shorter than this.
         time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
         max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
@@ -99,7 +106,7 @@ class TrajectoryGeneratorConfig:
             path 1.10 x its line on a 167 deg turn).
     """
 
-    max_image_speed_px_per_s: float = 60.0
+    max_image_speed_px_per_s: float = 90.0
     min_duration_s: float = 3.0
     time_scaling: TimeScaling = "quintic"
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
