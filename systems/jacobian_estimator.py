@@ -865,7 +865,7 @@ class JacobianEstimator(LeafSystem):
             # Cheap: the fit ran in the update; here only the analytic Jacobian of the
             # model at the present pose, at the model's own projections and depths for its
             # rigid points. Not at the measured pixels: their noise moved J's weak directions
-            # from tick to tick (J+ of the plan's 60 px/s, then the planner's speed), and the planned frame jittered off
+            # from tick to tick (J+ of the plan's 60 px/s), and the planned frame jittered off
             # its line (Case I/II at 0.5 px, 8 noise seeds, with the repeated probe of its earlier
             # rms / probe_noise_px size: path 1.040 -> 1.035 x the line, median;
             # noise-free runs unchanged: with exact features the model reprojects its samples

@@ -74,13 +74,15 @@ class TrajectoryGeneratorConfig:
     Attributes:
         max_image_speed_px_per_s: bound on every feature's image speed; the
             duration is the shortest that respects it (see ``plan_duration``).
-            90 px/s (4.5 px per 20 Hz period). Against 60 px/s, side by side: on
-            100 random admissible starts with exact features every run converged
-            either way, the planned frame's path p95 1.0020 / 1.0023 (IBUVS-C / -R;
-            at 60: 1.0015 / 1.0011) and max 1.0048 / 1.0077 (1.0034 / 1.0034); at
-            0.5 and 1.0 px of noise on 30 other starts 113 of 120 runs within the
-            error bounds either way, final errors within 0.1 mm (median); TRACK a
-            third shorter.
+            60 px/s (3 px per 20 Hz period). 90 px/s, measured side by side, makes
+            TRACK a third shorter and keeps exact-feature paths straight (100 random
+            admissible starts: all converged, planned path p95 1.0020 / 1.0023 for
+            IBUVS-C / -R against 1.0015 / 1.0011, max 1.0048 / 1.0077 against 1.0034 /
+            1.0034) but bows them under detector noise: rendered Case I / II at
+            0.5 px, planned-frame paths 1.028 / 1.096 / 1.033 / 1.088 (C, R, C, R)
+            against 1.011 / 1.043 / 1.012 / 1.056 (the feedforward through a J that
+            is off along its weak directions moves the frame sideways at a rate that
+            grows with the pace; the feedback's does not).
         min_duration_s: the duration is never shorter than this.
         time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
         max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
@@ -106,7 +108,7 @@ class TrajectoryGeneratorConfig:
             path 1.10 x its line on a 167 deg turn).
     """
 
-    max_image_speed_px_per_s: float = 90.0
+    max_image_speed_px_per_s: float = 60.0
     min_duration_s: float = 3.0
     time_scaling: TimeScaling = "quintic"
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
