@@ -542,16 +542,17 @@ def run_sweep(
             from distributed.scheduler import KilledWorker
 
             client, cluster = _client(workers, scheduler)
-            # One run per worker thread in flight, the next submitted as one finishes: each
-            # free worker takes the next run in submission_order. (Handed all at once, dask
-            # places a few tasks on workers up front by its own estimates: the demo's six
-            # then ran 4 + 2, 154 s against 124 s of runs on the two workers.)
+            # On our LocalCluster one run per worker in flight, the next submitted as one
+            # finishes: each free worker takes the next run in submission_order. (Handed all at
+            # once, dask places a few tasks on workers up front by its own estimates: the demo's
+            # six then ran 4 + 2, 154 s against 124 s of runs on the two workers.) A user's
+            # cluster gets every run at once: it may be adaptive, growing with its queue.
             queue = deque(submission_order(runnable))
             futures: dict = {}
-            running = as_completed()
+            running = as_completed(loop=client.loop)
+            slots = workers if scheduler is None else len(queue)
 
             def submit_more() -> None:
-                slots = max(1, sum(client.nthreads().values()))  # workers may join a cluster later
                 while queue and len(futures) < slots:
                     case, method = queue.popleft()
                     fut = client.submit(run_case, case, method, camera, arm, after_run, pure=False,

@@ -196,8 +196,9 @@ class CalibrationPhase:
             arrived = self._arrived(state, inp)
             X_target = RigidTransform(state.motion.X_target)
             turn = np.linalg.norm(twist_between(k.tool_pose(state.q_start), X_target)[:3])
-            short = np.linalg.norm(twist_between(k.tool_pose(inp.q), X_target)[:3])
-            there = arrived or (at_rest and short <= 0.01 * turn)
+            left = twist_between(k.tool_pose(inp.q), X_target)
+            short, off = np.linalg.norm(left[:3]), np.linalg.norm(left[3:])
+            there = arrived or (at_rest and short <= 0.01 * turn and off <= 1e-3)  # and within a millimetre
             # At rest short of that for a second, or still not there at half the move timeout
             # (creeping near a stretched-out arm): the arm cannot go on (a singularity).
             stalled = t - state.step_started > 1.0 and at_rest and not there

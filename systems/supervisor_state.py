@@ -65,10 +65,14 @@ class SupervisorConfig:
             point-to-point move must end before it counts as arrived.
         return_tol_rad: a return to the start pose (after the probe, after each
             calibration rotation) is done at rest with every joint within this of
-            it: what follows measures from where the arm stands (the rotations'
-            angles and images from the start pose and image taught together, the
-            plan from the image then), so waiting for the move's last 1e-3 rad at
-            its proportional pace (0.6 s at motion_gain 5) would buy nothing.
+            it. Nothing after it needs the start pose more closely: each
+            calibration rotation's angle and image are measured against the start
+            pose and image recorded together before the probe, and the plan starts
+            from the image seen then. At rest the proportional move is within
+            rest_speed_rad_s / motion_gain (4e-4 rad at the defaults) already, so in
+            practice this ends the return at rest instead of waiting ~0.4 s more for
+            rest_joint_tol_rad; the bound only keeps a return that is at rest far
+            from the pose (a stall) from counting.
         move_timeout_s: a point-to-point move that takes longer fails the task.
         min_visible_points: while tracking, settling and refining, a plane mark not
             seen (occluded, rejected as an outlier, out of view) does not stop

@@ -20,6 +20,7 @@ from uvs.systems.immutable import Immutable, replace
 
 from .features import ImageFeatures, empty_features
 from .vision_geometry import (
+    _value_errors,
     DEFAULT_MAX_ROTATION_DEG,
     ImageTrajectoryPlan,
     VISIBILITY_LAGS,
@@ -162,6 +163,7 @@ def reference_velocity(
     return plan.derivative_at(s0) * ((s1 - s0) / period_s)
 
 
+@_value_errors
 def peak_image_rate(plan: ImageTrajectoryPlan, kind: TimeScaling, num_samples: int = 257) -> float:
     """The fastest feature's image speed over the playback, in px per unit of
     normalized time: max over tau of max_i |dP_i/ds| at s(tau), times ds/dtau.
@@ -194,7 +196,11 @@ def peak_image_rate(plan: ImageTrajectoryPlan, kind: TimeScaling, num_samples: i
 
 def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:
     """max(min_duration, ``peak_image_rate`` / max image speed): the shortest
-    duration for which no feature exceeds the speed bound at any time."""
+    duration for which no planned feature y*(t) exceeds the speed bound at any time.
+
+    The bound is on y*(t). The "period" feedforward (``reference_velocity``) is the
+    plan's direction at the pace over the coming control period, which near a peak
+    that the pace is still climbing to can exceed it by a percent or two."""
     return max(config.min_duration_s,
                peak_image_rate(plan, config.time_scaling) / config.max_image_speed_px_per_s)
 

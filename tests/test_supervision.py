@@ -975,7 +975,10 @@ def test_a_calibration_rotation_at_rest_short_of_its_turn_is_a_stall_said_so() -
     assert stalled.step == "hold_rotated"
     assert "stopped early: the arm stopped short of it" in stalled.events[-1]
     done = at_rest_short_by(0.1)
-    assert done.step != "rotate" and not [e for e in done.events if "stopped early" in e], done.events
+    assert not [e for e in done.events if "stopped early" in e], done.events
+    # It went on to measure the rotation in the same tick: the homographies, which these
+    # four synthetic marks without rig edges cannot give (a stall would be holding still).
+    assert done.reason.startswith("calibration rotation 0: too few vanishing directions"), done.reason
 
 
 def test_a_calibration_rotation_that_creeps_stops_where_it_is_at_half_the_move_timeout() -> None:

@@ -136,24 +136,34 @@ def test_a_sweep_through_a_real_scheduler_and_worker_matches_direct_runs(cluster
 
 
 @pytest.mark.slow
-def test_the_sweep_hands_each_free_worker_the_next_run_in_order(cluster, tmp_path):
-    """One run per worker thread is with the scheduler at a time (the next goes when one
-    finishes), so the runs are taken in submission_order: by a single worker, case by
-    case, IBUVS-R before IBUVS."""
-    from dask.distributed import Client
+def test_the_sweep_hands_each_free_worker_the_next_run_in_order(tmp_path, monkeypatch):
+    """On its LocalCluster one run per worker is with the scheduler at a time (the next
+    goes when one finishes), so each free worker takes the next run in submission_order
+    (tested above) instead of what dask placed on it up front."""
+    import uvs.diagrams.sweep as sweep_module
 
-    spec = spec_from_mapping(dict(SPEC, methods=["ibuvs", "ibuvs-r"]))
+    made = {}
+    real_client = sweep_module._client
+
+    def keep_client(workers, scheduler):  # the sweep's own LocalCluster and client, kept to look at
+        made["client"], cluster = real_client(workers, scheduler)
+        return made["client"], cluster
+
+    monkeypatch.setattr(sweep_module, "_client", keep_client)
+    spec = spec_from_mapping(dict(SPEC, methods=["ibuvs", "ibuvs-r"], samples=3))
     seen: list[tuple[str, str, int]] = []
-    with Client(cluster.address, timeout="30s") as observer:
-        def on_row(row, done, total):
-            tasks = observer.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+
+    def on_row(row, done, total):
+        if row["status"] != "refused":  # (refused draws are recorded before any client starts)
+            tasks = made["client"].run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
             seen.append((row["scenario"], row["method"], tasks))
 
-        outcome = run_sweep(spec, tmp_path / "out", scheduler=cluster.address, on_row=on_row)
-    assert outcome.interrupted is None
-    assert [(name, method) for name, method, _ in seen] == [
-        ("t_0000", "ibuvs-r"), ("t_0000", "ibuvs"), ("t_0001", "ibuvs-r"), ("t_0001", "ibuvs")]
-    assert [tasks for *_, tasks in seen] == [1, 1, 1, 1]  # the finished run's, nothing queued behind it
+    outcome = run_sweep(spec, tmp_path / "out", workers=2, on_row=on_row)
+    assert outcome.interrupted is None and len(seen) >= 4, seen
+    # Two runs in flight (the finished one still counted) while the queue lasts, never the
+    # queue itself (before: all of them at once).
+    n = len(seen)
+    assert [tasks for *_, tasks in seen] == [min(2, n - k) for k in range(n)], seen
 
 
 def test_the_local_workers_run_without_the_statistical_profiler():
