@@ -78,7 +78,7 @@ uvs_ensure_venv() {
     want="$(cat "$UVS_ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1)${extras}"
     if [ ! -f "$stamp" ] || ! grep -qxF "$want" "$stamp" ; then
         echo "uvs: installing uvs$extras into $UVS_VENV" >&2
-        # The venv's own pip does when it is 23 or newer (Python 3.11's is 23.2): upgrading
+        # The venv's own pip will do when it is 23 or newer (Python 3.11's is 23.2); upgrading
         # it costs a fresh set-up ~2 s.
         if ! "$UVS_VENV/bin/python" -c 'import sys, pip; sys.exit(int(pip.__version__.split(".")[0]) < 23)' 2>/dev/null; then
             "$UVS_VENV/bin/python" -m pip install -q --upgrade pip >&2

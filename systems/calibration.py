@@ -193,12 +193,12 @@ class CalibrationPhase:
             # defaults), well before the point-to-point tolerance; the angle reached is what
             # counts (measured below).
             at_rest = self._at_rest(inp)
-            arrived = self._arrived(state, inp)
+            X_here = k.tool_pose(inp.q)
             X_target = RigidTransform(state.motion.X_target)
             turn = np.linalg.norm(twist_between(k.tool_pose(state.q_start), X_target)[:3])
-            left = twist_between(k.tool_pose(inp.q), X_target)
-            short, off = np.linalg.norm(left[:3]), np.linalg.norm(left[3:])
-            there = arrived or (at_rest and short <= 0.01 * turn and off <= 1e-3)  # and within a millimetre
+            left = twist_between(X_here, X_target)
+            there = self._arrived(state, inp) or (
+                at_rest and np.linalg.norm(left[:3]) <= 0.01 * turn and np.linalg.norm(left[3:]) <= 1e-3)  # 1 mm
             # At rest short of that for a second, or still not there at half the move timeout
             # (creeping near a stretched-out arm): the arm cannot go on (a singularity).
             stalled = t - state.step_started > 1.0 and at_rest and not there
@@ -216,14 +216,10 @@ class CalibrationPhase:
                     # with a move timeout of its own.
                     return replace(state, motion=Motion(kind="joint", q_ref=np.array(inp.q, dtype=float)),
                                    step="hold_rotated", step_started=t)
-                here = self.kinematics.tool_pose(inp.q)
-                state = replace(state, motion=replace(state.motion, X_target=_homogeneous(here)), step="hold_rotated")
-                return state
+                return replace(state, motion=replace(state.motion, X_target=_homogeneous(X_here)), step="hold_rotated")
             if not there:
                 return state
-            if not arrived:
-                state = replace(state, motion=replace(state.motion, X_target=_homogeneous(k.tool_pose(inp.q))))
-            state = replace(state, step="hold_rotated")
+            state = replace(state, motion=replace(state.motion, X_target=_homogeneous(X_here)), step="hold_rotated")
         if state.step == "hold_rotated":
             if not self._arrived(state, inp):
                 return state

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from typing import Callable, Literal
 
 import numpy as np
-import scipy.optimize
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
@@ -26,6 +25,7 @@ from .vision_geometry import (
     VISIBILITY_LAGS,
     VISIBILITY_RETREATS,
     make_visible_trajectory_plan,
+    refined_grid_max,
 )
 from uvs.systems.ports import TypedInputPort
 
@@ -180,18 +180,12 @@ def peak_image_rate(plan: ImageTrajectoryPlan, kind: TimeScaling, num_samples: i
     tau = np.linspace(0.0, 1.0, int(num_samples))
     s, rate = np.array([time_scaling(kind, ti) for ti in tau]).T
     speed = np.linalg.norm(plan.derivative(s), axis=2).max(axis=1) * rate
-    k = int(np.argmax(speed))
-    best = float(speed[k])
 
-    def neg_rate(ti: float) -> float:
+    def rate_at(ti: float) -> float:
         si, ri = time_scaling(kind, ti)
-        return -float(np.linalg.norm(plan.derivative_at(si), axis=1).max()) * ri
+        return float(np.linalg.norm(plan.derivative_at(si), axis=1).max()) * ri
 
-    lo, hi = tau[max(k - 1, 0)], tau[min(k + 1, tau.size - 1)]
-    res = scipy.optimize.minimize_scalar(neg_rate, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
-    if np.isfinite(res.fun):
-        best = max(best, -float(res.fun))
-    return best
+    return refined_grid_max(tau, speed, rate_at)
 
 
 def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:

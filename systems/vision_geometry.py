@@ -61,6 +61,7 @@ __all__ = [
     "make_trajectory_plan",
     "make_visible_trajectory_plan",
     "max_image_speed",
+    "refined_grid_max",
     "normalize_infinite_homography",
     "off_plane_parallax",
     "plan_camera_trajectory",
@@ -1357,14 +1358,17 @@ def max_image_speed(plan: ImageTrajectoryPlan, num_samples: int = 257) -> float:
         raise ValueError("num_samples must be at least 3")
     s = np.linspace(0.0, 1.0, int(num_samples))
     speed = np.linalg.norm(plan.derivative(s), axis=2).max(axis=1)
-    k = int(np.argmax(speed))
-    best = float(speed[k])
-    lo, hi = s[max(k - 1, 0)], s[min(k + 1, s.size - 1)]
+    return refined_grid_max(s, speed, lambda si: float(np.linalg.norm(plan.derivative_at(si), axis=1).max()))
 
-    def neg_speed(si: float) -> float:
-        return -float(np.linalg.norm(plan.derivative_at(si), axis=1).max())
 
-    res = scipy.optimize.minimize_scalar(neg_speed, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+def refined_grid_max(x: np.ndarray, values: np.ndarray, f: Callable[[float], float]) -> float:
+    """The maximum of f over [x[0], x[-1]] from its ``values`` on the grid ``x``: the best
+    sample, refined by a bounded scalar search between its two neighbours."""
+    k = int(np.argmax(values))
+    best = float(values[k])
+    lo, hi = x[max(k - 1, 0)], x[min(k + 1, x.size - 1)]
+    res = scipy.optimize.minimize_scalar(lambda xi: -f(xi), bounds=(lo, hi), method="bounded",
+                                         options={"xatol": 1e-6})
     if np.isfinite(res.fun):
         best = max(best, -float(res.fun))
     return best
