@@ -26,7 +26,8 @@ from uvs.systems.homography_estimator import estimate_homographies
 from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import twist_between
-from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState, _border_margin, _homogeneous
+from uvs.systems.supervisor_motion import hold_joints, hold_tool, joint_move, tool_move
+from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState, _border_margin
 from uvs.systems.vision_geometry import solve_hand_eye_term
 
 
@@ -171,7 +172,7 @@ class CalibrationPhase:
                 # Even the prediction says the features would leave: try at least the minimum.
                 angle = np.radians(cfg.min_calibration_angle_deg)
             X_target = self.kinematics.rotate_tool(state.q_start, axis, angle)
-            motion = Motion(kind="tool", X_target=_homogeneous(X_target), max_rate=np.radians(cfg.calibration_rate_deg_per_s))
+            motion = tool_move(inp.q, X_target, t, np.radians(cfg.calibration_rate_deg_per_s), self.kinematics, cfg)
             smaller = (f" (smaller than the configured {cfg.calibration_angle_deg:g} deg: a larger one would take "
                        f"a mark or a rig edge out of view)"
                        if np.degrees(abs(angle)) < cfg.calibration_angle_deg - 1e-6 else "")
@@ -214,12 +215,12 @@ class CalibrationPhase:
                 if creeping:
                     # Hold the joints where they are (a tool-space hold near a singularity creeps on),
                     # with a move timeout of its own.
-                    return replace(state, motion=Motion(kind="joint", q_ref=np.array(inp.q, dtype=float)),
+                    return replace(state, motion=hold_joints(inp.q),
                                    step="hold_rotated", step_started=t)
-                return replace(state, motion=replace(state.motion, X_target=_homogeneous(X_here)), step="hold_rotated")
+                return replace(state, motion=hold_tool(X_here, state.motion.max_rate), step="hold_rotated")
             if not there:
                 return state
-            state = replace(state, motion=replace(state.motion, X_target=_homogeneous(X_here)), step="hold_rotated")
+            state = replace(state, motion=hold_tool(X_here, state.motion.max_rate), step="hold_rotated")
         if state.step == "hold_rotated":
             if not self._arrived(state, inp):
                 return state
@@ -243,7 +244,7 @@ class CalibrationPhase:
                 calibration_angles_deg=state.calibration_angles_deg + (angle_deg,),
                 step="return",
                 step_started=t,
-                motion=Motion(kind="joint", q_ref=state.q_start),
+                motion=joint_move(inp.q, state.q_start, t, cfg),
             )
             return self._event(state, t, f"calibration rotation {state.index} done: {angle_deg:.2f} deg")
         if state.step == "return":

@@ -45,6 +45,7 @@ from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import TASK_DOF
 from uvs.systems.servo_controller import damped_pseudoinverse
+from uvs.systems.supervisor_motion import joint_move
 from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState
 
 
@@ -135,7 +136,7 @@ class RefinePhase:
         if done:
             goal = averaged_goal(goals) if goals else centre
             return replace(state, step="return", step_started=t, refine_cycle=cycle, refine_error_px=rms,
-                           refine_goals=goals, motion=Motion(kind="joint", q_ref=goal))
+                           refine_goals=goals, motion=joint_move(inp.q, goal, t, cfg))
         return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(), refine_goals=goals,
                        motion=replace(m, q_ref=centre))
 

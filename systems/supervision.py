@@ -27,7 +27,7 @@ from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.refinement import RefinePhase
 from uvs.systems.robot_kinematics import RobotKinematics, twist_between
-from uvs.systems.supervisor_motion import motion_command
+from uvs.systems.supervisor_motion import joint_move, motion_command
 from uvs.systems.supervisor_state import (
     METHODS,
     Motion,
@@ -473,7 +473,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
                 return state
             if state.index + 1 < self.kinematics.num_joints:
                 return self._start_probe(state, state.index + 1, t)
-            return replace(state, step="return", step_started=t, motion=Motion(kind="joint", q_ref=state.q_start))
+            return replace(state, step="return", step_started=t, motion=joint_move(inp.q, state.q_start, t, self.config))
         if not self._returned(state, inp):
             return state
         if self.method == "ibuvs-r":

@@ -164,7 +164,8 @@ class Supervisor(LeafSystem):
     def _calc_override(self, context, output) -> None:
         st = self._get(context)
         x = np.asarray(self._joint_state.Eval(context), dtype=float)
-        qdot = motion_command(st.motion, x[: self._n], float(context.get_time()), self._kinematics, self._config)
+        qdot = motion_command(st.motion, x[: self._n], float(context.get_time()), self._kinematics, self._config,
+                              self._logic.period_s)
         output.SetFromVector(qdot)
 
     def _calc_hand_eye(self, context, output) -> None:

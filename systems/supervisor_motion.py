@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydrake.math import RigidTransform
+from pydrake.common.eigen_geometry import AngleAxis
+from pydrake.math import RigidTransform, RotationMatrix
 
 from uvs.systems.dither import dither_offsets
 from uvs.systems.robot_kinematics import RobotKinematics, twist_between
@@ -18,10 +19,101 @@ TOOL_MOTION_DAMPING = 0.02
 SINGULAR_SIGMA = 0.05
 
 
+def rest_to_rest_duration(distance: float, speed: float, ramp_s: float) -> float:
+    """The duration of a move over ``distance`` from rest to rest at most at ``speed``,
+    reaching it in ``ramp_s`` at constant acceleration (speed / ramp_s) and stopping the
+    same way: distance / speed + ramp_s, or, too short to reach the speed, the triangle
+    2 sqrt(distance ramp_s / speed). Zero for no distance."""
+    distance = abs(float(distance))
+    if not (speed > 0 and math.isfinite(speed)):
+        raise ValueError(f"speed: must be positive and finite, got {speed}")
+    if distance == 0.0:
+        return 0.0
+    if distance >= speed * ramp_s:
+        return distance / speed + ramp_s
+    return 2.0 * math.sqrt(distance * ramp_s / speed)
+
+
+def rest_to_rest_fraction(t: float, duration: float, ramp_s: float) -> float:
+    """The fraction of the way (0 to 1) at time t (from the move's start) of the
+    trapezoidal move of :func:`rest_to_rest_duration`: constant acceleration over
+    min(ramp_s, duration / 2), cruise, the mirror image to a stop at ``duration``."""
+    if duration <= 0.0 or t >= duration:
+        return 1.0
+    if t <= 0.0:
+        return 0.0
+    r = min(ramp_s, duration / 2.0)
+    c = 1.0 / (duration - r)  # the cruise speed, in fractions per second
+    if r > 0.0 and t < r:
+        return c * t * t / (2.0 * r)
+    if r > 0.0 and t > duration - r:
+        return 1.0 - c * (duration - t) ** 2 / (2.0 * r)
+    return c * (t - r / 2.0)
+
+
+def joint_move(q_from: np.ndarray, q_to: np.ndarray, t: float, config: SupervisorConfig) -> Motion:
+    """A move of the joints from ``q_from`` (where they are, at rest) to ``q_to`` starting
+    at t: a straight line in joint space, timed rest to rest so that the fastest joint
+    keeps ``max_motion_speed_rad_s`` (:func:`rest_to_rest_duration`)."""
+    q_from, q_to = np.array(q_from, dtype=float), np.array(q_to, dtype=float)
+    distance = float(np.max(np.abs(q_to - q_from))) if q_to.size else 0.0
+    duration = rest_to_rest_duration(distance, config.max_motion_speed_rad_s, config.motion_ramp_s)
+    return Motion(kind="joint", q_ref=q_to, q_from=q_from, t0=float(t), duration=duration)
+
+
+def hold_joints(q: np.ndarray) -> Motion:
+    """Hold the joints at ``q`` (a proportional pull onto it, no planned motion)."""
+    return Motion(kind="joint", q_ref=np.array(q, dtype=float))
+
+
+def tool_move(
+    q: np.ndarray, X_to: RigidTransform, t: float, max_rate: float, kinematics: RobotKinematics,
+    config: SupervisorConfig,
+) -> Motion:
+    """A move of the tool frame from where it is at joint positions ``q`` (at rest) to
+    ``X_to`` starting at t: its rotation about one axis at most at ``max_rate`` (rad/s),
+    its origin on a straight line, timed rest to rest so that the joints also keep
+    ``max_motion_speed_rad_s`` (to first order, J_F+ of the whole move)."""
+    X_from = kinematics.tool_pose(q)
+    twist = twist_between(X_from, X_to)
+    duration = rest_to_rest_duration(float(np.linalg.norm(twist[:3])), max_rate, config.motion_ramp_s)
+    dq = kinematics.joint_velocity_for_tool_twist(q, twist)
+    joints = float(np.max(np.abs(dq))) if np.all(np.isfinite(dq)) else 0.0
+    duration = max(duration, rest_to_rest_duration(joints, config.max_motion_speed_rad_s, config.motion_ramp_s))
+    return Motion(kind="tool", X_target=X_to.GetAsMatrix4(), X_from=X_from.GetAsMatrix4(), t0=float(t),
+                  duration=duration, max_rate=float(max_rate))
+
+
+def hold_tool(X: RigidTransform, max_rate: float) -> Motion:
+    """Hold the tool frame at ``X`` (a proportional pull onto it, no planned motion)."""
+    return Motion(kind="tool", X_target=X.GetAsMatrix4(), max_rate=float(max_rate))
+
+
+def _tool_pose_along(X_from: RigidTransform, twist: np.ndarray, s: float) -> RigidTransform:
+    """The tool pose the fraction s of the way of ``twist`` (twist_between(X_from, X_to))."""
+    angle = float(np.linalg.norm(twist[:3]))
+    R = RotationMatrix(AngleAxis(s * angle, twist[:3] / angle)) if angle > 0 else RotationMatrix()
+    return X_from @ RigidTransform(R, s * twist[3:])
+
+
+def _fractions(motion: Motion, t: float, period_s: float, config: SupervisorConfig) -> tuple[float, float]:
+    """The planned fraction of the way at t and at t + period_s (the next tick)."""
+    r = config.motion_ramp_s
+    return (rest_to_rest_fraction(t - motion.t0, motion.duration, r),
+            rest_to_rest_fraction(t + period_s - motion.t0, motion.duration, r))
+
+
 def motion_command(
-    motion: Motion, q: np.ndarray, t: float, kinematics: RobotKinematics, config: SupervisorConfig
+    motion: Motion, q: np.ndarray, t: float, kinematics: RobotKinematics, config: SupervisorConfig,
+    period_s: float,
 ) -> np.ndarray:
-    """Joint velocities of the Supervisor's own motion at time t and joint positions q."""
+    """Joint velocities of the Supervisor's own motion at time t and joint positions q.
+
+    A planned move (``joint_move``, ``tool_move``) commands the way it covers from t to
+    the next tick ``period_s`` later, divided by the period (the feedforward of a
+    command held over the period), plus ``motion_gain`` times the error to where the
+    plan is at t.
+    """
     n = kinematics.num_joints
     if motion.kind == "hold" or not np.all(np.isfinite(q)):
         return np.zeros(n)
@@ -41,12 +133,25 @@ def motion_command(
         offset, rate = dither_offsets(tau, motion.amplitude, n)
         return k * (motion.q_ref + offset - q) + rate * 2.0 * np.pi / motion.duration
     if motion.kind == "joint":
-        qdot = k * (motion.q_ref - q)
+        if motion.q_from is None:
+            qdot = k * (motion.q_ref - q)
+        else:
+            s_now, s_next = _fractions(motion, t, period_s, config)
+            way = motion.q_ref - motion.q_from
+            qdot = (s_next - s_now) / period_s * way + k * (motion.q_from + s_now * way - q)
         peak = np.max(np.abs(qdot))
         return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
     if motion.kind == "tool":
         X_WF = kinematics.tool_pose(q)
-        twist = k * twist_between(X_WF, RigidTransform(motion.X_target))
+        if motion.X_from is None:
+            twist = k * twist_between(X_WF, RigidTransform(motion.X_target))
+        else:
+            s_now, s_next = _fractions(motion, t, period_s, config)
+            X_from = RigidTransform(motion.X_from)
+            way = twist_between(X_from, RigidTransform(motion.X_target))
+            X_now = _tool_pose_along(X_from, way, s_now)
+            twist = (twist_between(X_now, _tool_pose_along(X_from, way, s_next)) / period_s
+                     + k * twist_between(X_WF, X_now))
         w = np.linalg.norm(twist[:3])
         if motion.max_rate > 0 and w > motion.max_rate:
             twist *= motion.max_rate / w
@@ -58,6 +163,13 @@ def motion_command(
         if sigma_min < SINGULAR_SIGMA:
             damping = max(damping, TOOL_MOTION_DAMPING * math.sqrt(1.0 - (sigma_min / SINGULAR_SIGMA) ** 2))
         qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=damping, J_F=J_F)
+        if motion.X_from is not None:
+            # The joint velocity held over the period that gives the twist at its middle
+            # (midpoint rule): J_F at the start alone leaves the way of a turn of a degree or
+            # two per period off by its square, which moved the tool origin ~0.2 mm a period
+            # and left a calibration rotation ending ~1 mm off its pure rotation.
+            q_mid = q + qdot * (period_s / 2.0)
+            qdot = kinematics.joint_velocity_for_tool_twist(q_mid, twist, damping=damping)
         peak = np.max(np.abs(qdot))
         return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
     raise ValueError(f"unknown motion kind {motion.kind!r}")

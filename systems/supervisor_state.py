@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pydrake.math import RigidTransform
 
 from uvs.systems.immutable import Immutable
 
@@ -58,8 +57,18 @@ class SupervisorConfig:
         calibration_rate_deg_per_s: rotation speed cap during calibration.
         keep_in_view_px: calibration rotations keep every feature this far
             from the image border.
-        motion_gain: 1/s, gain of the Supervisor's own point-to-point moves.
+        motion_gain: 1/s, gain of the Supervisor's own point-to-point moves: each
+            follows a planned rest-to-rest profile (``motion_ramp_s``) with its
+            velocity fed forward, and this gain pulls the arm onto it.
         max_motion_speed_rad_s: joint speed cap of those moves.
+        motion_ramp_s: the Supervisor's point-to-point moves (calibration
+            rotations, returns to the start pose, REFINE's last move) reach their
+            cruise speed (``max_motion_speed_rad_s``, ``calibration_rate_deg_per_s``)
+            in this time at constant acceleration and stop the same way, so that
+            they end at rest on time. The proportional move they replace
+            (``motion_gain`` times the error, capped) ended in an exponential tail:
+            ~1 s of each calibration rotation and return, and of REFINE's last move,
+            was the last 2 % of the way at a crawl below ``rest_speed_rad_s``.
         rest_speed_rad_s: joints slower than this count as at rest.
         rest_joint_tol_rad, rest_pose_tol_m, rest_angle_tol_rad: how close a
             point-to-point move must end before it counts as arrived.
@@ -165,6 +174,7 @@ class SupervisorConfig:
     keep_in_view_px: float = 15.0
     motion_gain: float = 5.0
     max_motion_speed_rad_s: float = 0.6
+    motion_ramp_s: float = 0.15
     rest_speed_rad_s: float = 2e-3
     rest_joint_tol_rad: float = 5e-5
     rest_pose_tol_m: float = 2e-5
@@ -222,6 +232,7 @@ class SupervisorConfig:
              "must be in [rest_joint_tol_rad, 0.1) rad")
         need(self.motion_gain > 0, "motion_gain", "must be positive")
         need(self.max_motion_speed_rad_s > 0, "max_motion_speed_rad_s", "must be positive")
+        need(0 <= self.motion_ramp_s <= 2.0, "motion_ramp_s", "must be in [0, 2] s")
         need(self.converged_rms_px > 0, "converged_rms_px", "must be positive")
         need(self.settle_enter_px >= self.converged_rms_px, "settle_enter_px", "must be >= converged_rms_px")
         need(self.lost_feature_steps >= 1, "lost_feature_steps", "must be >= 1")
@@ -254,9 +265,13 @@ class Motion(Immutable):
 
     kind: "hold" (zero velocity), "probe" (joint ``joint`` goes out by
     ``amplitude`` and back over ``duration`` from ``t0``, around ``q_ref``),
-    "joint" (move to ``q_ref``), "tool" (move the tool frame to ``X_target``,
-    rotation speed capped at ``max_rate``), or "dither" (cycle of ``duration``
-    around ``q_ref`` from ``t0``, see ``uvs.systems.dither``).
+    "joint" (from ``q_from`` to ``q_ref`` over ``duration`` from ``t0``; no
+    ``q_from``: hold at ``q_ref``), "tool" (the tool frame from ``X_from`` to
+    ``X_target`` over ``duration`` from ``t0``, rotation speed capped at
+    ``max_rate``; no ``X_from``: hold at ``X_target``), or "dither" (cycle of
+    ``duration`` around ``q_ref`` from ``t0``, see ``uvs.systems.dither``). Make
+    the moves with :func:`~uvs.systems.supervisor_motion.joint_move` and
+    :func:`~uvs.systems.supervisor_motion.tool_move`.
     """
 
     kind: str = "hold"
@@ -267,6 +282,8 @@ class Motion(Immutable):
     amplitude: float = 0.0
     X_target: np.ndarray | None = None  # 4x4 homogeneous X_WF
     max_rate: float = 0.0
+    q_from: np.ndarray | None = None
+    X_from: np.ndarray | None = None  # 4x4 homogeneous X_WF
 
 
 @dataclass(frozen=True)
@@ -388,10 +405,6 @@ class SupervisorStatus:
         for (name, start), nxt in zip(self.history, list(self.history[1:]) + [("", end_time)]):
             out[name] = out.get(name, 0.0) + max(0.0, nxt[1] - start)
         return out
-
-
-def _homogeneous(X: RigidTransform) -> np.ndarray:
-    return X.GetAsMatrix4()
 
 
 def _border_margin(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:

@@ -164,7 +164,10 @@ def test_a_lasting_30px_outlier_is_rejected_and_the_run_converges():
     assert r["final_translation_error_m"] <= 0.5e-3 and r["ee_path_ratio"] <= 1.02
     assert any("outlier rejected: P2" in e for e in r["events"]), r["events"]
     (fault,) = r["faults"]
-    assert fault["kind"] == "outlier" and fault["start_s"] > 11 and fault["end_s"] == pytest.approx(r["sim_time_s"], abs=0.06)
+    phases = list(r["phase_durations_s"].items())
+    track_start = sum(d for name, d in phases[: [name for name, _ in phases].index("track")])
+    assert fault["kind"] == "outlier" and fault["start_s"] == pytest.approx(track_start + 1.0, abs=0.06)
+    assert fault["end_s"] == pytest.approx(r["sim_time_s"], abs=0.06)
 
 
 @pytest.mark.slow

@@ -67,7 +67,7 @@ def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None):
     """Steps the logic with exact kinematics until ``stop(state)``; returns (state, q, t, trace)."""
     trace = []
     for _ in range(max_steps):
-        qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config)
+        qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config, DT)
         state = logic.step(state, _inputs(world, q, t, v=qdot, jac=jac))
         # The fields Immutable does not walk (declared scalar-only) hold no array in any state.
         assert not arrays_in_skipped_fields(state) and not arrays_in_skipped_fields(state.motion)
@@ -75,7 +75,7 @@ def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None):
         if stop(state):
             return state, q, t, trace
         # The command after the update holds over the next period.
-        qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config)
+        qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config, DT)
         q = q + qdot * DT
         t += DT
     raise AssertionError(f"did not stop within {max_steps} steps (phase {state.phase.name}, step {state.step})")
@@ -290,6 +290,11 @@ def test_calibration_recovers_the_true_hand_eye_term(world, poses):
     truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
     rel = np.linalg.norm(state.hand_eye_term - truth) / np.linalg.norm(truth)
     assert rel < 1e-4, rel
+    # Four rest-to-rest moves (each rotation of 25 deg at 30 deg/s, reached in 0.15 s, and
+    # its return), each over within a period or two of its profile: 3.9 s here. The
+    # proportional moves they replaced ended in exponential tails: 6.45 s.
+    calibrating = t - dict(state.history)["calibrate"]
+    assert calibrating < 4.3, calibrating
     # Every feature stayed in view through the rotations and the arm came back (at rest
     # within return_tol_rad: the term above is exact whatever the returns left).
     np.testing.assert_allclose(q, poses[0], atol=config.return_tol_rad)
@@ -441,10 +446,10 @@ def test_config_errors_name_the_field():
 
 def test_motion_commands_are_finite_and_hold_is_zero(world, poses):
     config = SupervisorConfig()
-    assert np.all(motion_command(Motion(), poses[0], 0.0, world.kinematics, config) == 0.0)
+    assert np.all(motion_command(Motion(), poses[0], 0.0, world.kinematics, config, DT) == 0.0)
     X = world.kinematics.rotate_tool(poses[0], np.array([0, 0, 1.0]), np.radians(20)).GetAsMatrix4()
     qdot = motion_command(Motion(kind="tool", X_target=X, max_rate=np.radians(20)), poses[0], 0.0,
-                          world.kinematics, config)
+                          world.kinematics, config, DT)
     assert np.all(np.isfinite(qdot)) and np.max(np.abs(qdot)) <= config.max_motion_speed_rad_s + 1e-12
     twist = world.kinematics.tool_jacobian(poses[0]) @ qdot
     # A pure rotation about the tool origin: no translation of F, rotation rate capped at 20 deg/s.
@@ -505,7 +510,7 @@ def _refine_from_offset(world, poses, config, measure, ref, dithered=True, J=Non
     jac = TrueJacobian(_goal_jacobian(world, poses) if J is None or callable(J) else np.asarray(J, dtype=float))
     dither_amplitudes = set()
     for _ in range(4000):
-        qdot = motion_command(state.motion, q, t, kin, config)
+        qdot = motion_command(state.motion, q, t, kin, config, DT)
         if state.motion.kind == "dither":
             dither_amplitudes.add(state.motion.amplitude)
         inp = SupervisorInputs(t=t, features=measure(q, t), desired=world.features(poses[1]), q=q, v=qdot,
@@ -514,7 +519,7 @@ def _refine_from_offset(world, poses, config, measure, ref, dithered=True, J=Non
         state = logic.step(state, inp)
         if state.phase != Phase.REFINE:
             break
-        q = q + motion_command(state.motion, q, t, kin, config) * DT
+        q = q + motion_command(state.motion, q, t, kin, config, DT) * DT
         t += DT
     return state, q, dither_amplitudes
 
@@ -545,7 +550,7 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, d
     # Quantized to 1/8 px, one image leaves a dead zone: 0.33 mm measured, the issue's 0.5 mm bound.
     assert err_m < (0.3e-3 if dithered else 0.5e-3) and err_deg < 0.02, (err_m, err_deg, state.events)
     # It ends at rest where it aimed (its last centre, or the averaged goal), not on the dither orbit.
-    assert np.max(np.abs(motion_command(state.motion, q, 0.0, kin, config))) == 0.0
+    assert np.max(np.abs(motion_command(state.motion, q, 0.0, kin, config, DT))) == 0.0
     # Dithered against a dithered reference; with one taught image it holds still (no dither).
     assert dither_amplitudes == ({np.radians(config.refine_amplitude_deg)} if dithered else {0.0})
 
