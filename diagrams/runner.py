@@ -339,6 +339,9 @@ def run_servo_task(
             plan_rotation_lag=plan.rotation_lag if plan.kind else None,
             plan_margin_px=_finite(plan.view_margin_px),
             plan_shortest_margin_px=_finite(plan.shortest_margin_px),
+            # The last plan's image speed bound and the feature noise measured when it was made.
+            plan_image_speed_px_per_s=_finite(plan.image_speed_px_per_s),
+            plan_feature_noise_px=_finite(plan.feature_noise_px),
         )
     if interrupted:
         report["failure"] = f"interrupted (Ctrl-C) at t = {sim_time:.2f} s in {status.phase}"

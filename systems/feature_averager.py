@@ -33,8 +33,8 @@ class FeatureAveragerConfig:
         still_rms_px: an older frame belongs to the window while the RMS distance
             of its valid points to the current frame's, beyond what the detector's
             noise accounts for (see ``average_still_frames``), is at most this:
-            below the motion of one control period at the planner's speed (60 px/s
-            at 20 Hz is 3 px). Two still frames with noise sigma per coordinate
+            below the motion of one control period at the planner's speed (60-90 px/s
+            at 20 Hz is 3-4.5 px). Two still frames with noise sigma per coordinate
             are 2 sigma apart (RMS, 2-D): at 1 px of noise that alone would be this
             threshold, and the window would keep breaking at rest.
     """

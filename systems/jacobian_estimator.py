@@ -457,6 +457,7 @@ class JacobianEstimator(LeafSystem):
         - phase
         output_ports:
         - jacobian
+        - model_rms_px
 
     Inputs: ``features`` (ImageFeatures; y = points.reshape(-1), a point's two
     rows valid iff point_valid), ``joint_state`` ([q, v], 2n) and ``phase``
@@ -517,7 +518,11 @@ class JacobianEstimator(LeafSystem):
     Jacobian is evaluated at for the rig edges' midpoints, which are no fixed
     points; the rigid marks' rows are at the model's own projections, which
     detector noise does not move); it does not depend on ``phase``. Before
-    initialisation J is zero and ``initialized`` False.
+    initialisation J is zero and ``initialized`` False. Output ``model_rms_px``
+    (1): the latest camera-model fit's reprojection RMS of its own samples, in
+    px, NaN before the first fit (and with a method other than "model"): about
+    the detector's noise per coordinate, from the state alone (a planner may
+    read it, e.g. TrajectoryGenerator's ``feature_noise_px``).
 
     The estimate lives in the Context (an immutable dataclass replaced at each
     update), so two contexts are independent.
@@ -577,6 +582,9 @@ class JacobianEstimator(LeafSystem):
                 self._joint_state.ticket(),
                 self._features.ticket(),
             },
+        )
+        self.DeclareVectorOutputPort(
+            "model_rms_px", 1, self._calc_model_rms, prerequisites_of_calc={self.abstract_state_ticket(self._state_index)}
         )
 
     @property
@@ -840,6 +848,10 @@ class JacobianEstimator(LeafSystem):
             **(self._model_report(st) if st is not None else {}),
         )
 
+    def _calc_model_rms(self, context, output) -> None:
+        ms = self._get_state(context).model
+        output.SetAtIndex(0, math.nan if ms is None else float(ms.rms_px))
+
     def _calc_jacobian(self, context, output) -> None:
         st = self._get_state(context)
         ms = st.model
@@ -865,7 +877,7 @@ class JacobianEstimator(LeafSystem):
             # Cheap: the fit ran in the update; here only the analytic Jacobian of the
             # model at the present pose, at the model's own projections and depths for its
             # rigid points. Not at the measured pixels: their noise moved J's weak directions
-            # from tick to tick (J+ of the plan's 60 px/s), and the planned frame jittered off
+            # from tick to tick (J+ of the plan's 60 px/s under noise), and the planned frame jittered off
             # its line (Case I/II at 0.5 px, 8 noise seeds, with the repeated probe of its earlier
             # rms / probe_noise_px size: path 1.040 -> 1.035 x the line, median;
             # noise-free runs unchanged: with exact features the model reprojects its samples

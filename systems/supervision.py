@@ -508,6 +508,11 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
                               f"retreat {status.retreat:.2f} of the depth; predicted margin "
                               f"{status.view_margin_px:.0f} px, the shortest path's {status.shortest_margin_px:.0f} px)"
                               if kind == "visibility" else f"shortest (predicted margin {status.view_margin_px:.0f} px)")
+                    speed = float(getattr(status, "image_speed_px_per_s", math.nan))
+                    if math.isfinite(speed):
+                        noise = float(getattr(status, "feature_noise_px", math.nan))
+                        measured = f"features measured {noise:.2f} px" if math.isfinite(noise) else "noise not measured"
+                        detail += f", {status.duration:.2f} s at {speed:g} px/s ({measured})"
                     state = self._event(state, t, f"plan {status.plan_id}: {detail}")
                 return self._enter(state, Phase.TRACK, t, last_plan_time=t, best_error=math.inf,
                                    diverge_since=math.nan)

@@ -34,6 +34,7 @@ __all__ = [
     "TimeScaling",
     "TrajectoryGenerator",
     "TrajectoryGeneratorConfig",
+    "image_speed_bound",
     "peak_image_rate",
     "plan_duration",
     "reference_velocity",
@@ -73,17 +74,24 @@ class TrajectoryGeneratorConfig:
     """How a frozen plan is played back.
 
     Attributes:
-        max_image_speed_px_per_s: bound on every feature's image speed; the
-            duration is the shortest that respects it (see ``plan_duration``).
-            60 px/s (3 px per 20 Hz period). 90 px/s, measured side by side, makes
-            TRACK a third shorter and keeps exact-feature paths straight (100 random
-            admissible starts: all converged, planned path p95 1.0020 / 1.0023 for
-            IBUVS-C / -R against 1.0015 / 1.0011, max 1.0048 / 1.0077 against 1.0034 /
-            1.0034) but bows them under detector noise: rendered Case I / II at
-            0.5 px, planned-frame paths 1.028 / 1.096 / 1.033 / 1.088 (C, R, C, R)
-            against 1.011 / 1.043 / 1.012 / 1.056 (the feedforward through a J that
-            is off along its weak directions moves the frame sideways at a rate that
-            grows with the pace; the feedback's does not).
+        max_image_speed_px_per_s: bound on every feature's image speed when the
+            features are measured clean (input ``feature_noise_px`` at most
+            ``noisy_above_px``); the duration is the shortest that respects it
+            (see ``plan_duration``). 90 px/s (4.5 px per 20 Hz period) against 60
+            px/s, measured side by side, makes TRACK a third shorter and keeps
+            exact-feature paths straight (100 random admissible starts: all
+            converged, planned path p95 1.0020 / 1.0023 for IBUVS-C / -R against
+            1.0015 / 1.0011, max 1.0048 / 1.0077 against 1.0034 / 1.0034).
+        noisy_image_speed_px_per_s: the bound otherwise: features measured
+            noisier, or not measured (``feature_noise_px`` unconnected or NaN).
+            At 90 px/s detector noise bows the paths: rendered Case I / II at 0.5
+            px, planned-frame paths 1.028 / 1.096 / 1.033 / 1.088 (C, R, C, R)
+            against 1.011 / 1.043 / 1.012 / 1.056 at 60 (the feedforward through a
+            J that is off along its weak directions moves the frame sideways at a
+            rate that grows with the pace; the feedback's does not).
+        noisy_above_px: features whose measured noise (``feature_noise_px``, e.g.
+            the JacobianEstimator's camera-model reprojection RMS) is above this
+            are noisy.
         min_duration_s: the duration is never shorter than this.
         time_scaling: "quintic" or "cubic" s(t), zero velocity at both ends.
         max_rotation_deg: refuse plans whose rotation is closer to 180 deg.
@@ -109,7 +117,9 @@ class TrajectoryGeneratorConfig:
             path 1.10 x its line on a 167 deg turn).
     """
 
-    max_image_speed_px_per_s: float = 60.0
+    max_image_speed_px_per_s: float = 90.0
+    noisy_image_speed_px_per_s: float = 60.0
+    noisy_above_px: float = 0.15
     min_duration_s: float = 3.0
     time_scaling: TimeScaling = "quintic"
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
@@ -120,6 +130,11 @@ class TrajectoryGeneratorConfig:
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
             raise ValueError(f"max_image_speed_px_per_s: must be positive, got {self.max_image_speed_px_per_s}")
+        if not 0 < self.noisy_image_speed_px_per_s <= self.max_image_speed_px_per_s:
+            raise ValueError(f"noisy_image_speed_px_per_s: must be positive and at most max_image_speed_px_per_s "
+                             f"({self.max_image_speed_px_per_s:g}), got {self.noisy_image_speed_px_per_s}")
+        if not (self.noisy_above_px >= 0 and math.isfinite(self.noisy_above_px)):
+            raise ValueError(f"noisy_above_px: must be finite and >= 0, got {self.noisy_above_px}")
         if not (self.min_duration_s > 0 and math.isfinite(self.min_duration_s)):
             raise ValueError(f"min_duration_s: must be positive and finite, got {self.min_duration_s}")
         if self.time_scaling not in ("quintic", "cubic"):
@@ -188,15 +203,29 @@ def peak_image_rate(plan: ImageTrajectoryPlan, kind: TimeScaling, num_samples: i
     return refined_grid_max(tau, speed, rate_at)
 
 
-def plan_duration(plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig) -> float:
-    """max(min_duration, ``peak_image_rate`` / max image speed): the shortest
+def image_speed_bound(config: TrajectoryGeneratorConfig, feature_noise_px: float = math.nan) -> float:
+    """The image speed bound for features of this measured noise (px RMS; NaN: not
+    measured): ``max_image_speed_px_per_s`` when it is at most ``noisy_above_px``,
+    else ``noisy_image_speed_px_per_s``."""
+    if math.isfinite(feature_noise_px) and feature_noise_px <= config.noisy_above_px:
+        return config.max_image_speed_px_per_s
+    return config.noisy_image_speed_px_per_s
+
+
+def plan_duration(
+    plan: ImageTrajectoryPlan, config: TrajectoryGeneratorConfig, image_speed_px_per_s: float | None = None
+) -> float:
+    """max(min_duration, ``peak_image_rate`` / image speed bound): the shortest
     duration for which no planned feature y*(t) exceeds the speed bound at any time.
+    The bound is ``image_speed_px_per_s``, or None: ``max_image_speed_px_per_s``.
 
     The bound is on y*(t). The "period" feedforward (``reference_velocity``) is the
     plan's direction at the pace over the coming control period, which near a peak
     that the pace is still climbing to can exceed it by a percent or two."""
-    return max(config.min_duration_s,
-               peak_image_rate(plan, config.time_scaling) / config.max_image_speed_px_per_s)
+    bound = config.max_image_speed_px_per_s if image_speed_px_per_s is None else float(image_speed_px_per_s)
+    if not bound > 0:
+        raise ValueError(f"image_speed_px_per_s: must be positive, got {image_speed_px_per_s}")
+    return max(config.min_duration_s, peak_image_rate(plan, config.time_scaling) / bound)
 
 
 @dataclass(frozen=True)
@@ -226,6 +255,10 @@ class PlanStatus:
         view_margin_px: the current plan's predicted smallest distance of a
             point from the border (NaN before).
         shortest_margin_px: the shortest path's (negative: it left the view).
+        image_speed_px_per_s: the image speed bound the current plan is timed
+            at (``image_speed_bound``; NaN before the first plan).
+        feature_noise_px: the ``feature_noise_px`` input when it was frozen (NaN:
+            unconnected or not measured).
     """
 
     plan_id: int
@@ -245,6 +278,8 @@ class PlanStatus:
     rotation_lag: float = 0.0
     view_margin_px: float = math.nan
     shortest_margin_px: float = math.nan
+    image_speed_px_per_s: float = math.nan
+    feature_noise_px: float = math.nan
 
     @classmethod
     def none(cls, frame: str = "camera") -> "PlanStatus":
@@ -269,6 +304,8 @@ class _GeneratorState(Immutable):
     kind: str = ""
     view_margin_px: float = math.nan
     shortest_margin_px: float = math.nan
+    image_speed_px_per_s: float = math.nan
+    feature_noise_px: float = math.nan
 
 
 class TrajectoryGenerator(LeafSystem):
@@ -284,6 +321,7 @@ class TrajectoryGenerator(LeafSystem):
         - hand_eye_term
         - plan_request
         - current_features (num_off_plane > 0)
+        - feature_noise_px (optional)
         output_ports:
         - reference_features
         - reference_velocity
@@ -292,8 +330,11 @@ class TrajectoryGenerator(LeafSystem):
     Inputs: ``homography`` and ``infinite_homography`` (3x3 ndarrays,
     desired -> current, e.g. from HomographyEstimator), ``desired_features``
     (ImageFeatures, all N points valid), ``hand_eye_term`` ((N, 3) ndarray x,
-    only read when frame="tool"; may stay unconnected for "camera"), and
-    ``plan_request`` (vector of size 1).
+    only read when frame="tool"; may stay unconnected for "camera"),
+    ``plan_request`` (vector of size 1) and ``feature_noise_px`` (vector of size
+    1, optional): the features' measured noise in px RMS, which picks the image
+    speed bound of each new plan (``image_speed_bound``: the clean bound at or
+    below ``config.noisy_above_px``, the noisy one above it, unconnected or NaN).
 
     Planning: every ``period_s`` (and at initialization) an
     unrestricted update reads ``plan_request``; when its value *increases*
@@ -370,6 +411,7 @@ class TrajectoryGenerator(LeafSystem):
         )
         self._current = TypedInputPort(self, "current_features", empty_features(0))
         self._request = self.DeclareVectorInputPort("plan_request", 1)
+        self._noise = self.DeclareVectorInputPort("feature_noise_px", 1)
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(_GeneratorState()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
         if not (period_s > 0 and math.isfinite(period_s)):
@@ -409,6 +451,12 @@ class TrajectoryGenerator(LeafSystem):
             return 0.0
         value = float(self._request.Eval(context)[0])
         return value if math.isfinite(value) else 0.0
+
+    def _feature_noise(self, context) -> float:
+        """The measured feature noise (px RMS), NaN when the port is unconnected."""
+        if not self._noise.HasValue(context):
+            return math.nan
+        return float(self._noise.Eval(context)[0])
 
     def _desired_features(self, context) -> ImageFeatures:
         desired = self._desired.Eval(context)
@@ -474,7 +522,9 @@ class TrajectoryGenerator(LeafSystem):
             try:
                 chosen, rows = self._freeze(context)
                 plan = chosen.plan
-                duration = plan_duration(plan, self._config)
+                noise = self._feature_noise(context)
+                speed = image_speed_bound(self._config, noise)
+                duration = plan_duration(plan, self._config, speed)
             except ValueError as e:
                 new = replace(
                     old, last_request=request, ok=False, reason=f"plan request {request:g}: {e}", failures=old.failures + 1
@@ -493,6 +543,8 @@ class TrajectoryGenerator(LeafSystem):
                     kind=chosen.kind,
                     view_margin_px=chosen.margin_px,
                     shortest_margin_px=chosen.shortest_margin_px,
+                    image_speed_px_per_s=speed,
+                    feature_noise_px=noise,
                 )
         state.get_mutable_abstract_state(self._state_index).set_value(new)
 
@@ -559,6 +611,8 @@ class TrajectoryGenerator(LeafSystem):
             rotation_lag=st.plan.rotation_lag if has else 0.0,
             view_margin_px=st.view_margin_px,
             shortest_margin_px=st.shortest_margin_px,
+            image_speed_px_per_s=st.image_speed_px_per_s,
+            feature_noise_px=st.feature_noise_px,
         )
 
     def _calc_status(self, context, output) -> None:

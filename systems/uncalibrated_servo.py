@@ -164,7 +164,10 @@ class UncalibratedServo(Diagram):
     back (the image Jacobian's first estimate); CALIBRATE (IBUVS-R) turns the tool
     about two axes for the hand-eye term of eq. 20; PLAN holds still, estimates H
     and H_inf against the taught image and freezes the image trajectory of the
-    shortest motion of the camera (IBUVS-C) or the tool (IBUVS-R); TRACK follows
+    shortest motion of the camera (IBUVS-C) or the tool (IBUVS-R), timed so that
+    no feature moves faster than 90 px/s when the JacobianEstimator's camera model
+    reprojects its samples within 0.15 px (clean features), 60 px/s otherwise
+    (``config.planner``: under detector noise a faster plan bows); TRACK follows
     it with q̇ = J⁺ (ẏ* - λ (y - y*)) and the online Jacobian; SETTLE regulates
     onto the taught image; REFINE averages the detector's pixel quantization
     away with a small joint dither. On a redundant arm (n > 6), conditioning is
@@ -374,6 +377,8 @@ class UncalibratedServo(Diagram):
             builder.Connect(supervisor.GetOutputPort("hand_eye_term"), generator.GetInputPort("hand_eye_term"))
             builder.Connect(supervisor.GetOutputPort("plan_request"), generator.GetInputPort("plan_request"))
             builder.Connect(still, generator.GetInputPort("current_features"))
+            # The plan's pace follows the noise the camera model's fit measures (NaN: the noisy pace).
+            builder.Connect(estimator.GetOutputPort("model_rms_px"), generator.GetInputPort("feature_noise_px"))
             builder.Connect(generator.GetOutputPort("plan_status"), supervisor.GetInputPort("plan_status"))
             reference = generator.GetOutputPort("reference_features")
             reference_velocity = generator.GetOutputPort("reference_velocity")

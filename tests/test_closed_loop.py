@@ -336,6 +336,9 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
     assert r[f"{frame}_path_ratio"] <= RENDERED_MAX_PATH_RATIO
     assert r[f"{frame}_rotation_ratio"] <= RENDERED_MAX_ROTATION_RATIO
     assert r["refine_cycles"] >= 1
+    # Rendered without added noise the camera model reprojects its samples within 0.15 px
+    # (measured: 0.08 px, the detector's own quantization): the plan keeps the clean pace.
+    assert r["plan_feature_noise_px"] <= 0.15 and r["plan_image_speed_px_per_s"] == 90.0
     if method == "ibuvs-r":
         assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
 
@@ -369,6 +372,7 @@ def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bou
     assert r["failure"] is None and r["phase"] == "done", r["failure"]
     assert any("averaging cycle" in e for e in r["events"]), r["events"][-5:]
     assert any("probe repeated" in e for e in r["events"])  # the probe's model saw the noise
+    assert r["plan_feature_noise_px"] > 0.15 and r["plan_image_speed_px_per_s"] == 60.0  # and the plan
     assert r["final_translation_error_m"] <= 1.0e-3 * noise_px and r["final_rotation_error_deg"] <= 0.1 * noise_px
     assert r[f"{frame}_path_ratio"] <= max_path_ratio
     assert r[f"{frame}_rotation_ratio"] <= 1.02 + 0.02 * (noise_px > 0.5)

@@ -47,11 +47,13 @@ def build(frame="camera", config=CONFIG, n=8):
     return system, simulator, simulator.get_mutable_context()
 
 
-def fix(system, context, H, H_inf, desired, request=0.0, x=None) -> None:
+def fix(system, context, H, H_inf, desired, request=0.0, x=None, noise_px=0.0) -> None:
     system.GetInputPort("homography").FixValue(context, np.asarray(H))
     system.GetInputPort("infinite_homography").FixValue(context, np.asarray(H_inf))
     system.GetInputPort("desired_features").FixValue(context, desired)
     system.GetInputPort("plan_request").FixValue(context, [request])
+    if noise_px is not None:  # None: unconnected
+        system.GetInputPort("feature_noise_px").FixValue(context, [noise_px])
     if x is not None:
         system.GetInputPort("hand_eye_term").FixValue(context, np.asarray(x))
 
@@ -88,6 +90,10 @@ def test_time_scaling_is_smooth_and_at_rest_at_both_ends(kind: str) -> None:
 def test_config_is_validated() -> None:
     with pytest.raises(ValueError, match="max_image_speed"):
         TrajectoryGeneratorConfig(max_image_speed_px_per_s=0.0)
+    with pytest.raises(ValueError, match="noisy_image_speed_px_per_s"):
+        TrajectoryGeneratorConfig(noisy_image_speed_px_per_s=100.0)  # above the clean bound (90)
+    with pytest.raises(ValueError, match="noisy_above_px"):
+        TrajectoryGeneratorConfig(noisy_above_px=-0.1)
     with pytest.raises(ValueError, match="min_duration"):
         TrajectoryGeneratorConfig(min_duration_s=-1.0)
     with pytest.raises(ValueError, match="time_scaling"):
@@ -113,6 +119,7 @@ def test_ports_are_named() -> None:
         "hand_eye_term",
         "current_features",
         "plan_request",
+        "feature_noise_px",
     ]
     assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] == [
         "reference_features",
@@ -183,19 +190,25 @@ def test_camera_plan_plays_the_true_camera_motion(case, truth, kind, velocity) -
     assert np.abs(y - v0.points).max() <= 1e-9
 
 
-def test_duration_respects_the_image_speed_bound(truth) -> None:
+@pytest.mark.parametrize("noise_px, bound", [(0.0, 150.0), (0.15, 150.0), (0.16, 60.0), (math.nan, 60.0),
+                                             (None, 60.0)])
+def test_duration_respects_the_image_speed_bound(truth, noise_px, bound) -> None:
+    """The bound is the clean one for features measured at most noisy_above_px (0.15 px)
+    noisy, the noisy one above it or unmeasured (NaN, the port unconnected)."""
     H, H_inf, v0, v1 = truth
     system, simulator, context = build()
-    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0, noise_px=noise_px)
     simulator.Initialize()
-    T = outputs(system, context)[2].duration
+    status = outputs(system, context)[2]
+    T = status.duration
+    assert status.image_speed_px_per_s == bound
     # The planned features' speed: y*(t) differenced every T / 2000.
     t = np.linspace(0, T, 2001)
     y = np.array([outputs(system, context, ti)[0] for ti in t])
     speeds = np.linalg.norm(np.diff(y, axis=0), axis=2).max(axis=1) / np.diff(t)
-    assert speeds.max() <= CONFIG.max_image_speed_px_per_s * (1 + 1e-6)
+    assert speeds.max() <= bound * (1 + 1e-6)
     # ... and is the shortest that does: the fastest feature reaches the bound.
-    assert speeds.max() >= (1 - 1e-4) * CONFIG.max_image_speed_px_per_s
+    assert speeds.max() >= (1 - 1e-4) * bound
     # A generous bound leaves the minimum duration.
     fast = TrajectoryGeneratorConfig(max_image_speed_px_per_s=1e6, min_duration_s=2.5)
     system, simulator, context = build(config=fast)
