@@ -28,6 +28,7 @@ from .trajectory_generator import (
     PlanStatus,
     TrajectoryGenerator,
     TrajectoryGeneratorConfig,
+    image_speed_bound,
     peak_image_rate,
     plan_duration,
     reference_velocity,

@@ -189,10 +189,10 @@ class CalibrationPhase:
             pinned = np.flatnonzero(((inp.q <= k.q_lower + JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q < state.q_start))
                                     | ((inp.q >= k.q_upper - JOINT_LIMIT_MARGIN_RAD / 2) & (inp.q > state.q_start)))
             floor = self._view_floor(state)
-            # At rest within 1 % of the turn is the end of the move: the proportional command
-            # k * error falls below the rest speed there (0.02 deg short of 25 deg at the
-            # defaults), well before the point-to-point tolerance; the angle reached is what
-            # counts (measured below).
+            # At rest within 1 % of the turn (and 1 mm) is the end of the move, as well as
+            # the point-to-point tolerance: an arm that stops short of it (near a
+            # singularity, where the damped command falls below the rest speed) still
+            # ends the move; the angle reached is what counts (measured below).
             at_rest = self._at_rest(inp)
             X_here = k.tool_pose(inp.q)
             X_target = RigidTransform(state.motion.X_target)

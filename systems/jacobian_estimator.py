@@ -519,10 +519,11 @@ class JacobianEstimator(LeafSystem):
     points; the rigid marks' rows are at the model's own projections, which
     detector noise does not move); it does not depend on ``phase``. Before
     initialisation J is zero and ``initialized`` False. Output ``model_rms_px``
-    (1): the latest camera-model fit's reprojection RMS of its own samples, in
-    px, NaN before the first fit (and with a method other than "model"): about
-    the detector's noise per coordinate, from the state alone (a planner may
-    read it, e.g. TrajectoryGenerator's ``feature_noise_px``).
+    (1): the latest camera-model fit's reprojection RMS of its own samples (the
+    RMS of each point's 2-D error, px: ~1.2 x the detector's noise per
+    coordinate), NaN before the first good fit, after a refused one and with a
+    method other than "model"; from the state alone (a planner may read it,
+    e.g. TrajectoryGenerator's ``feature_noise_px``).
 
     The estimate lives in the Context (an immutable dataclass replaced at each
     update), so two contexts are independent.
@@ -850,7 +851,7 @@ class JacobianEstimator(LeafSystem):
 
     def _calc_model_rms(self, context, output) -> None:
         ms = self._get_state(context).model
-        output.SetAtIndex(0, math.nan if ms is None else float(ms.rms_px))
+        output.SetAtIndex(0, float(ms.rms_px) if ms is not None and ms.ok else math.nan)
 
     def _calc_jacobian(self, context, output) -> None:
         st = self._get_state(context)

@@ -27,6 +27,8 @@ def rest_to_rest_duration(distance: float, speed: float, ramp_s: float) -> float
     distance = abs(float(distance))
     if not (speed > 0 and math.isfinite(speed)):
         raise ValueError(f"speed: must be positive and finite, got {speed}")
+    if not math.isfinite(distance):
+        raise ValueError(f"distance: must be finite, got {distance}")
     if distance == 0.0:
         return 0.0
     if distance >= speed * ramp_s:
@@ -54,8 +56,12 @@ def rest_to_rest_fraction(t: float, duration: float, ramp_s: float) -> float:
 def joint_move(q_from: np.ndarray, q_to: np.ndarray, t: float, config: SupervisorConfig) -> Motion:
     """A move of the joints from ``q_from`` (where they are, at rest) to ``q_to`` starting
     at t: a straight line in joint space, timed rest to rest so that the fastest joint
-    keeps ``max_motion_speed_rad_s`` (:func:`rest_to_rest_duration`)."""
+    keeps ``max_motion_speed_rad_s`` (:func:`rest_to_rest_duration`). Started while the arm
+    moves (REFINE's last move leaves the dither's orbit), the pull takes up the difference.
+    Joint positions that are not finite (a bad reading): a hold at ``q_to`` instead."""
     q_from, q_to = np.array(q_from, dtype=float), np.array(q_to, dtype=float)
+    if not np.all(np.isfinite(q_from)):
+        return hold_joints(q_to)
     distance = float(np.max(np.abs(q_to - q_from))) if q_to.size else 0.0
     duration = rest_to_rest_duration(distance, config.max_motion_speed_rad_s, config.motion_ramp_s)
     return Motion(kind="joint", q_ref=q_to, q_from=q_from, t0=float(t), duration=duration)
@@ -73,15 +79,30 @@ def tool_move(
     """A move of the tool frame from where it is at joint positions ``q`` (at rest) to
     ``X_to`` starting at t: its rotation about one axis at most at ``max_rate`` (rad/s),
     its origin on a straight line, timed rest to rest so that the joints also keep
-    ``max_motion_speed_rad_s`` (to first order, J_F+ of the whole move)."""
+    ``max_motion_speed_rad_s`` (to first order: the damped J_F+ of the whole move, as the
+    command takes it), but never longer than 0.4 ``move_timeout_s`` (near a singularity the
+    first order is no guide; the calibration stops a move still short at half of it)."""
     X_from = kinematics.tool_pose(q)
     twist = twist_between(X_from, X_to)
     duration = rest_to_rest_duration(float(np.linalg.norm(twist[:3])), max_rate, config.motion_ramp_s)
-    dq = kinematics.joint_velocity_for_tool_twist(q, twist)
+    J_F = kinematics.tool_jacobian(q)
+    dq = kinematics.joint_velocity_for_tool_twist(q, twist, damping=tool_motion_damping(J_F), J_F=J_F)
     joints = float(np.max(np.abs(dq))) if np.all(np.isfinite(dq)) else 0.0
-    duration = max(duration, rest_to_rest_duration(joints, config.max_motion_speed_rad_s, config.motion_ramp_s))
+    by_joints = rest_to_rest_duration(joints, config.max_motion_speed_rad_s, config.motion_ramp_s)
+    duration = max(duration, min(by_joints, 0.4 * config.move_timeout_s))
     return Motion(kind="tool", X_target=X_to.GetAsMatrix4(), X_from=X_from.GetAsMatrix4(), t0=float(t),
                   duration=duration, max_rate=float(max_rate))
+
+
+def tool_motion_damping(J_F: np.ndarray) -> float:
+    """The damping of a tool move's least-squares joint velocities at tool Jacobian J_F:
+    none to speak of (1e-4) away from a singularity, growing to TOOL_MOTION_DAMPING as the
+    smallest singular value falls from SINGULAR_SIGMA to 0, so that the arm slows down there
+    instead of chattering across it (the calibration then stops: stalled)."""
+    sigma_min = float(np.linalg.svd(J_F, compute_uv=False)[-1])
+    if sigma_min < SINGULAR_SIGMA:
+        return max(1e-4, TOOL_MOTION_DAMPING * math.sqrt(1.0 - (sigma_min / SINGULAR_SIGMA) ** 2))
+    return 1e-4
 
 
 def hold_tool(X: RigidTransform, max_rate: float) -> Motion:
@@ -155,21 +176,19 @@ def motion_command(
         w = np.linalg.norm(twist[:3])
         if motion.max_rate > 0 and w > motion.max_rate:
             twist *= motion.max_rate / w
-        # Damped near a singularity (an arm stretched out), so that the arm slows down there
-        # instead of chattering across it (the calibration then stops: stalled); exact elsewhere.
+        # Damped near a singularity (an arm stretched out); exact elsewhere.
         J_F = kinematics.tool_jacobian(q)
-        sigma_min = float(np.linalg.svd(J_F, compute_uv=False)[-1])
-        damping = 1e-4
-        if sigma_min < SINGULAR_SIGMA:
-            damping = max(damping, TOOL_MOTION_DAMPING * math.sqrt(1.0 - (sigma_min / SINGULAR_SIGMA) ** 2))
-        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=damping, J_F=J_F)
+        qdot = kinematics.joint_velocity_for_tool_twist(q, twist, damping=tool_motion_damping(J_F), J_F=J_F)
         if motion.X_from is not None:
             # The joint velocity held over the period that gives the twist at its middle
-            # (midpoint rule): J_F at the start alone leaves the way of a turn of a degree or
-            # two per period off by its square, which moved the tool origin ~0.2 mm a period
-            # and left a calibration rotation ending ~1 mm off its pure rotation.
-            q_mid = q + qdot * (period_s / 2.0)
-            qdot = kinematics.joint_velocity_for_tool_twist(q_mid, twist, damping=damping)
+            # (midpoint rule, the middle reached at the capped speed): J_F at the start alone
+            # leaves the way of a turn of a degree or two per period off by its square, which
+            # moved the tool origin 0.045 mm a period, 0.24 mm over a 25 deg calibration turn.
+            peak = np.max(np.abs(qdot))
+            step = qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
+            q_mid = q + step * (period_s / 2.0)
+            J_mid = kinematics.tool_jacobian(q_mid)
+            qdot = kinematics.joint_velocity_for_tool_twist(q_mid, twist, damping=tool_motion_damping(J_mid), J_F=J_mid)
         peak = np.max(np.abs(qdot))
         return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
     raise ValueError(f"unknown motion kind {motion.kind!r}")

@@ -77,9 +77,9 @@ class SupervisorConfig:
             it. Nothing after it needs the start pose more closely: each
             calibration rotation's angle and image are measured against the start
             pose and image recorded together before the probe, and the plan starts
-            from the image seen then. At rest the proportional move is within
+            from the image seen then. At rest the pull onto the pose is within
             rest_speed_rad_s / motion_gain (4e-4 rad at the defaults) already, so in
-            practice this ends the return at rest instead of waiting ~0.4 s more for
+            practice this ends the return at rest instead of waiting longer for
             rest_joint_tol_rad; the bound only keeps a return that is at rest far
             from the pose (a stall) from counting.
         move_timeout_s: a point-to-point move that takes longer fails the task.
@@ -227,11 +227,13 @@ class SupervisorConfig:
         need(len(axes) >= 1 and np.all(np.linalg.norm(axes, axis=1) > 0), "calibration_axes", "need non-zero axes")
         need(0 < self.min_calibration_angle_deg <= self.calibration_angle_deg < 90, "calibration_angle_deg",
              "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
-        need(self.calibration_rate_deg_per_s > 0, "calibration_rate_deg_per_s", "must be positive")
+        need(self.calibration_rate_deg_per_s > 0 and math.isfinite(self.calibration_rate_deg_per_s),
+             "calibration_rate_deg_per_s", "must be positive and finite")
         need(self.rest_joint_tol_rad <= self.return_tol_rad < 0.1, "return_tol_rad",
              "must be in [rest_joint_tol_rad, 0.1) rad")
         need(self.motion_gain > 0, "motion_gain", "must be positive")
-        need(self.max_motion_speed_rad_s > 0, "max_motion_speed_rad_s", "must be positive")
+        need(self.max_motion_speed_rad_s > 0 and math.isfinite(self.max_motion_speed_rad_s), "max_motion_speed_rad_s",
+             "must be positive and finite")
         need(0 <= self.motion_ramp_s <= 2.0, "motion_ramp_s", "must be in [0, 2] s")
         need(self.converged_rms_px > 0, "converged_rms_px", "must be positive")
         need(self.settle_enter_px >= self.converged_rms_px, "settle_enter_px", "must be >= converged_rms_px")

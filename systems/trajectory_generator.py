@@ -83,7 +83,9 @@ class TrajectoryGeneratorConfig:
             converged, planned path p95 1.0020 / 1.0023 for IBUVS-C / -R against
             1.0015 / 1.0011, max 1.0048 / 1.0077 against 1.0034 / 1.0034).
         noisy_image_speed_px_per_s: the bound otherwise: features measured
-            noisier, or not measured (``feature_noise_px`` unconnected or NaN).
+            noisier, or not measured (``feature_noise_px`` unconnected or NaN);
+            never above ``max_image_speed_px_per_s`` (a lower clean bound holds for
+            noisy features too).
             At 90 px/s detector noise bows the paths: rendered Case I / II at 0.5
             px, planned-frame paths 1.028 / 1.096 / 1.033 / 1.088 (C, R, C, R)
             against 1.011 / 1.043 / 1.012 / 1.056 at 60 (the feedforward through a
@@ -130,9 +132,8 @@ class TrajectoryGeneratorConfig:
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
             raise ValueError(f"max_image_speed_px_per_s: must be positive, got {self.max_image_speed_px_per_s}")
-        if not 0 < self.noisy_image_speed_px_per_s <= self.max_image_speed_px_per_s:
-            raise ValueError(f"noisy_image_speed_px_per_s: must be positive and at most max_image_speed_px_per_s "
-                             f"({self.max_image_speed_px_per_s:g}), got {self.noisy_image_speed_px_per_s}")
+        if not self.noisy_image_speed_px_per_s > 0:
+            raise ValueError(f"noisy_image_speed_px_per_s: must be positive, got {self.noisy_image_speed_px_per_s}")
         if not (self.noisy_above_px >= 0 and math.isfinite(self.noisy_above_px)):
             raise ValueError(f"noisy_above_px: must be finite and >= 0, got {self.noisy_above_px}")
         if not (self.min_duration_s > 0 and math.isfinite(self.min_duration_s)):
@@ -206,10 +207,10 @@ def peak_image_rate(plan: ImageTrajectoryPlan, kind: TimeScaling, num_samples: i
 def image_speed_bound(config: TrajectoryGeneratorConfig, feature_noise_px: float = math.nan) -> float:
     """The image speed bound for features of this measured noise (px RMS; NaN: not
     measured): ``max_image_speed_px_per_s`` when it is at most ``noisy_above_px``,
-    else ``noisy_image_speed_px_per_s``."""
+    else ``noisy_image_speed_px_per_s`` (at most the former)."""
     if math.isfinite(feature_noise_px) and feature_noise_px <= config.noisy_above_px:
         return config.max_image_speed_px_per_s
-    return config.noisy_image_speed_px_per_s
+    return min(config.noisy_image_speed_px_per_s, config.max_image_speed_px_per_s)
 
 
 def plan_duration(

@@ -572,12 +572,17 @@ def test_estimator_model_method_in_a_loop(world, space):
     simulator.AdvanceTo(PROBE_END - 0.5)
     during = estimate(simulator, est)
     assert not during.initialized and during.source == "" and "not fitted" in during.model_status
+    rms_port = est.GetOutputPort("model_rms_px")
+    assert np.isnan(rms_port.Eval(est.GetMyContextFromRoot(simulator.get_context()))[0])  # no fit yet
 
     simulator.AdvanceTo(PROBE_END + 0.1)
     after = estimate(simulator, est)
     q = scripted_q(simulator.get_context().get_time())
     assert after.initialized and after.source == "model" and after.model_status == ""
     assert after.model_fits == 1 and after.model_samples > 40 and after.model_rms_px < 0.09
+    # The planner's noise measure: the fit's RMS, ~1.2 x the 0.05 px of noise per coordinate.
+    assert rms_port.Eval(est.GetMyContextFromRoot(simulator.get_context()))[0] == after.model_rms_px
+    assert 0.04 < after.model_rms_px
     assert after.method == "model" and after.space == space and after.row_valid.all()
     assert rel(after.J, world.J(q)) < 0.02
 

@@ -121,3 +121,43 @@ def test_a_tool_rotation_turns_about_the_tool_origin_and_ends_on_time(world):
     left = twist_between(poses[-1], X1)
     assert np.linalg.norm(left[:3]) < config.rest_angle_tol_rad
     assert np.linalg.norm(left[3:]) < config.rest_pose_tol_m
+
+
+def test_bad_move_settings_name_their_field():
+    for field, value in (("motion_ramp_s", -0.1), ("motion_ramp_s", 3.0), ("max_motion_speed_rad_s", math.inf),
+                         ("calibration_rate_deg_per_s", math.inf)):
+        with pytest.raises(ValueError, match=field):
+            SupervisorConfig(**{field: value})
+    with pytest.raises(ValueError, match="distance"):
+        rest_to_rest_duration(math.nan, 1.0, 0.1)
+
+
+def test_a_move_from_a_bad_joint_reading_holds_at_its_goal(world):
+    """A non-finite reading when a move starts must not poison the move: it holds at the goal,
+    and the arm goes there as soon as the readings are finite again."""
+    config = SupervisorConfig()
+    q1 = world.start_q.copy()
+    move = joint_move(np.full_like(q1, np.nan), q1, 0.0, config)
+    assert move.q_from is None and move.duration == 0.0
+    q = q1 + 0.01
+    qdot = motion_command(move, q, 0.0, world.kinematics, config, DT)
+    np.testing.assert_allclose(qdot, config.motion_gain * (q1 - q))
+
+
+def test_a_tool_move_is_timed_within_the_calibration_s_patience_near_a_singularity(world):
+    """Near a wrist singularity the first-order joint distance of a turn is no guide (the
+    damped J+ makes this 25 deg turn about tool y a 10 s move, the undamped one longer); the
+    profile ends within 0.4 move_timeout_s, before the calibration's 'not there after half
+    the move timeout' stop."""
+    config = SupervisorConfig()
+    k = world.kinematics
+    q = world.start_q.copy()
+    q[4] = -0.05  # the wrist's two outer axes nearly aligned
+    assert float(np.linalg.svd(k.tool_jacobian(q), compute_uv=False)[-1]) < 0.05
+    X1 = k.rotate_tool(q, np.array([0.0, 1.0, 0.0]), np.radians(25.0))
+    move = tool_move(q, X1, 0.0, np.radians(config.calibration_rate_deg_per_s), k, config)
+    assert move.duration == pytest.approx(0.4 * config.move_timeout_s, rel=1e-12)
+    # Away from it the joints' distance times the move as the rotation rate does.
+    X1 = k.rotate_tool(world.start_q, np.array([0.0, 1.0, 0.0]), np.radians(25.0))
+    move = tool_move(world.start_q, X1, 0.0, np.radians(config.calibration_rate_deg_per_s), k, config)
+    assert move.duration < 0.2 * config.move_timeout_s

@@ -13,6 +13,7 @@ import synthetic as syn
 from uvs.systems import (
     TrajectoryGenerator,
     TrajectoryGeneratorConfig,
+    image_speed_bound,
     peak_image_rate,
     reference_velocity,
     time_scaling,
@@ -91,7 +92,10 @@ def test_config_is_validated() -> None:
     with pytest.raises(ValueError, match="max_image_speed"):
         TrajectoryGeneratorConfig(max_image_speed_px_per_s=0.0)
     with pytest.raises(ValueError, match="noisy_image_speed_px_per_s"):
-        TrajectoryGeneratorConfig(noisy_image_speed_px_per_s=100.0)  # above the clean bound (90)
+        TrajectoryGeneratorConfig(noisy_image_speed_px_per_s=0.0)
+    # A clean bound below the noisy default holds for noisy features too.
+    slow = TrajectoryGeneratorConfig(max_image_speed_px_per_s=40.0)
+    assert image_speed_bound(slow, 0.5) == image_speed_bound(slow, 0.0) == 40.0
     with pytest.raises(ValueError, match="noisy_above_px"):
         TrajectoryGeneratorConfig(noisy_above_px=-0.1)
     with pytest.raises(ValueError, match="min_duration"):
