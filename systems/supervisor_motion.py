@@ -46,9 +46,9 @@ def rest_to_rest_fraction(t: float, duration: float, ramp_s: float) -> float:
         return 0.0
     r = min(ramp_s, duration / 2.0)
     c = 1.0 / (duration - r)  # the cruise speed, in fractions per second
-    if r > 0.0 and t < r:
+    if t < r:
         return c * t * t / (2.0 * r)
-    if r > 0.0 and t > duration - r:
+    if t > duration - r:
         return 1.0 - c * (duration - t) ** 2 / (2.0 * r)
     return c * (t - r / 2.0)
 
@@ -124,6 +124,12 @@ def _fractions(motion: Motion, t: float, period_s: float, config: SupervisorConf
             rest_to_rest_fraction(t + period_s - motion.t0, motion.duration, r))
 
 
+def _capped(qdot: np.ndarray, config: SupervisorConfig) -> np.ndarray:
+    """``qdot`` scaled down as a whole so that no joint exceeds ``max_motion_speed_rad_s``."""
+    peak = np.max(np.abs(qdot))
+    return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
+
+
 def motion_command(
     motion: Motion, q: np.ndarray, t: float, kinematics: RobotKinematics, config: SupervisorConfig,
     period_s: float,
@@ -160,8 +166,7 @@ def motion_command(
             s_now, s_next = _fractions(motion, t, period_s, config)
             way = motion.q_ref - motion.q_from
             qdot = (s_next - s_now) / period_s * way + k * (motion.q_from + s_now * way - q)
-        peak = np.max(np.abs(qdot))
-        return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
+        return _capped(qdot, config)
     if motion.kind == "tool":
         X_WF = kinematics.tool_pose(q)
         if motion.X_from is None:
@@ -184,11 +189,8 @@ def motion_command(
             # (midpoint rule, the middle reached at the capped speed): J_F at the start alone
             # leaves the way of a turn of a degree or two per period off by its square, which
             # moved the tool origin 0.045 mm a period, 0.24 mm over a 25 deg calibration turn.
-            peak = np.max(np.abs(qdot))
-            step = qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
-            q_mid = q + step * (period_s / 2.0)
+            q_mid = q + _capped(qdot, config) * (period_s / 2.0)
             J_mid = kinematics.tool_jacobian(q_mid)
             qdot = kinematics.joint_velocity_for_tool_twist(q_mid, twist, damping=tool_motion_damping(J_mid), J_F=J_mid)
-        peak = np.max(np.abs(qdot))
-        return qdot * min(1.0, config.max_motion_speed_rad_s / peak) if peak > 0 else qdot
+        return _capped(qdot, config)
     raise ValueError(f"unknown motion kind {motion.kind!r}")
