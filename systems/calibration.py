@@ -2,7 +2,8 @@
 
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
 ``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_returned``, ``_probe_again`` and ``period_s``).
-For each configured tool axis the largest rotation up to ``calibration_angle_deg`` that keeps every mark and rig
+For each configured tool axis the largest rotation up to ``calibration_angle_deg`` (``noisy_calibration_angle_deg``
+after a repeated probe: noisy features) that keeps every mark and rig
 edge in view (predicted from the estimated Jacobian) and every joint inside its
 limits (the rotation's joint path, from the arm's kinematics) is made, about another
 tool axis when the configured one cannot turn ``min_calibration_angle_deg``; the
@@ -72,7 +73,7 @@ class CalibrationPhase:
             return float(np.min(_border_margin(y0 + angle * dy, inp.features.image_size) - half))
 
         best = (0.0, -math.inf)
-        angles = np.radians(np.linspace(0.0, cfg.calibration_angle_deg, 26))
+        angles = np.radians(np.linspace(0.0, self._aimed_angle_deg(state), 26))
         floor = self._view_floor(state)
         X0 = k.tool_pose(state.q_start)
         for sign in (1.0, -1.0):
@@ -94,6 +95,13 @@ class CalibrationPhase:
             if reach > abs(best[0]) + 1e-9 or (reach == abs(best[0]) and m > best[1]):
                 best = (sign * reach, m)
         return best
+
+    def _aimed_angle_deg(self, state: SupervisorState) -> float:
+        """The rotation aimed for about each axis: ``noisy_calibration_angle_deg`` when the
+        probe was repeated (the features are noisy, or the model could not be fitted to the
+        first probe), else ``calibration_angle_deg``."""
+        cfg = self.config
+        return cfg.noisy_calibration_angle_deg if state.probe_scale != 1.0 else cfg.calibration_angle_deg
 
     def _view_floor(self, state: SupervisorState) -> float:
         """How close to the border a feature may come while rotating: ``keep_in_view_px``,
@@ -173,9 +181,12 @@ class CalibrationPhase:
                 angle = np.radians(cfg.min_calibration_angle_deg)
             X_target = self.kinematics.rotate_tool(state.q_start, axis, angle)
             motion = tool_move(inp.q, X_target, t, np.radians(cfg.calibration_rate_deg_per_s), self.kinematics, cfg)
-            smaller = (f" (smaller than the configured {cfg.calibration_angle_deg:g} deg: a larger one would take "
-                       f"a mark or a rig edge out of view)"
-                       if np.degrees(abs(angle)) < cfg.calibration_angle_deg - 1e-6 else "")
+            aimed = self._aimed_angle_deg(state)
+            noisy = " after the repeated probe" if aimed != cfg.calibration_angle_deg else ""
+            smaller = (f" (smaller than the {aimed:g} deg aimed for{noisy}: a larger one would take "
+                       f"a mark or a rig edge out of view or a joint past its limit)"
+                       if np.degrees(abs(angle)) < aimed - 1e-6 else
+                       (f" ({aimed:g} deg: the probe was repeated)" if noisy else ""))
             state = self._event(state, t, f"calibration rotation {state.index}: {np.degrees(angle):+.1f} deg about "
                                           f"tool axis {np.round(axis, 3).tolist()}{instead}{smaller}")
             return replace(state, step="rotate", step_started=t, motion=motion,

@@ -53,6 +53,16 @@ class SupervisorConfig:
             rotation loses x's component along its axis (20-55 px of plan error
             unless that axis happens to be the task's).
         calibration_angle_deg: the rotation aimed for about each axis.
+        noisy_calibration_angle_deg: ... instead, when the probe was repeated (its
+            camera model reprojected above ``probe_noise_px``, or could not be
+            fitted): under detector noise the model that gives IBUVS-R's Jacobian
+            and hand-eye term is fitted to these rotations, and 25 deg leave its
+            camera offset and focal length poorly apart (at 0.5 px its camera
+            offset was 10-60 mm off at the plan on Case I / II). 40 deg: on Case I /
+            II at 0.5 px (8 noise seeds each, ideal camera, dynamic arm) the tool's
+            largest distance from its line fell from 15.4 to 8.3 mm (median) and
+            its path from 1.038 / 1.092 to 1.026 / 1.073 x the line (median / max).
+            Clean features keep ``calibration_angle_deg`` (and its time).
         min_calibration_angle_deg: smaller achievable rotations fail the task.
         calibration_rate_deg_per_s: rotation speed cap during calibration.
         keep_in_view_px: calibration rotations keep every feature this far
@@ -169,6 +179,7 @@ class SupervisorConfig:
     probe_max_step_deg: float = 6.0
     calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     calibration_angle_deg: float = 25.0
+    noisy_calibration_angle_deg: float = 40.0
     min_calibration_angle_deg: float = 8.0
     calibration_rate_deg_per_s: float = 30.0
     keep_in_view_px: float = 15.0
@@ -227,6 +238,8 @@ class SupervisorConfig:
         need(len(axes) >= 1 and np.all(np.linalg.norm(axes, axis=1) > 0), "calibration_axes", "need non-zero axes")
         need(0 < self.min_calibration_angle_deg <= self.calibration_angle_deg < 90, "calibration_angle_deg",
              "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
+        need(self.min_calibration_angle_deg <= self.noisy_calibration_angle_deg < 90, "noisy_calibration_angle_deg",
+             "need min_calibration_angle_deg <= noisy_calibration_angle_deg < 90")
         need(self.calibration_rate_deg_per_s > 0 and math.isfinite(self.calibration_rate_deg_per_s),
              "calibration_rate_deg_per_s", "must be positive and finite")
         need(self.rest_joint_tol_rad <= self.return_tol_rad < 0.1, "return_tol_rad",

@@ -903,7 +903,45 @@ def test_calibration_rotations_keep_the_rig_edges_in_view_too() -> None:
     achieved = twist_between(kin.tool_pose(q0), RigidTransform(new.motion.X_target))
     angle_deg = float(np.degrees(np.linalg.norm(achieved[:3]))) * np.sign(achieved[0])
     assert -15.0 < angle_deg < -13.0  # (40 - 15) px / 100 px/rad = 14.3 deg, on a 1 deg grid
-    assert "smaller than the configured 25 deg" in new.events[-1]
+    assert "smaller than the 25 deg aimed for" in new.events[-1]
+
+
+def test_after_a_repeated_probe_the_calibration_rotations_aim_further() -> None:
+    # The probe was repeated (noisy features): the rotation aims for noisy_calibration_angle_deg
+    # instead of calibration_angle_deg. Every point moves +100 px/rad in u about the tool's x axis
+    # and the marks (u 200-300) stay in view for far more than 40 deg either way, so the aim binds.
+    kin = RobotKinematics()
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+    marks = np.array([[200.0, 100.0], [240.0, 200.0], [280.0, 300.0], [300.0, 380.0]])
+    features = ImageFeatures(points=marks, point_valid=np.ones(4, bool), segments=np.zeros((0, 2, 2)),
+                             segment_valid=np.zeros(0, bool), segment_direction=np.zeros(0, int), image_size=(640, 480))
+    L = np.zeros((8, 6))
+    L[0::2, 0] = 100.0
+    J = L @ kin.tool_jacobian(q0)
+    sv = np.linalg.svd(J, compute_uv=False)[:6]
+    jac = JacobianEstimate(J=J, row_valid=np.ones(8, bool), initialized=True, singular_values=sv,
+                           condition_number=float(sv[0] / max(sv[-1], 1e-12)), updates=0, space="tool",
+                           method="model")
+    config = SupervisorConfig(calibration_axes=((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)), calibration_angle_deg=25.0,
+                              noisy_calibration_angle_deg=40.0, keep_in_view_px=15.0)
+    logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
+    inputs = SupervisorInputs(t=1.0, features=features, desired=features, q=q0, v=np.zeros(6), jacobian=jac,
+                              error_rms_px=10.0)
+
+    def first_rotation_deg(probe_scale: float) -> tuple[float, str]:
+        state = SupervisorState(phase=Phase.CALIBRATE, history=(("calibrate", 0.0),), step="next", q_start=q0,
+                                y_start=features, last_seen=marks.copy(), probe_scale=probe_scale)
+        new = logic.step(state, inputs)
+        assert new.step == "rotate", new.reason
+        achieved = twist_between(kin.tool_pose(q0), RigidTransform(new.motion.X_target))
+        return float(np.degrees(np.linalg.norm(achieved[:3]))), new.events[-1]
+
+    clean, said = first_rotation_deg(1.0)
+    assert clean == pytest.approx(25.0, abs=0.1) and "aimed" not in said and "repeated" not in said
+    noisy, said = first_rotation_deg(4.0)
+    assert noisy == pytest.approx(40.0, abs=0.1) and "40 deg: the probe was repeated" in said
+    with pytest.raises(ValueError, match="noisy_calibration_angle_deg"):
+        SupervisorConfig(min_calibration_angle_deg=8.0, noisy_calibration_angle_deg=5.0)
 
 
 def _calibration_step(config, q0, L_columns: dict[int, float], marks: np.ndarray, model=None):
@@ -1026,7 +1064,7 @@ def test_with_no_safe_rotation_the_camera_model_gives_the_hand_eye_term(world) -
     q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
     blocked = {0: 20000.0, 1: 17000.0, 2: 23000.0}  # no candidate axis cancels them
     _, tried = _calibration_step(config, q0, blocked, marks)
-    assert tried.step == "rotate" and "smaller than the configured" in tried.events[-1]
+    assert tried.step == "rotate" and "smaller than the 25 deg aimed for" in tried.events[-1]
     _, skipped = _calibration_step(config, q0, blocked, marks, model=_true_camera_model(world))
     assert any("skipped: no tool axis turns 8 deg" in e for e in skipped.events), skipped.events
     assert skipped.step != "rotate"
