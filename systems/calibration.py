@@ -1,5 +1,9 @@
 """CALIBRATE (IBUVS-R): the pure tool rotations for the hand-eye term of eq. 20, and that term.
 
+IBUVS-C makes the same rotations when its probe was repeated (noisy features,
+``SupervisorConfig.noisy_model_rotations``): not for a hand-eye term, which it does not
+need, but as samples for the camera model that gives its Jacobian; it then plans.
+
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
 ``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_returned``, ``_probe_again`` and ``period_s``).
 For each configured tool axis the largest rotation up to ``calibration_angle_deg`` (``noisy_calibration_angle_deg``
@@ -167,6 +171,13 @@ class CalibrationPhase:
             if state.index >= len(axes):
                 return self._finish_calibration(state, inp)
             axis, angle, instead = self._calibration_axis(state, inp)
+            if abs(angle) < np.radians(cfg.min_calibration_angle_deg) - 1e-9 and self.method != "ibuvs-r":
+                # IBUVS-C's rotations are only extra samples for its model: it plans without them.
+                state = self._event(
+                    state, t, f"calibration rotation {state.index} skipped: no tool axis turns "
+                              f"{cfg.min_calibration_angle_deg:g} deg keeping every feature in view and every joint "
+                              f"inside its limits")
+                return self._finish_calibration(state, inp)
             if (abs(angle) < np.radians(cfg.min_calibration_angle_deg) - 1e-9 and cfg.hand_eye_source != "homography"
                     and getattr(inp.jacobian, "model", None) is not None):
                 # No rotation is safe here; the camera model (fitted to the probe and the
@@ -238,6 +249,11 @@ class CalibrationPhase:
             X0 = self.kinematics.tool_pose(state.q_start)
             achieved = twist_between(X0, self.kinematics.tool_pose(inp.q))
             angle_deg = float(np.degrees(np.linalg.norm(achieved[:3])))
+            if self.method != "ibuvs-r":
+                # IBUVS-C's rotations (noisy features) are data for its camera model only.
+                state = replace(state, calibration_angles_deg=state.calibration_angles_deg + (angle_deg,),
+                                step="return", step_started=t, motion=joint_move(inp.q, state.q_start, t, cfg))
+                return self._event(state, t, f"calibration rotation {state.index} done: {angle_deg:.2f} deg")
             if angle_deg < cfg.min_calibration_angle_deg - 0.05:
                 if cfg.hand_eye_source != "homography" and getattr(inp.jacobian, "model", None) is not None:
                     state = self._event(
@@ -266,6 +282,10 @@ class CalibrationPhase:
 
     def _finish_calibration(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t
+        if self.method != "ibuvs-r":  # IBUVS-C needs no hand-eye term: its rotations fed the camera model
+            state = self._event(state, t, f"calibration rotations done ({len(state.calibration_angles_deg)}): "
+                                          f"samples for the camera model under noise (IBUVS-C needs no hand-eye term)")
+            return self._enter(state, Phase.PLAN, t, motion=Motion())
         est0 = estimate_homographies(inp.features, inp.desired)
         if not est0.quality.ok:
             return self._fail(state, t, f"after calibration: {est0.quality.reason}")

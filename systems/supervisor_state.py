@@ -63,6 +63,14 @@ class SupervisorConfig:
             largest distance from its line fell from 15.4 to 8.3 mm (median) and
             its path from 1.038 / 1.092 to 1.026 / 1.073 x the line (median / max).
             Clean features keep ``calibration_angle_deg`` (and its time).
+        noisy_model_rotations: IBUVS-C makes the calibration rotations too (at
+            ``noisy_calibration_angle_deg``) after a repeated probe, as samples for the
+            camera model behind its Jacobian (it needs no hand-eye term); without them
+            that model has the probe alone. On Case I / II at 0.5 px (8 noise seeds
+            each, ideal camera, dynamic arm) the camera's largest distance from its
+            line fell from 18.8 to 12.2 mm (median) and its path from 1.035 / 1.073 to
+            1.030 / 1.053 x the line (median / max); rendered Case I IBUVS-C at 0.5 px
+            had been 1.057-1.066 on three seeds. False: IBUVS-C never calibrates.
         min_calibration_angle_deg: smaller achievable rotations fail the task.
         calibration_rate_deg_per_s: rotation speed cap during calibration.
         keep_in_view_px: calibration rotations keep every feature this far
@@ -180,6 +188,7 @@ class SupervisorConfig:
     calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     calibration_angle_deg: float = 25.0
     noisy_calibration_angle_deg: float = 40.0
+    noisy_model_rotations: bool = True
     min_calibration_angle_deg: float = 8.0
     calibration_rate_deg_per_s: float = 30.0
     keep_in_view_px: float = 15.0
@@ -240,6 +249,7 @@ class SupervisorConfig:
              "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
         need(self.min_calibration_angle_deg <= self.noisy_calibration_angle_deg < 90, "noisy_calibration_angle_deg",
              "need min_calibration_angle_deg <= noisy_calibration_angle_deg < 90")
+        need(isinstance(self.noisy_model_rotations, bool), "noisy_model_rotations", "must be true or false")
         need(self.calibration_rate_deg_per_s > 0 and math.isfinite(self.calibration_rate_deg_per_s),
              "calibration_rate_deg_per_s", "must be positive and finite")
         need(self.rest_joint_tol_rad <= self.return_tol_rad < 0.1, "return_tol_rad",
@@ -377,7 +387,7 @@ class SupervisorStatus:
             "settle", "refine", "done" or "failed".
         failure: why the task stopped (None unless ``phase`` is "failed").
         history: (phase name, start time in s) of every phase entered, in order.
-        calibration_angles_deg: the IBUVS-R calibration rotations achieved.
+        calibration_angles_deg: the calibration rotations achieved (IBUVS-R; IBUVS-C under noise).
         hand_eye_rank: rank of the hand-eye solution (0 before / otherwise).
         plan_requests: plans (and re-plans) requested so far.
         events: time-stamped lines of what happened ("12.30s ...").

@@ -1221,3 +1221,36 @@ def test_rows_that_j_does_not_explain_are_found_and_noisy_rows_are_not() -> None
         assert found[17] and found.sum() == 1, (draw, noise, np.flatnonzero(found))
     # Rows not used are never reported.
     assert not unexplained_rows(row_noise(Q, Y, wrong), kinds, rows & (np.arange(len(kinds)) != 17)).any()
+
+
+def test_ibuvs_c_makes_the_calibration_rotations_only_after_a_repeated_probe() -> None:
+    """Noisy features (the probe was repeated): IBUVS-C's camera model gets the calibration
+    rotations as samples, then it plans with no hand-eye term; clean features plan at once,
+    and so does ``noisy_model_rotations=False``."""
+    kin = RobotKinematics()
+    q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
+    marks = np.array([[200.0, 100.0], [240.0, 200.0], [280.0, 300.0], [300.0, 380.0]])
+    features = ImageFeatures(points=marks, point_valid=np.ones(4, bool), segments=np.zeros((0, 2, 2)),
+                             segment_valid=np.zeros(0, bool), segment_direction=np.zeros(0, int), image_size=(640, 480))
+    inputs = SupervisorInputs(t=3.0, features=features, desired=features, q=q0, v=np.zeros(6),
+                              jacobian=JacobianEstimate.uninitialized(4, 6), error_rms_px=10.0)
+
+    def after_probe(probe_scale: float, config: SupervisorConfig = SupervisorConfig()) -> SupervisorState:
+        logic = SupervisorLogic("ibuvs-c", kin, config, 0.05)
+        state = SupervisorState(phase=Phase.PROBE, history=(("probe", 0.0),), step="return", q_start=q0,
+                                y_start=features, last_seen=marks.copy(), probe_scale=probe_scale,
+                                motion=Motion(kind="joint", q_ref=q0))
+        return logic.step(state, inputs)
+
+    assert after_probe(1.0).phase is Phase.PLAN
+    assert after_probe(4.0).phase is Phase.CALIBRATE
+    assert after_probe(4.0, SupervisorConfig(noisy_model_rotations=False)).phase is Phase.PLAN
+    # Its rotations done, IBUVS-C plans: no homographies, no hand-eye term.
+    logic = SupervisorLogic("ibuvs-c", kin, SupervisorConfig(), 0.05)
+    done = SupervisorState(phase=Phase.CALIBRATE, history=(("calibrate", 0.0),), step="next", index=2, q_start=q0,
+                           y_start=features, last_seen=marks.copy(), probe_scale=4.0, calibration_angles_deg=(40.0, 40.0))
+    planned = logic.step(done, inputs)
+    assert planned.phase is Phase.PLAN and planned.hand_eye_source == "" and planned.hand_eye_term is None
+    assert "IBUVS-C needs no hand-eye term" in planned.events[-1]
+    with pytest.raises(ValueError, match="noisy_model_rotations"):
+        SupervisorConfig(noisy_model_rotations=1)
