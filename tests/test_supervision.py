@@ -873,6 +873,18 @@ def test_settle_test_does_not_ask_noisy_features_for_what_averaging_cannot_give(
     assert not any(settle_test(_window(rng, bias_px=0.7, sigma=0.5), tol, 2e-3)[0] for _ in range(200))
 
 
+def _u_per_x_rotation_jacobian(kin: RobotKinematics, q0: np.ndarray, num_points: int) -> JacobianEstimate:
+    """A model J = L J_F whose L moves the u of every one of ``num_points`` servo points by
+    +100 px per rad about the tool's x axis (and nothing else)."""
+    L = np.zeros((2 * num_points, 6))
+    L[0::2, 0] = 100.0
+    J = L @ kin.tool_jacobian(q0)
+    sv = np.linalg.svd(J, compute_uv=False)[:6]
+    return JacobianEstimate(J=J, row_valid=np.ones(2 * num_points, bool), initialized=True, singular_values=sv,
+                            condition_number=float(sv[0] / max(sv[-1], 1e-12)), updates=0, space="tool",
+                            method="model")
+
+
 def test_calibration_rotations_keep_the_rig_edges_in_view_too() -> None:
     # Rotating about the tool's x axis moves every point +100 px/rad in u (J = L J_F, L known).
     # Marks alone allow the full +25 deg; a rig edge near the right border allows only ~2.9 deg
@@ -884,13 +896,7 @@ def test_calibration_rotations_keep_the_rig_edges_in_view_too() -> None:
     edges = np.array([[[540.0, 240.0], [620.0, 240.0]]])  # midpoint u = 580, half length 40 px
     features = ImageFeatures(points=marks, point_valid=np.ones(4, bool), segments=edges, segment_valid=np.ones(1, bool),
                         segment_direction=np.zeros(1, int), image_size=(640, 480))
-    L = np.zeros((10, 6))
-    L[0::2, 0] = 100.0  # u of every servo point (4 marks + 1 edge midpoint), per rad about x
-    J = L @ kin.tool_jacobian(q0)
-    sv = np.linalg.svd(J, compute_uv=False)[:6]
-    jac = JacobianEstimate(J=J, row_valid=np.ones(10, bool), initialized=True, singular_values=sv,
-                           condition_number=float(sv[0] / max(sv[-1], 1e-12)), updates=0, space="tool",
-                           method="model")
+    jac = _u_per_x_rotation_jacobian(kin, q0, 5)  # 4 marks + 1 edge midpoint
     config = SupervisorConfig(calibration_axes=((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)), calibration_angle_deg=25.0,
                               keep_in_view_px=15.0)
     logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
@@ -915,13 +921,7 @@ def test_after_a_repeated_probe_the_calibration_rotations_aim_further() -> None:
     marks = np.array([[200.0, 100.0], [240.0, 200.0], [280.0, 300.0], [300.0, 380.0]])
     features = ImageFeatures(points=marks, point_valid=np.ones(4, bool), segments=np.zeros((0, 2, 2)),
                              segment_valid=np.zeros(0, bool), segment_direction=np.zeros(0, int), image_size=(640, 480))
-    L = np.zeros((8, 6))
-    L[0::2, 0] = 100.0
-    J = L @ kin.tool_jacobian(q0)
-    sv = np.linalg.svd(J, compute_uv=False)[:6]
-    jac = JacobianEstimate(J=J, row_valid=np.ones(8, bool), initialized=True, singular_values=sv,
-                           condition_number=float(sv[0] / max(sv[-1], 1e-12)), updates=0, space="tool",
-                           method="model")
+    jac = _u_per_x_rotation_jacobian(kin, q0, 4)
     config = SupervisorConfig(calibration_axes=((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)), calibration_angle_deg=25.0,
                               noisy_calibration_angle_deg=40.0, keep_in_view_px=15.0)
     logic = SupervisorLogic("ibuvs-r", kin, config, 0.05)
