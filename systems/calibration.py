@@ -1,4 +1,4 @@
-"""CALIBRATE (IBUVS-R): the pure tool rotations for the hand-eye term of eq. 20, and that term.
+"""CALIBRATE (IBUVS-R; IBUVS-C under noise): the pure tool rotations for the hand-eye term of eq. 20, and that term.
 
 IBUVS-C makes the same rotations when its probe was repeated (noisy features,
 ``SupervisorConfig.noisy_model_rotations``): not for a hand-eye term, which it does not

@@ -162,7 +162,8 @@ class UncalibratedServo(Diagram):
 
     The task: TEACH checks the taught image; PROBE moves each joint a little and
     back (the image Jacobian's first estimate); CALIBRATE (IBUVS-R) turns the tool
-    about two axes for the hand-eye term of eq. 20; PLAN holds still, estimates H
+    about two axes for the hand-eye term of eq. 20 (40 deg instead of 25 under detector
+    noise, and IBUVS-C then turns too, for its camera model's sake); PLAN holds still, estimates H
     and H_inf against the taught image and freezes the image trajectory of the
     shortest motion of the camera (IBUVS-C) or the tool (IBUVS-R), timed so that
     no feature moves faster than 90 px/s when the JacobianEstimator's camera model
