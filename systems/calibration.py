@@ -105,7 +105,13 @@ class CalibrationPhase:
         probe was repeated (the features are noisy, or the model could not be fitted to the
         first probe), else ``calibration_angle_deg``."""
         cfg = self.config
-        return cfg.noisy_calibration_angle_deg if state.probe_scale != 1.0 else cfg.calibration_angle_deg
+        return cfg.noisy_calibration_angle_deg if state.probe_repeated else cfg.calibration_angle_deg
+
+    @property
+    def _hand_eye_needed(self) -> bool:
+        """IBUVS-R's rotations give its hand-eye term; IBUVS-C's (under noise) are only samples
+        for its camera model: no homographies, no term, and a rotation it cannot make is skipped."""
+        return self.method == "ibuvs-r"
 
     def _view_floor(self, state: SupervisorState) -> float:
         """How close to the border a feature may come while rotating: ``keep_in_view_px``,
@@ -171,8 +177,7 @@ class CalibrationPhase:
             if state.index >= len(axes):
                 return self._finish_calibration(state, inp)
             axis, angle, instead = self._calibration_axis(state, inp)
-            if abs(angle) < np.radians(cfg.min_calibration_angle_deg) - 1e-9 and self.method != "ibuvs-r":
-                # IBUVS-C's rotations are only extra samples for its model: it plans without them.
+            if abs(angle) < np.radians(cfg.min_calibration_angle_deg) - 1e-9 and not self._hand_eye_needed:
                 state = self._event(
                     state, t, f"calibration rotation {state.index} skipped: no tool axis turns "
                               f"{cfg.min_calibration_angle_deg:g} deg keeping every feature in view and every joint "
@@ -193,11 +198,13 @@ class CalibrationPhase:
             X_target = self.kinematics.rotate_tool(state.q_start, axis, angle)
             motion = tool_move(inp.q, X_target, t, np.radians(cfg.calibration_rate_deg_per_s), self.kinematics, cfg)
             aimed = self._aimed_angle_deg(state)
-            noisy = " after the repeated probe" if aimed != cfg.calibration_angle_deg else ""
-            smaller = (f" (smaller than the {aimed:g} deg aimed for{noisy}: a larger one would take "
-                       f"a mark or a rig edge out of view or a joint past its limit)"
-                       if np.degrees(abs(angle)) < aimed - 1e-6 else
-                       (f" ({aimed:g} deg: the probe was repeated)" if noisy else ""))
+            after = " after the repeated probe" if state.probe_repeated else ""
+            smaller = ""
+            if np.degrees(abs(angle)) < aimed - 1e-6:
+                smaller = (f" (smaller than the {aimed:g} deg aimed for{after}: a larger one would take "
+                           f"a mark or a rig edge out of view or a joint past its limit)")
+            elif after:
+                smaller = f" ({aimed:g} deg: the probe was repeated)"
             state = self._event(state, t, f"calibration rotation {state.index}: {np.degrees(angle):+.1f} deg about "
                                           f"tool axis {np.round(axis, 3).tolist()}{instead}{smaller}")
             return replace(state, step="rotate", step_started=t, motion=motion,
@@ -249,25 +256,23 @@ class CalibrationPhase:
             X0 = self.kinematics.tool_pose(state.q_start)
             achieved = twist_between(X0, self.kinematics.tool_pose(inp.q))
             angle_deg = float(np.degrees(np.linalg.norm(achieved[:3])))
-            if self.method != "ibuvs-r":
-                # IBUVS-C's rotations (noisy features) are data for its camera model only.
-                state = replace(state, calibration_angles_deg=state.calibration_angles_deg + (angle_deg,),
-                                step="return", step_started=t, motion=joint_move(inp.q, state.q_start, t, cfg))
-                return self._event(state, t, f"calibration rotation {state.index} done: {angle_deg:.2f} deg")
-            if angle_deg < cfg.min_calibration_angle_deg - 0.05:
-                if cfg.hand_eye_source != "homography" and getattr(inp.jacobian, "model", None) is not None:
-                    state = self._event(
-                        state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
-                                  f"(< {cfg.min_calibration_angle_deg:g}); the hand-eye term comes from the camera model")
-                    return self._finish_calibration(state, inp)
-                return self._fail(state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
-                                            f"(< {cfg.min_calibration_angle_deg:g}) with the features in view")
-            est = estimate_homographies(inp.features, state.y_start)
-            if not est.quality.ok:
-                return self._fail(state, t, f"calibration rotation {state.index}: {est.quality.reason}")
+            rotations = state.rotations
+            if self._hand_eye_needed:
+                if angle_deg < cfg.min_calibration_angle_deg - 0.05:
+                    if cfg.hand_eye_source != "homography" and getattr(inp.jacobian, "model", None) is not None:
+                        state = self._event(
+                            state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
+                                      f"(< {cfg.min_calibration_angle_deg:g}); the hand-eye term comes from the camera model")
+                        return self._finish_calibration(state, inp)
+                    return self._fail(state, t, f"calibration rotation {state.index} reached only {angle_deg:.1f} deg "
+                                                f"(< {cfg.min_calibration_angle_deg:g}) with the features in view")
+                est = estimate_homographies(inp.features, state.y_start)
+                if not est.quality.ok:
+                    return self._fail(state, t, f"calibration rotation {state.index}: {est.quality.reason}")
+                rotations = rotations + ((np.array(est.H), np.array(est.H_inf)),)
             state = replace(
                 state,
-                rotations=state.rotations + ((np.array(est.H), np.array(est.H_inf)),),
+                rotations=rotations,
                 calibration_angles_deg=state.calibration_angles_deg + (angle_deg,),
                 step="return",
                 step_started=t,
@@ -282,7 +287,7 @@ class CalibrationPhase:
 
     def _finish_calibration(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         t = inp.t
-        if self.method != "ibuvs-r":  # IBUVS-C needs no hand-eye term: its rotations fed the camera model
+        if not self._hand_eye_needed:
             state = self._event(state, t, f"calibration rotations done ({len(state.calibration_angles_deg)}): "
                                           f"samples for the camera model under noise (IBUVS-C needs no hand-eye term)")
             return self._enter(state, Phase.PLAN, t, motion=Motion())

@@ -416,7 +416,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         # A repeated (larger) probe stretches its legs to keep the Supervisor's speed cap
         # (the sin^2 out-and-back peaks at pi a / leg); the first one keeps probe_leg_s.
         leg = self.config.probe_leg_s
-        if state.probe_scale != 1.0:
+        if state.probe_repeated:
             leg = max(leg, math.pi * abs(amplitude) / self.config.max_motion_speed_rad_s)
         motion = Motion(
             kind="probe", q_ref=state.q_start, joint=joint, t0=t, duration=leg, amplitude=amplitude,
@@ -432,7 +432,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         leave a random start crawling from re-plan to re-plan until the time limit); None
         otherwise."""
         cfg = self.config
-        if state.probe_scale != 1.0 or cfg.probe_noise_px <= 0:
+        if state.probe_repeated or cfg.probe_noise_px <= 0:
             return None
         jacobian = inp.jacobian
         rms = float(getattr(jacobian, "model_rms_px", math.nan))
@@ -479,7 +479,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if self.method == "ibuvs-r":
             return self._enter(state, Phase.CALIBRATE, t, step="wait_jacobian", index=0, motion=Motion())
         if self.method == "ibuvs-c":
-            if state.probe_scale != 1.0 and self.config.noisy_model_rotations:
+            if state.probe_repeated and self.config.noisy_model_rotations:
                 # The probe was repeated (noisy features): IBUVS-C's camera model gets the
                 # calibration rotations too (see SupervisorConfig.noisy_model_rotations).
                 return self._enter(state, Phase.CALIBRATE, t, step="wait_jacobian", index=0, motion=Motion())

@@ -358,6 +358,12 @@ class SupervisorState(Immutable):
     refusal_said: int = 0  # the last plan request whose refusal was said
 
     @property
+    def probe_repeated(self) -> bool:
+        """Whether the probe was repeated (its camera model found the features noisy, or could
+        not be fitted): what the calibration's noisy settings key on."""
+        return self.probe_scale != 1.0
+
+    @property
     def refine_averaged(self) -> int:
         """REFINE cycles averaged so far (their error was noise), 0: none."""
         return len(self.refine_goals)
