@@ -337,6 +337,7 @@ def run_servo_task(
             plan=plan.kind or None,  # "shortest" | "visibility" (the detour that keeps the features in view)
             plan_retreat=plan.retreat if plan.kind else None,
             plan_rotation_lag=plan.rotation_lag if plan.kind else None,
+            plan_turn_deg=plan.turn_deg if plan.kind else None,
             plan_margin_px=_finite(plan.view_margin_px),
             plan_shortest_margin_px=_finite(plan.shortest_margin_px),
             # The last plan's image speed bound and the feature noise measured when it was made.

@@ -44,7 +44,7 @@ METRIC_COLUMNS = (
     "final_translation_error_m", "final_rotation_error_deg", "ee_path_length_m", "straight_line_m",
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
     "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "plan", "plan_retreat",
-    "plan_rotation_lag", "plan_margin_px", "plan_shortest_margin_px",
+    "plan_rotation_lag", "plan_turn_deg", "plan_margin_px", "plan_shortest_margin_px",
     "plan_image_speed_px_per_s", "plan_feature_noise_px", "faults_acted", "max_joint_speed_ratio",
     "max_command_speed_ratio", "min_margin_px", "sim_time_s", "wall_time_s",
     "build_time_s", "worker", "after_run_error",

@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 from uvs.systems.immutable import Immutable
 
 from .features import ImageFeatures, servo_features
-from .vision_geometry import estimate_homography
+from .vision_geometry import estimate_homography, skew
 
 __all__ = [
     "CameraModel",
@@ -52,21 +52,11 @@ def intrinsic_matrix(intrinsics: np.ndarray) -> np.ndarray:
     return np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """[v]x for (..., 3) vectors."""
-    v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
 def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
     """J_r(phi): exp([phi + dphi]x) = exp([phi]x) exp([J_r(phi) dphi]x) to first order."""
     phi = np.asarray(phi, dtype=float)
     theta = float(np.linalg.norm(phi))
-    W = _skew(phi)
+    W = skew(phi)
     if theta < 1e-6:
         return np.eye(3) - 0.5 * W + W @ W / 6.0
     return np.eye(3) - (1.0 - math.cos(theta)) / theta**2 * W + (theta - math.sin(theta)) / theta**3 * (W @ W)
@@ -77,7 +67,7 @@ def _so3_exp(phi: np.ndarray) -> np.ndarray:
     cheaper than scipy's Rotation for one vector, which the fit's every step needs)."""
     phi = np.asarray(phi, dtype=float)
     theta = math.sqrt(float(phi @ phi))
-    W = _skew(phi)
+    W = skew(phi)
     if theta < 1e-8:
         return np.eye(3) + W + 0.5 * (W @ W)
     return np.eye(3) + (math.sin(theta) / theta) * W + ((1.0 - math.cos(theta)) / theta**2) * (W @ W)
@@ -141,7 +131,7 @@ def point_tool_jacobian(
     # the model's J is evaluated at every control tick.
     with np.errstate(divide="ignore", invalid="ignore"):
         L_v = (B.reshape(2 * N, 3) @ R_CF) / -np.repeat(z, 2)[:, None]
-    L_w = _cross_rows(B, ray[:, None, :]).reshape(2 * N, 3) @ R_CF - L_v @ _skew(p_FC)
+    L_w = _cross_rows(B, ray[:, None, :]).reshape(2 * N, 3) @ R_CF - L_v @ skew(p_FC)
     L = np.concatenate([L_w, L_v], axis=1)
     bad = ~((z > 0) & np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1]))
     L[np.repeat(bad, 2)] = np.nan
@@ -300,9 +290,9 @@ def _rotation_field_fit(
     B[:, 0, 0], B[:, 0, 1], B[:, 0, 2] = fx, s, cx - uv[:, 0]
     B[:, 1, 1], B[:, 1, 2] = fy, cy - uv[:, 1]
     ray = np.linalg.solve(intrinsic_matrix(intrinsics), np.column_stack([uv, np.ones(N)]).T).T
-    G = B @ _skew(ray)  # (N, 2, 3): pixel rates of a pure camera rotation
+    G = B @ skew(ray)  # (N, 2, 3): pixel rates of a pure camera rotation
     # Unknowns x = [vec(M) row-major (9), p_FC (3)]; L_w[:, :, j] = G M[:, j] - (L_v [p]x)[:, :, j].
-    E = [_skew(e) for e in np.eye(3)]  # [p]x = sum_k p_k E_k
+    E = [skew(e) for e in np.eye(3)]  # [p]x = sum_k p_k E_k
     rows, rhs = [], []
     for j in range(3):
         A = np.zeros((N, 2, 12))
@@ -321,7 +311,7 @@ def _rotation_field_fit(
     p, *_ = np.linalg.lstsq(A[:, 9:], b2, rcond=None)
     BR = B @ R
     rho = -np.einsum("nij,nij->n", L_v, BR) / np.maximum(np.einsum("nij,nij->n", BR, BR), 1e-300)
-    model = np.concatenate([G @ R - L_v @ _skew(p), -rho[:, None, None] * BR], axis=2)
+    model = np.concatenate([G @ R - L_v @ skew(p), -rho[:, None, None] * BR], axis=2)
     res = float(np.linalg.norm(model - L) / max(np.linalg.norm(L), 1e-300))
     return res, R, p, rho
 

@@ -458,6 +458,7 @@ class JacobianEstimator(LeafSystem):
         output_ports:
         - jacobian
         - model_rms_px
+        - model_intrinsics
 
     Inputs: ``features`` (ImageFeatures; y = points.reshape(-1), a point's two
     rows valid iff point_valid), ``joint_state`` ([q, v], 2n) and ``phase``
@@ -523,7 +524,9 @@ class JacobianEstimator(LeafSystem):
     RMS of each point's 2-D error, px: ~1.2 x the detector's noise per
     coordinate), NaN before the first good fit, after a refused one and with a
     method other than "model"; from the state alone (a planner may read it,
-    e.g. TrajectoryGenerator's ``feature_noise_px``).
+    e.g. TrajectoryGenerator's ``feature_noise_px``). Output ``model_intrinsics``
+    (5): that fit's (fx, fy, cx, cy, skew), NaN likewise (e.g. for
+    TrajectoryGenerator's ``camera_intrinsics``).
 
     The estimate lives in the Context (an immutable dataclass replaced at each
     update), so two contexts are independent.
@@ -586,6 +589,10 @@ class JacobianEstimator(LeafSystem):
         )
         self.DeclareVectorOutputPort(
             "model_rms_px", 1, self._calc_model_rms, prerequisites_of_calc={self.abstract_state_ticket(self._state_index)}
+        )
+        self.DeclareVectorOutputPort(
+            "model_intrinsics", 5, self._calc_model_intrinsics,
+            prerequisites_of_calc={self.abstract_state_ticket(self._state_index)},
         )
 
     @property
@@ -852,6 +859,11 @@ class JacobianEstimator(LeafSystem):
     def _calc_model_rms(self, context, output) -> None:
         ms = self._get_state(context).model
         output.SetAtIndex(0, float(ms.rms_px) if ms is not None and ms.ok else math.nan)
+
+    def _calc_model_intrinsics(self, context, output) -> None:
+        ms = self._get_state(context).model
+        ok = ms is not None and ms.ok and ms.model is not None
+        output.SetFromVector(np.asarray(ms.model.intrinsics, dtype=float) if ok else np.full(5, math.nan))
 
     def _calc_jacobian(self, context, output) -> None:
         st = self._get_state(context)

@@ -509,6 +509,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
                 kind = getattr(status, "kind", "")
                 if kind:
                     detail = (f"visibility (rotation lag {getattr(status, 'rotation_lag', 0.0):+.2f}, "
+                              f"turn {getattr(status, 'turn_deg', 0.0):.1f} deg off the geodesic, "
                               f"retreat {status.retreat:.2f} of the depth; predicted margin "
                               f"{status.view_margin_px:.0f} px, the shortest path's {status.shortest_margin_px:.0f} px)"
                               if kind == "visibility" else f"shortest (predicted margin {status.view_margin_px:.0f} px)")

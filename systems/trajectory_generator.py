@@ -24,6 +24,7 @@ from .vision_geometry import (
     ImageTrajectoryPlan,
     VISIBILITY_LAGS,
     VISIBILITY_RETREATS,
+    VISIBILITY_TURNS_DEG,
     make_visible_trajectory_plan,
     refined_grid_max,
 )
@@ -253,6 +254,8 @@ class PlanStatus:
         rotation_lag: the visibility plan's timing of the rotation against the
             translation along the same line and geodesic (0: in step; > 0 the
             rotation lags, < 0 the translation; ``plan_timing``).
+        turn_deg: the visibility plan's turn off the geodesic, its peak angle in
+            deg (0: along the geodesic; ``make_trajectory_plan``'s ``turn``).
         view_margin_px: the current plan's predicted smallest distance of a
             point from the border (NaN before).
         shortest_margin_px: the shortest path's (negative: it left the view).
@@ -277,6 +280,7 @@ class PlanStatus:
     kind: str = ""
     retreat: float = 0.0
     rotation_lag: float = 0.0
+    turn_deg: float = 0.0
     view_margin_px: float = math.nan
     shortest_margin_px: float = math.nan
     image_speed_px_per_s: float = math.nan
@@ -323,6 +327,7 @@ class TrajectoryGenerator(LeafSystem):
         - plan_request
         - current_features (num_off_plane > 0)
         - feature_noise_px (optional)
+        - camera_intrinsics (optional)
         output_ports:
         - reference_features
         - reference_velocity
@@ -335,7 +340,11 @@ class TrajectoryGenerator(LeafSystem):
     ``plan_request`` (vector of size 1) and ``feature_noise_px`` (vector of size
     1, optional): the features' measured noise in px RMS, which picks the image
     speed bound of each new plan (``image_speed_bound``: the clean bound at or
-    below ``config.noisy_above_px``, the noisy one above it, unconnected or NaN).
+    below ``config.noisy_above_px``, the noisy one above it, unconnected or NaN),
+    ``camera_intrinsics`` (vector of size 5, optional): an estimate of (fx, fy, cx,
+    cy, skew), e.g. the JacobianEstimator's ``model_intrinsics``, used only to draw a
+    visibility plan's turn off the geodesic (unconnected or NaN: the principal point at
+    the image centre and fx = fy = (width + height) / 4; see ``make_visible_trajectory_plan``).
 
     Planning: every ``period_s`` (and at initialization) an
     unrestricted update reads ``plan_request``; when its value *increases*
@@ -413,6 +422,7 @@ class TrajectoryGenerator(LeafSystem):
         self._current = TypedInputPort(self, "current_features", empty_features(0))
         self._request = self.DeclareVectorInputPort("plan_request", 1)
         self._noise = self.DeclareVectorInputPort("feature_noise_px", 1)
+        self._intrinsics = self.DeclareVectorInputPort("camera_intrinsics", 5)
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(_GeneratorState()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
         if not (period_s > 0 and math.isfinite(period_s)):
@@ -458,6 +468,15 @@ class TrajectoryGenerator(LeafSystem):
         if not self._noise.HasValue(context):
             return math.nan
         return float(self._noise.Eval(context)[0])
+
+    def _intrinsics_guess(self, context) -> np.ndarray | None:
+        """K from the ``camera_intrinsics`` input, None when unconnected or not finite."""
+        if not self._intrinsics.HasValue(context):
+            return None
+        fx, fy, cx, cy, skew = (float(v) for v in self._intrinsics.Eval(context))
+        if not all(math.isfinite(v) for v in (fx, fy, cx, cy, skew)) or fx <= 0 or fy <= 0:
+            return None
+        return np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     def _desired_features(self, context) -> ImageFeatures:
         desired = self._desired.Eval(context)
@@ -506,6 +525,8 @@ class TrajectoryGenerator(LeafSystem):
             margin_px=c.keep_in_view_px,
             retreats=() if not c.visibility else VISIBILITY_RETREATS,
             lags=() if not c.visibility else VISIBILITY_LAGS,
+            turns_deg=() if not c.visibility else VISIBILITY_TURNS_DEG,
+            intrinsics_guess=self._intrinsics_guess(context),
             max_rotation_deg=c.max_rotation_deg,
             **off,
         )
@@ -610,6 +631,7 @@ class TrajectoryGenerator(LeafSystem):
             kind=st.kind,
             retreat=st.plan.retreat if has else 0.0,
             rotation_lag=st.plan.rotation_lag if has else 0.0,
+            turn_deg=st.plan.turn_deg if has else 0.0,
             view_margin_px=st.view_margin_px,
             shortest_margin_px=st.shortest_margin_px,
             image_speed_px_per_s=st.image_speed_px_per_s,

@@ -380,6 +380,8 @@ class UncalibratedServo(Diagram):
             builder.Connect(still, generator.GetInputPort("current_features"))
             # The plan's pace follows the noise the camera model's fit measures (NaN: the noisy pace).
             builder.Connect(estimator.GetOutputPort("model_rms_px"), generator.GetInputPort("feature_noise_px"))
+            # A visibility plan's turn off the geodesic is drawn with the model's K.
+            builder.Connect(estimator.GetOutputPort("model_intrinsics"), generator.GetInputPort("camera_intrinsics"))
             builder.Connect(generator.GetOutputPort("plan_status"), supervisor.GetInputPort("plan_status"))
             reference = generator.GetOutputPort("reference_features")
             reference_velocity = generator.GetOutputPort("reference_velocity")

@@ -69,6 +69,7 @@ __all__ = [
     "plan_view_margin",
     "rotation_angle_deg",
     "scale_homography",
+    "skew",
     "solve_hand_eye_term",
     "vanishing_point",
 ]
@@ -786,6 +787,16 @@ def infinite_homography_power(
 # Trajectory plans (eq. 12 and eq. 20).
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x for (..., 3) vectors: the matrix with ``[v]x w = v x w``."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
 def _smooth_window(s: np.ndarray, start: float, end: float) -> tuple[np.ndarray, np.ndarray]:
     """0 before ``start``, 1 after ``end``, 10x^3 - 15x^4 + 6x^5 between (x the fraction
     of the window: zero speed and acceleration at both edges), and its derivative in s."""
@@ -840,6 +851,9 @@ class ImageTrajectoryPlan:
             shortest path; see ``make_trajectory_plan``).
         rotation_lag: how the rotation is timed against the translation (0: in
             step, the paper's; see ``make_trajectory_plan``).
+        turn: the rotation vector (rad, the planned camera's frame) by which the
+            camera turns off its geodesic at mid-path (zeros: along the geodesic; see
+            ``make_trajectory_plan``); ``turn_deg`` is its angle.
     """
 
     frame: str
@@ -857,6 +871,13 @@ class ImageTrajectoryPlan:
     _r: np.ndarray | None = field(default=None, repr=False)  # (3, N) retreat term, sin(pi s) r
     retreat: float = 0.0
     rotation_lag: float = 0.0
+    _turn: tuple[np.ndarray, np.ndarray, float] | None = field(default=None, repr=False)  # (K W K^-1, K W^2 K^-1, |w|)
+    turn: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def turn_deg(self) -> float:
+        """The turn's peak angle off the geodesic, in degrees (0: none)."""
+        return math.degrees(math.sqrt(sum(c * c for c in self.turn)))
 
     @property
     def num_points(self) -> int:
@@ -874,7 +895,7 @@ class ImageTrajectoryPlan:
             dz = e[:, :, None] * (du[:, None, None] * self._Wc[None]
                                   - dv[:, None, None] * pp.log_lambda[None, :, None] * z)
             dq = np.real(np.einsum("ij,sjn->sin", pp.V, dz))
-            return self._with_retreat(s, q, dq)
+            return self._with_retreat(s, *self._turned(s, q, dq))
         q = np.empty((s.size, 3, self.num_points))
         dq = np.empty_like(q)
         for k in range(s.size):
@@ -882,7 +903,28 @@ class ImageTrajectoryPlan:
             bc = self._b + u[k] * self._c
             q[k] = M @ bc - self._xT
             dq[k] = M @ (du[k] * self._c - dv[k] * (pp.L @ bc))
-        return self._with_retreat(s, q, dq)
+        return self._with_retreat(s, *self._turned(s, q, dq))
+
+    def _turn_terms(self, s: np.ndarray) -> tuple[np.ndarray, ...]:
+        """a, b and their derivatives in s, with ``K R_c(s)^T K^-1 = I + a A1 + b A2``
+        (Rodrigues' formula about the turn's fixed axis, ``R_c(s) = exp(sin(pi s) [w]x)``)."""
+        _, _, theta = self._turn
+        phi, dphi = np.sin(np.pi * s), np.pi * np.cos(np.pi * s)
+        c, sn = np.cos(theta * phi), np.sin(theta * phi)
+        return -sn, 1.0 - c, -theta * dphi * c, theta * dphi * sn
+
+    def _turned(self, s: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """q, dq of the plan turned off its geodesic (``make_trajectory_plan``'s ``turn``):
+        ``K R_c^T K^-1 (q + x) - x``."""
+        if self._turn is None:
+            return q, dq
+        A1, A2, _ = self._turn
+        a, b, da, db = (t[:, None, None] for t in self._turn_terms(s))
+        y = q + self._xT[None]
+        A1y, A2y = np.einsum("ij,sjn->sin", A1, y), np.einsum("ij,sjn->sin", A2, y)
+        q2 = q + a * A1y + b * A2y
+        dq2 = dq + a * np.einsum("ij,sjn->sin", A1, dq) + b * np.einsum("ij,sjn->sin", A2, dq) + da * A1y + db * A2y
+        return q2, dq2
 
     def _with_retreat(self, s: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._r is None:
@@ -955,6 +997,10 @@ class ImageTrajectoryPlan:
             e = np.exp(-v * pp.log_lambda)
             z = self._Wb + u * self._Wc
             q = (pp.V @ (e[:, None] * z)).real - self._xT
+            if derivative or self._turn is not None:
+                dq = (pp.V @ (e[:, None] * (du * self._Wc - dv * pp.log_lambda[:, None] * z))).real
+            if self._turn is not None:
+                q, dq = (t[0] for t in self._turned(np.array([s]), q[None], dq[None]))
             if self._r is not None:
                 q = q + math.sin(math.pi * s) * self._r
             with np.errstate(all="ignore"):
@@ -962,7 +1008,6 @@ class ImageTrajectoryPlan:
                 out_p = p.T
                 out_dp = None
                 if derivative:
-                    dq = (pp.V @ (e[:, None] * (du * self._Wc - dv * pp.log_lambda[:, None] * z))).real
                     if self._r is not None:
                         dq = dq + math.pi * math.cos(math.pi * s) * self._r
                     out_dp = ((dq[:2] - p * dq[2]) / q[2]).T
@@ -1016,6 +1061,8 @@ def make_trajectory_plan(
     retreat: float = 0.0,
     principal_guess: ArrayLike | None = None,
     rotation_lag: float = 0.0,
+    turn: ArrayLike | None = None,
+    intrinsics_guess: ArrayLike | None = None,
 ) -> ImageTrajectoryPlan:
     """Freeze an image-space plan: eq. 12 (``x`` None) or eq. 20 (``x`` given).
 
@@ -1056,6 +1103,17 @@ def make_trajectory_plan(
             along its line and v along its geodesic is
             ``P ~ H_inf^-v [((1-u) H + u H_inf) P1 + (u (H_inf - I) - (H_inf^v - I)) x] ``
             (eq. 12 / 20 with the two parameters apart).
+        turn: beyond the paper, for visibility: (3,) a rotation vector (rad) in the
+            planned camera's frame by which the camera turns off its geodesic on the
+            way, as ``R_c(s) = exp(sin(pi s) [turn]x)`` (none at either end), e.g. to
+            look back towards the target; the line is unchanged (for the tool frame,
+            the tool's line: the camera's offset turns with it through ``x``). The
+            image of a frame turned by R_c is ``K R_c^T K^-1`` of the unturned one's,
+            with K taken at ``intrinsics_guess``. With the true K the plan is exactly
+            the image of that motion; with a guess only the turn's image is off (by
+            about the turn's angle times f's error: 4.8 px at most along a 4.9 deg
+            turn with f 17 % and the principal point 14 px off), never the ends.
+        intrinsics_guess: (3, 3) K, required with a turn (e.g. the camera model's).
 
     Raises:
         ValueError: non-finite or degenerate H / H_inf, bad shapes, no points,
@@ -1125,6 +1183,21 @@ def make_trajectory_plan(
             inverse_depth = np.ones(P1.shape[1])
         centre = np.append(_as_float_array(principal_guess, "principal_guess").reshape(2), 1.0)
         r = retreat * np.outer(centre, inverse_depth)
+    turned = None
+    turn_vector = (0.0, 0.0, 0.0)
+    if turn is not None:
+        w = _as_float_array(turn, "turn").reshape(-1)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"turn must be a finite rotation vector of 3 elements, got {w.tolist()}")
+        if np.any(w):
+            if intrinsics_guess is None:
+                raise ValueError("a turn needs intrinsics_guess (a 3x3 K)")
+            Kg = _as_matrix(intrinsics_guess, "intrinsics_guess")
+            theta = float(np.linalg.norm(w))
+            W = skew(w / theta)
+            Kg_inv = np.linalg.inv(Kg)
+            turned = (Kg @ W @ Kg_inv, Kg @ W @ W @ Kg_inv, theta)
+            turn_vector = tuple(float(c) for c in w)
     Wb = Wc = None
     if pp.V is not None:
         Wb = pp.V_inv @ b
@@ -1145,6 +1218,8 @@ def make_trajectory_plan(
         _r=r,
         retreat=float(retreat),
         rotation_lag=float(rotation_lag),
+        _turn=turned,
+        turn=turn_vector,
     )
     for arr in (plan.H, plan.H_inf, plan.p_desired, plan.x, b, c, xT):
         arr.setflags(write=False)
@@ -1164,6 +1239,18 @@ def make_trajectory_plan(
 #: Retreats tried, in order, when the shortest plan leaves the view (fractions of the depth);
 #: the smallest that keeps the margin is then refined by bisection.
 VISIBILITY_RETREATS = (0.01, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0)
+
+#: Turns off the geodesic tried when no retiming keeps the view (``make_trajectory_plan``'s
+#: ``turn``): their peak angles in deg, about each of ``VISIBILITY_TURN_AXES``.
+VISIBILITY_TURNS_DEG = (2.0, 4.0, 7.0, 10.0, 15.0, 20.0, 30.0, 45.0)
+
+#: The axes of those turns, in the planned camera's frame: pan and tilt (x, y and the
+#: diagonals) and roll about the optical axis.
+VISIBILITY_TURN_AXES = tuple(
+    tuple(float(c) for c in a / np.linalg.norm(a))
+    for a in np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0],
+                       [0, 0, 1], [0, 0, -1]], dtype=float)
+)
 
 #: Rotation lags tried first when the shortest plan leaves the view (``plan_timing``):
 #: the same line and geodesic, the rotation held back (> 0) or the translation (< 0).
@@ -1199,6 +1286,8 @@ def make_visible_trajectory_plan(
     margin_px: float,
     retreats: tuple[float, ...] = VISIBILITY_RETREATS,
     lags: tuple[float, ...] = VISIBILITY_LAGS,
+    turns_deg: tuple[float, ...] = VISIBILITY_TURNS_DEG,
+    intrinsics_guess: ArrayLike | None = None,
     **kwargs,
 ) -> VisiblePlan:
     """The shortest plan when it keeps every point ``margin_px`` inside the image,
@@ -1208,7 +1297,16 @@ def make_visible_trajectory_plan(
        ``rotation_lag``: the frame turns later or earlier along its line, which moves
        where the target appears on the way while the path and the rotation stay the
        shortest): the smallest |lag| of ``lags`` that keeps ``margin_px``;
-    2. else a detour: the planned frame backs away along its optical axis on the way
+    2. else the same straight line, with the camera turning off its geodesic on the
+       way to look back towards the target (``make_trajectory_plan``'s ``turn``,
+       beyond the paper; calibrated 2-1/2-D servoing turns off it too, for the same
+       reason): the smallest angle of ``turns_deg`` about any of
+       ``VISIBILITY_TURN_AXES`` (pan, tilt, their diagonals, roll) that keeps the
+       margin, refined by bisection, in step or timed with the lag that came
+       closest, whichever needs the smaller turn. The path stays the straight line;
+       the rotation travelled grows only by the turn's out-and-back, second order
+       when it is across the geodesic's axis;
+    3. else a detour: the planned frame backs away along its optical axis on the way
        (the smallest of ``retreats`` that keeps the margin, refined by bisection;
        ``make_trajectory_plan``'s ``retreat``, the principal point guessed at the
        image centre), in step or timed with the lag that came closest, whichever
@@ -1225,6 +1323,10 @@ def make_visible_trajectory_plan(
         H, H_inf, p_desired, x, kwargs: as for ``make_trajectory_plan``.
         image_size: (width, height) in px.
         margin_px: the distance from the border every planned point keeps.
+        retreats, lags, turns_deg: the candidates of each kind (empty: none tried).
+        intrinsics_guess: (3, 3) K the turns are drawn with (e.g. the camera
+            model's); None: the principal point at the image centre and
+            fx = fy = (width + height) / 4.
     """
     shortest = make_trajectory_plan(H, H_inf, p_desired, x, **kwargs)
     m0 = plan_view_margin(shortest, image_size)
@@ -1235,10 +1337,16 @@ def make_visible_trajectory_plan(
     centre = (image_size[0] / 2.0, image_size[1] / 2.0)
     best = VisiblePlan(shortest, "shortest", m0, m0)
 
-    def attempt(retreat: float, lag: float) -> VisiblePlan | None:
+    if intrinsics_guess is None:
+        f = (image_size[0] + image_size[1]) / 4.0
+        K_guess = np.array([[f, 0.0, centre[0]], [0.0, f, centre[1]], [0.0, 0.0, 1.0]])
+    else:
+        K_guess = _as_matrix(intrinsics_guess, "intrinsics_guess")
+
+    def attempt(retreat: float, lag: float, turn: np.ndarray | None = None) -> VisiblePlan | None:
         try:
             plan = make_trajectory_plan(H, H_inf, p_desired, x, retreat=retreat, principal_guess=centre,
-                                        rotation_lag=lag, **kwargs)
+                                        rotation_lag=lag, turn=turn, intrinsics_guess=K_guess, **kwargs)
         except ValueError:
             return None
         return VisiblePlan(plan, "visibility", plan_view_margin(plan, image_size), m0)
@@ -1251,6 +1359,32 @@ def make_visible_trajectory_plan(
         for p in tried:
             if p.margin_px > best.margin_px:
                 best = p
+
+    def least_turn(lag: float) -> VisiblePlan | None:
+        """The least turn (of ``turns_deg`` about ``VISIBILITY_TURN_AXES``, refined by
+        bisection) that keeps the margin, or None."""
+        low = 0.0
+        for size in turns_deg:
+            tried = [(axis, attempt(0.0, lag, math.radians(size) * np.asarray(axis))) for axis in VISIBILITY_TURN_AXES]
+            keeping = [(axis, p) for axis, p in tried if p is not None and p.margin_px >= margin_px]
+            if keeping:
+                axis, found = max(keeping, key=lambda ap: ap[1].margin_px)
+                high = size
+                for _ in range(5):
+                    mid = (low + high) / 2.0
+                    trial = attempt(0.0, lag, math.radians(mid) * np.asarray(axis))
+                    if trial is not None and trial.margin_px >= margin_px:
+                        high, found = mid, trial
+                    else:
+                        low = mid
+                return found
+            low = size
+        return None
+
+    closest = best.plan.rotation_lag
+    turned = [t for t in (least_turn(lag) for lag in ((0.0,) if closest == 0.0 else (0.0, closest))) if t is not None]
+    if turned:
+        return min(turned, key=lambda t: t.plan.turn_deg)
 
     def least_retreat(lag: float) -> tuple[VisiblePlan | None, VisiblePlan | None]:
         """(the least retreat that keeps the margin or None, the largest-margin plan tried)."""
@@ -1276,7 +1410,6 @@ def make_visible_trajectory_plan(
         return None, widest
 
     # The detour in step, and timed with the lag that came closest: the smaller retreat.
-    closest = best.plan.rotation_lag
     searched = [least_retreat(lag) for lag in ((0.0,) if closest == 0.0 else (0.0, closest))]
     detours = [found for found, _ in searched if found is not None]
     if detours:

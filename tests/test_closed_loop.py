@@ -167,6 +167,33 @@ def test_where_the_shortest_plan_leaves_the_view_a_retimed_one_keeps_the_line_an
     assert margin.min() >= 5.0, margin.min()
 
 
+@pytest.mark.parametrize("method, path_bound", [("ibuvs-r", 1.01), ("ibuvs-c", 1.03)])
+def test_where_no_retiming_keeps_the_view_the_camera_looks_back_and_the_frame_keeps_its_line(
+        method: str, path_bound: float) -> None:
+    """looks_back_at_the_target (domain start 0282, a 136 deg turn): no retiming of the
+    shortest plan keeps the plate marks in view. The camera turns off its geodesic on the way
+    (its turn drawn with the camera model's K) while the planned frame keeps its straight
+    line, and every mark stays in view, measured on the true projections over the run. The
+    planner of the version before backed away along the optical axis instead: camera path
+    3.38x its line (IBUVS-C), tool path 5.02x (IBUVS-R); measured now 1.013 and 1.000, the
+    rotation 1.041 and 1.005x the geodesic."""
+    import ground_truth as gt
+    from uvs.models.target_model import load_target_model
+
+    scenario, result = ideal_run(str(HERE / "scenarios" / "looks_back_at_the_target.yaml"), method)
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    assert r["plan"] == "visibility" and r["plan_retreat"] == 0.0 and r["plan_turn_deg"] > 0
+    frame = "camera" if method == "ibuvs-c" else "ee"
+    assert r[f"{frame}_path_ratio"] <= path_bound and r[f"{frame}_rotation_ratio"] <= 1.06
+    K, size = scenario.camera.intrinsics(), (scenario.camera.width, scenario.camera.height)
+    target, X_WT = load_target_model(scenario.target.model), scenario.X_WT()
+    seg = servo_segment(result.log.phase)
+    uv = np.array([gt.target_features(K, result.log.X_WC[i], X_WT, target, size).points for i in seg])
+    margin = np.minimum(np.minimum(uv[..., 0], size[0] - uv[..., 0]), np.minimum(uv[..., 1], size[1] - uv[..., 1]))
+    assert margin.min() >= 5.0, margin.min()
+
+
 @pytest.mark.slow  # the default source ("auto" -> model) runs in the fast planned-method test
 @pytest.mark.parametrize("source", ["model", "homography"])
 def test_ibuvs_r_hand_eye_term_from_either_source_gives_the_shortest_tool_path(source: str) -> None:

@@ -124,6 +124,7 @@ def test_ports_are_named() -> None:
         "current_features",
         "plan_request",
         "feature_noise_px",
+        "camera_intrinsics",
     ]
     assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] == [
         "reference_features",
@@ -384,3 +385,30 @@ def test_reference_matches_the_pure_plan(truth) -> None:
     T = outputs(system, context)[2].duration
     y, _, status = outputs(system, context, 0.37 * T)
     assert np.allclose(y, plan.evaluate_at(status.s), atol=1e-12)
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_a_visibility_turn_is_drawn_with_the_camera_intrinsics_input(known: bool) -> None:
+    """Where no retiming keeps the margin, the plan turns the camera off its geodesic; its
+    image is drawn with the ``camera_intrinsics`` input (the true K here: the plan is then the
+    image of the turned motion), or, unconnected or NaN, with K guessed from the image size."""
+    case = syn.random_large_rotation_case(np.random.default_rng(150), 150.0)
+    H, H_inf = syn.true_homographies(case.scene, case.X_WC0, case.X_WC1)
+    v1 = syn.view(case.scene, case.X_WC1)
+    K = case.scene.K
+    config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, keep_in_view_px=99.9)
+    system, simulator, context = build(config=config)
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    intrinsics = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]] if known else [np.nan] * 5
+    system.GetInputPort("camera_intrinsics").FixValue(context, intrinsics)
+    simulator.Initialize()
+    want = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=(640, 480), margin_px=99.9,
+                                           intrinsics_guess=K if known else None)
+    other = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=(640, 480), margin_px=99.9,
+                                            intrinsics_guess=None if known else K)
+    T = outputs(system, context)[2].duration
+    y, _, status = outputs(system, context, 0.5 * T)
+    assert status.kind == "visibility" and status.retreat == 0.0 and status.turn_deg > 0
+    assert status.turn_deg == pytest.approx(want.plan.turn_deg)
+    np.testing.assert_allclose(y, want.plan.evaluate_at(status.s), atol=1e-9)
+    assert np.abs(y - other.plan.evaluate_at(status.s)).max() > 1e-3  # the guess matters to the turn's image

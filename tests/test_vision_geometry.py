@@ -987,6 +987,135 @@ def test_a_retimed_plan_is_the_image_of_the_same_line_and_geodesic_out_of_step(c
         vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=1.0)
 
 
+def _turned_path(X0: syn.Pose, X1: syn.Pose, s: np.ndarray, lag: float, turn: np.ndarray,
+                 R_FC: np.ndarray | None = None) -> list[syn.Pose]:
+    """Ground truth of a turned plan: the frame on its straight line and geodesic (retimed by
+    ``lag``), its camera turned by exp(sin(pi s) [turn]x) in the camera's own frame; for a
+    tool frame (R_FC given) the tool turns with its camera, so by R_FC R_c R_FC^T."""
+    out = []
+    for si, X in zip(s, _retimed_path(X0, X1, s, lag)):
+        R_c = syn.rot(float(np.sin(np.pi * si)) * np.asarray(turn))
+        out.append(syn.Pose(X.R @ (R_c if R_FC is None else R_FC @ R_c @ R_FC.T), X.p))
+    return out
+
+
+@pytest.mark.parametrize("lag", [0.0, -0.6])
+@pytest.mark.parametrize("case", LARGE[:2] + CASES[:3], ids=lambda c: f"{c.angle_deg:.0f}deg")
+def test_a_turned_plan_is_the_image_of_the_same_line_with_the_camera_turned_off_its_geodesic(
+        case: syn.Case, lag: float) -> None:
+    """turn w with the true K: the planned pixels are the projections from the frame on the
+    very straight line of the shortest plan, its camera turned by exp(sin(pi s) [w]x) off the
+    geodesic (none at either end); camera frame and tool frame (the tool turns with it)."""
+    H, H_inf, v0, v1 = estimate(case)
+    K = case.scene.K
+    x = vg.estimate_hand_eye_term(H, calibration(case, v0, AXES_2), v1.points)
+    w = np.array([0.12, -0.07, 0.05])
+    camera = vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=lag, turn=w, intrinsics_guess=K)
+    truth = [syn.project(K, X, case.scene.plane_W)[0] for X in _turned_path(case.X_WC0, case.X_WC1, S, lag, w)]
+    assert np.abs(camera.evaluate(S) - np.array(truth)).max() <= 1e-6
+    R_FC = case.scene.X_FC.R
+    tool = vg.make_trajectory_plan(H, H_inf, v1.points, x, rotation_lag=lag, turn=w, intrinsics_guess=K)
+    truth = [syn.project(K, X @ case.scene.X_FC, case.scene.plane_W)[0]
+             for X in _turned_path(case.X_WF0, case.X_WF1, S, lag, w, R_FC)]
+    assert np.abs(tool.evaluate(S) - np.array(truth)).max() <= 1e-6
+    for plan in (camera, tool):
+        assert plan.turn == tuple(w) and plan.turn_deg == pytest.approx(np.degrees(np.linalg.norm(w)))
+        np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
+        np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+        np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
+        h = 1e-6
+        numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
+        np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(plan.derivative(0.37)[0], plan.derivative_at(0.37), rtol=1e-9, atol=1e-9)
+    # A guessed K moves only the turn's image, not the ends: f 10 % off, the centre 10 px off.
+    guess = K @ np.diag([1.1, 1.1, 1.0]) + np.array([[0, 0, 10.0], [0, 0, -10.0], [0, 0, 0]])
+    rough = vg.make_trajectory_plan(H, H_inf, v1.points, turn=w, intrinsics_guess=guess)
+    np.testing.assert_allclose(rough.evaluate(0.0)[0], v0.points, atol=1e-7)
+    np.testing.assert_allclose(rough.evaluate(1.0)[0], v1.points, atol=1e-9)
+    with pytest.raises(ValueError, match="intrinsics_guess"):
+        vg.make_trajectory_plan(H, H_inf, v1.points, turn=w)
+    with pytest.raises(ValueError, match="turn"):
+        vg.make_trajectory_plan(H, H_inf, v1.points, turn=[0.1, np.nan, 0.0], intrinsics_guess=K)
+
+
+def test_where_no_retiming_keeps_the_view_a_turn_does_on_the_same_line_before_any_retreat() -> None:
+    """Beyond every lag's margin: the camera turns off its geodesic and the line stays the
+    shortest one (no retreat); the true camera of that motion keeps the margin. Without
+    turns the planner falls back on a retreat, as before."""
+    case = LARGE[1]  # 150 deg
+    H, H_inf, v0, v1 = estimate(case)
+    K, size = case.scene.K, (640, 480)
+    shortest = vg.make_trajectory_plan(H, H_inf, v1.points)
+    lag_margins = [vg.plan_view_margin(vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=lag), size)
+                   for lag in vg.VISIBILITY_LAGS]
+    m_start = vg.plan_view_margin(shortest, size, num_samples=1)
+    needed = (max(lag_margins) + m_start) / 2.0  # more than any retiming gives
+    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed,
+                                             intrinsics_guess=K)
+    plan = chosen.plan
+    assert chosen.kind == "visibility" and chosen.margin_px >= needed
+    assert plan.retreat == 0.0 and 0.0 < plan.turn_deg <= max(vg.VISIBILITY_TURNS_DEG)
+    assert plan.rotation_angle_deg == pytest.approx(shortest.rotation_angle_deg)
+    np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
+    np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+    seen = np.array([syn.project(K, X, case.scene.plane_W)[0] for X in
+                     _turned_path(case.X_WC0, case.X_WC1, np.linspace(0, 1, 65), plan.rotation_lag, np.asarray(plan.turn))])
+    margin = np.minimum(np.minimum(seen[..., 0], 640 - seen[..., 0]), np.minimum(seen[..., 1], 480 - seen[..., 1]))
+    assert margin.min() >= needed - 1e-6
+    detour = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, turns_deg=())
+    assert detour.plan.retreat > 0 and detour.plan.turn_deg == 0.0
+
+
+@pytest.mark.parametrize("frame", ["camera", "tool"])
+def test_a_start_no_retiming_keeps_in_view_gets_the_least_turn_and_its_true_camera_keeps_the_view(frame: str) -> None:
+    """Domain start 0282 (tests/scenarios/looks_back_at_the_target.yaml), exact features: the
+    shortest plan takes plate marks 33 px out of the image and no lag keeps them in. The plan
+    turns the camera off its geodesic by the least of the candidate angles about any axis
+    (none at the candidate below keeps the margin), no retreat, and the true camera on that
+    motion (true K, true mount) keeps every mark 10 px inside the image (to within 0.5 px
+    between the planner's samples)."""
+    import ground_truth as gt
+    from uvs.diagrams.scenario import load_scenario
+    from uvs.models.target_model import load_target_model
+    from uvs.systems.homography_estimator import estimate_homographies
+
+    sc = load_scenario(str(Path(__file__).parent / "scenarios" / "looks_back_at_the_target.yaml"))
+    K, size = sc.camera.intrinsics(), (sc.camera.width, sc.camera.height)
+    target, X_WT = load_target_model(sc.target.model), sc.X_WT()
+    f0, f1 = (gt.target_features(K, X, X_WT, target, size) for X in (sc.X_WC_start(), sc.X_WC_desired()))
+    est = estimate_homographies(f0, f1)
+    X_FC = sc.X_FC()
+    plane_W = X_WT.multiply(target.plane_points_T().T).T
+    x = None
+    if frame == "tool":  # the exact hand-eye term x_i = K R_CF p_FC / z1_i
+        z1 = sc.X_WC_desired().inverse().multiply(plane_W.T)[2]
+        x = (K @ X_FC.rotation().matrix().T @ X_FC.translation())[None, :] / z1[:, None]
+    chosen = vg.make_visible_trajectory_plan(est.H, est.H_inf, f1.points, x, image_size=size, margin_px=10.0,
+                                             intrinsics_guess=K)
+    plan = chosen.plan
+    assert chosen.shortest_margin_px < -20.0
+    assert chosen.kind == "visibility" and plan.retreat == 0.0 and plan.turn_deg > 0 and chosen.margin_px >= 10.0
+    below = [a for a in vg.VISIBILITY_TURNS_DEG if a < plan.turn_deg]
+    if below:
+        for axis in vg.VISIBILITY_TURN_AXES:
+            p = vg.make_trajectory_plan(est.H, est.H_inf, f1.points, x, rotation_lag=plan.rotation_lag,
+                                        turn=np.radians(below[-1]) * np.asarray(axis), intrinsics_guess=K)
+            assert vg.plan_view_margin(p, size) < 10.0
+    s = np.linspace(0.0, 1.0, 129)
+    R_FC = X_FC.rotation().matrix()
+    if frame == "camera":
+        X0, X1 = (syn.Pose(X.rotation().matrix(), X.translation()) for X in (sc.X_WC_start(), sc.X_WC_desired()))
+        poses = _turned_path(X0, X1, s, plan.rotation_lag, np.asarray(plan.turn))
+    else:
+        X0, X1 = (syn.Pose(X.rotation().matrix(), X.translation()) for X in (sc.X_WF_start(), sc.X_WF_desired()))
+        C = syn.Pose(R_FC, X_FC.translation())
+        poses = [X @ C for X in _turned_path(X0, X1, s, plan.rotation_lag, np.asarray(plan.turn), R_FC)]
+    seen = np.array([syn.project(K, X, plane_W)[0] for X in poses])
+    np.testing.assert_allclose(plan.evaluate(s)[:, :len(plane_W)], seen, atol=1e-5)
+    margin = np.minimum(np.minimum(seen[..., 0], size[0] - seen[..., 0]), np.minimum(seen[..., 1], size[1] - seen[..., 1]))
+    assert margin.min() >= 9.5  # (the planner checks 65 samples; between them it may dip a fraction of a px)
+
+
 def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_detour_otherwise() -> None:
     case = LARGE[1]  # 150 deg
     H, H_inf, v0, v1 = estimate(case)
@@ -1006,7 +1135,8 @@ def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_de
     assert margins[retimed.plan.rotation_lag] == pytest.approx(retimed.margin_px) and retimed.margin_px >= needed
     assert all(m < needed for lag, m in margins.items() if abs(lag) < least)
     # Without lags: the least retreat that keeps the margin (to the bisection's resolution).
-    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, lags=())
+    chosen = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, lags=(),
+                                             turns_deg=())
     assert chosen.kind == "visibility" and chosen.margin_px >= needed and chosen.plan.retreat > 0
     assert chosen.plan.rotation_angle_deg == pytest.approx(shortest.rotation_angle_deg)  # still the geodesic
     for plan in (retimed.plan, chosen.plan):
@@ -1018,11 +1148,12 @@ def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_de
     m_start = vg.plan_view_margin(shortest, size, num_samples=1)  # no plan asks for more than the start has
     assert m_start > max(margins.values())
     hard = (max(margins.values()) + m_start) / 2.0
-    both = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=hard)
-    alone = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=hard, lags=())
+    both = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=hard, turns_deg=())
+    alone = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=hard, lags=(),
+                                            turns_deg=())
     assert both.margin_px >= hard and 0 < both.plan.retreat and alone.plan.rotation_lag == 0.0
     none = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, retreats=(),
-                                           lags=())
+                                           lags=(), turns_deg=())
     assert none.kind == "shortest" and none.margin_px == m0
 
 
