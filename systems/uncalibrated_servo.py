@@ -164,7 +164,8 @@ class UncalibratedServo(Diagram):
     back (the image Jacobian's first estimate); CALIBRATE (IBUVS-R) turns the tool
     about two axes for the hand-eye term of eq. 20 (40 deg instead of 25 under detector
     noise, and IBUVS-C then turns too, for its camera model's sake); PLAN holds still, estimates H
-    and H_inf against the taught image and freezes the image trajectory of the
+    and H_inf against the taught image (H_inf from the camera model's poses of both views
+    when it reprojects them, else the rig's vanishing points) and freezes the image trajectory of the
     shortest motion of the camera (IBUVS-C) or the tool (IBUVS-R), timed so that
     no feature moves faster than 90 px/s when the JacobianEstimator's camera model
     reprojects its samples within 0.15 px (clean features), 60 px/s otherwise
@@ -351,16 +352,15 @@ class UncalibratedServo(Diagram):
             averager = builder.AddNamedSystem("feature_averager", FeatureAverager(period, config.averager, taught))
             connect_features(averager.get_input_port())
             still = averager.GetOutputPort("averaged_features")
-            # IBUVS-R's camera model, fitted to its calibration rotations too, gives a better H_inf
-            # than the rig's vanishing points (see model_infinite_homography); IBUVS-C's, from the
-            # probe alone, does not under noise (K tens of px off at 1.0 px), so it keeps them.
-            use_model = method == "ibuvs-r"
+            # H_inf from the camera model (see model_infinite_homography) rather than the rig's
+            # vanishing points: exact on clean features, and under noise the model's poses of all
+            # the marks beat short bars' vanishing points once the calibration rotations (IBUVS-C's
+            # too, after a repeated probe) have pinned K down.
             homographies = builder.AddNamedSystem(
                 "homography_estimator",
-                HomographyEstimator(jacobian_model=JacobianEstimate.uninitialized(num_servo, n) if use_model else None),
+                HomographyEstimator(jacobian_model=JacobianEstimate.uninitialized(num_servo, n)),
             )
-            if use_model:
-                builder.Connect(estimator.GetOutputPort("jacobian"), homographies.GetInputPort("jacobian"))
+            builder.Connect(estimator.GetOutputPort("jacobian"), homographies.GetInputPort("jacobian"))
             builder.Connect(still, homographies.GetInputPort("current_features"))
             builder.Connect(taught_source.get_output_port(), homographies.GetInputPort("desired_features"))
             generator = builder.AddNamedSystem(

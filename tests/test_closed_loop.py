@@ -258,6 +258,31 @@ def test_noisy_random_starts_where_the_probe_went_wrong_now_reach_the_taught_pos
     assert r["final_translation_error_m"] <= bound and r["final_rotation_error_deg"] <= 0.1 * scenario.feature_noise_px
 
 
+@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+def test_both_planned_methods_take_h_inf_from_the_camera_model(method: str) -> None:
+    """The HomographyEstimator reads the JacobianEstimator's camera model in either planned
+    method, and on clean features at the end of the run (at the taught pose, REFINE's
+    dither aside) it gives H_inf from the model's poses: a rotation under 0.1 deg."""
+    _, result = ideal_run("case1", method)
+    assert result.report["converged"], result.report["failure"]
+    estimator = result.loop.subsystem("homography_estimator")
+    est = estimator.estimate(estimator.GetMyContextFromRoot(result.context))
+    assert est.quality.ok and est.quality.infinite_homography_source == "camera model", est.quality
+    assert est.quality.rotation_angle_deg < 0.1, est.quality
+
+
+@pytest.mark.slow
+def test_ibuvs_c_under_noise_plans_with_the_camera_models_h_inf() -> None:
+    """noisy_h_inf_from_the_model (a noise-study start at 0.5 px, a 168 deg turn on a 10 mm
+    line): with H_inf from the rig's vanishing points IBUVS-C's camera travelled 4.53x its
+    line; from the camera model 1.17x, within the issue's 0.5 mm / 0.05 deg."""
+    scenario = load_scenario(str(HERE / "scenarios" / "noisy_h_inf_from_the_model.yaml"))
+    r = run_servo_task(scenario, "ibuvs-c", camera="ideal", arm="kinematic").report
+    assert r["converged"], r["failure"] or r.get("note")
+    assert r["camera_path_ratio"] <= 1.4 and r["camera_rotation_ratio"] <= 1.05
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
 def test_refine_leaves_out_a_row_that_j_does_not_explain(method: str) -> None:
