@@ -144,27 +144,34 @@ def test_random_starts_stay_on_the_line_to_its_end(name: str, method: str) -> No
     assert off <= 1.0e-3 and past <= 1.0e-3, (off, past)
 
 
+def _true_view_margin(scenario, result) -> float:
+    """The smallest distance of a plate mark from the image border over the servo's run, on
+    the true projections from the camera poses the simulator logged."""
+    import ground_truth as gt
+    from uvs.models.target_model import load_target_model
+
+    K, size = scenario.camera.intrinsics(), (scenario.camera.width, scenario.camera.height)
+    target, X_WT = load_target_model(scenario.target.model), scenario.X_WT()
+    seg = servo_segment(result.log.phase)
+    uv = np.array([gt.target_features(K, result.log.X_WC[i], X_WT, target, size).points for i in seg])
+    return float(np.min(np.minimum(np.minimum(uv[..., 0], size[0] - uv[..., 0]),
+                                   np.minimum(uv[..., 1], size[1] - uv[..., 1]))))
+
+
 def test_where_the_shortest_plan_leaves_the_view_a_retimed_one_keeps_the_line_and_the_view() -> None:
     """turns_out_of_view (domain start 0292, a 128 deg turn near the optical axis): IBUVS-C's
     shortest plan takes plate marks 9 px out of the image. Retimed (the translation held back:
     the camera turns first on its way), the plan keeps every mark in view on the same
     straight line and geodesic, measured on the true projections over the run; the previous
     planner backed away along the optical axis instead (a retreat of 0.086 of the depth)."""
-    import ground_truth as gt
-    from uvs.models.target_model import load_target_model
-
     scenario, result = ideal_run(str(HERE / "scenarios" / "turns_out_of_view.yaml"), "ibuvs-c")
     r = result.report
     assert r["converged"], r["failure"] or r.get("note")
     assert r["plan"] == "visibility" and r["plan_retreat"] == 0.0 and r["plan_rotation_lag"] < 0.0
     assert r["plan_shortest_margin_px"] < 0 < 10 <= r["plan_margin_px"]
     assert r["camera_path_ratio"] <= 1.01 and r["camera_rotation_ratio"] <= 1.01
-    K, size = scenario.camera.intrinsics(), (scenario.camera.width, scenario.camera.height)
-    target, X_WT = load_target_model(scenario.target.model), scenario.X_WT()
-    seg = servo_segment(result.log.phase)
-    uv = np.array([gt.target_features(K, result.log.X_WC[i], X_WT, target, size).points for i in seg])
-    margin = np.minimum(np.minimum(uv[..., 0], size[0] - uv[..., 0]), np.minimum(uv[..., 1], size[1] - uv[..., 1]))
-    assert margin.min() >= 5.0, margin.min()
+    margin = _true_view_margin(scenario, result)
+    assert margin >= 5.0, margin
 
 
 @pytest.mark.parametrize("method, path_bound", [("ibuvs-r", 1.01), ("ibuvs-c", 1.03)])
@@ -177,21 +184,14 @@ def test_where_no_retiming_keeps_the_view_the_camera_looks_back_and_the_frame_ke
     planner of the version before backed away along the optical axis instead: camera path
     3.38x its line (IBUVS-C), tool path 5.02x (IBUVS-R); measured now 1.013 and 1.000, the
     rotation 1.041 and 1.005x the geodesic."""
-    import ground_truth as gt
-    from uvs.models.target_model import load_target_model
-
     scenario, result = ideal_run(str(HERE / "scenarios" / "looks_back_at_the_target.yaml"), method)
     r = result.report
     assert r["converged"], r["failure"] or r.get("note")
     assert r["plan"] == "visibility" and r["plan_retreat"] == 0.0 and r["plan_turn_deg"] > 0
     frame = "camera" if method == "ibuvs-c" else "ee"
     assert r[f"{frame}_path_ratio"] <= path_bound and r[f"{frame}_rotation_ratio"] <= 1.06
-    K, size = scenario.camera.intrinsics(), (scenario.camera.width, scenario.camera.height)
-    target, X_WT = load_target_model(scenario.target.model), scenario.X_WT()
-    seg = servo_segment(result.log.phase)
-    uv = np.array([gt.target_features(K, result.log.X_WC[i], X_WT, target, size).points for i in seg])
-    margin = np.minimum(np.minimum(uv[..., 0], size[0] - uv[..., 0]), np.minimum(uv[..., 1], size[1] - uv[..., 1]))
-    assert margin.min() >= 5.0, margin.min()
+    margin = _true_view_margin(scenario, result)
+    assert margin >= 5.0, margin
 
 
 @pytest.mark.slow  # the default source ("auto" -> model) runs in the fast planned-method test

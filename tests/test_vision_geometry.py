@@ -910,6 +910,18 @@ def test_views_ground_truth_matches_the_independent_projection(name: str) -> Non
 # Visibility: the retreat detour (beyond the paper)
 
 
+def _assert_ends_and_fast_path(plan: vg.ImageTrajectoryPlan, v0: syn.View, v1: syn.View) -> None:
+    """The plan starts at the current image and ends at the taught one, and its fast path and
+    analytic derivative agree with the vectorised evaluation and with differences."""
+    np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
+    np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+    np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
+    h = 1e-6
+    numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
+    np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(plan.derivative(0.37)[0], plan.derivative_at(0.37), rtol=1e-9, atol=1e-9)
+
+
 @pytest.mark.parametrize("case", LARGE[:2] + CASES[:3], ids=lambda c: f"{c.angle_deg:.0f}deg")
 def test_a_retreat_plan_is_the_image_of_the_camera_backing_away_along_its_axis(case: syn.Case) -> None:
     """With the true principal point, the planned pixels are exactly the projections from
@@ -926,13 +938,7 @@ def test_a_retreat_plan_is_the_image_of_the_camera_backing_away_along_its_axis(c
         backed = X @ syn.Pose(np.eye(3), np.array([0.0, 0.0, -delta * np.sin(np.pi * s)]))
         truth.append(syn.project(K, backed, case.scene.plane_W)[0])
     assert np.abs(plan.evaluate(S) - np.array(truth)).max() <= 1e-6
-    np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
-    np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
-    # The fast path and the derivative agree with the vectorised ones.
-    np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
-    h = 1e-6
-    numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
-    np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
+    _assert_ends_and_fast_path(plan, v0, v1)
 
 
 def _retimed_path(X0: syn.Pose, X1: syn.Pose, s: np.ndarray, lag: float) -> list[syn.Pose]:
@@ -977,12 +983,8 @@ def test_a_retimed_plan_is_the_image_of_the_same_line_and_geodesic_out_of_step(c
     assert np.abs(tool.evaluate(S) - np.array(truth)).max() <= 1e-6
     assert tool.rotation_lag == lag and tool.rotation_angle_deg == pytest.approx(
         vg.make_trajectory_plan(H, H_inf, v1.points, x).rotation_angle_deg)
-    for plan in (camera, tool):  # the fast path and the analytic derivative agree with the vectorised ones
-        np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
-        h = 1e-6
-        numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
-        np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(plan.derivative(0.37)[0], plan.derivative_at(0.37), rtol=1e-9, atol=1e-9)
+    for plan in (camera, tool):
+        _assert_ends_and_fast_path(plan, v0, v1)
     with pytest.raises(ValueError, match="rotation_lag"):
         vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=1.0)
 
@@ -1020,13 +1022,7 @@ def test_a_turned_plan_is_the_image_of_the_same_line_with_the_camera_turned_off_
     assert np.abs(tool.evaluate(S) - np.array(truth)).max() <= 1e-6
     for plan in (camera, tool):
         assert plan.turn == tuple(w) and plan.turn_deg == pytest.approx(np.degrees(np.linalg.norm(w)))
-        np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
-        np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
-        np.testing.assert_allclose(plan.evaluate_at(0.37), plan.evaluate(0.37)[0], atol=1e-9)
-        h = 1e-6
-        numeric = (plan.evaluate(0.37 + h)[0] - plan.evaluate(0.37 - h)[0]) / (2 * h)
-        np.testing.assert_allclose(plan.derivative_at(0.37), numeric, rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(plan.derivative(0.37)[0], plan.derivative_at(0.37), rtol=1e-9, atol=1e-9)
+        _assert_ends_and_fast_path(plan, v0, v1)
     # A guessed K moves only the turn's image, not the ends: f 10 % off, the centre 10 px off.
     guess = K @ np.diag([1.1, 1.1, 1.0]) + np.array([[0, 0, 10.0], [0, 0, -10.0], [0, 0, 0]])
     rough = vg.make_trajectory_plan(H, H_inf, v1.points, turn=w, intrinsics_guess=guess)
