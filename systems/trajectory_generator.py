@@ -17,6 +17,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from uvs.systems.immutable import Immutable, replace
 
+from .camera_model import intrinsic_matrix
 from .features import ImageFeatures, empty_features
 from .vision_geometry import (
     _value_errors,
@@ -473,10 +474,10 @@ class TrajectoryGenerator(LeafSystem):
         """K from the ``camera_intrinsics`` input, None when unconnected or not finite."""
         if not self._intrinsics.HasValue(context):
             return None
-        fx, fy, cx, cy, skew = (float(v) for v in self._intrinsics.Eval(context))
-        if not all(math.isfinite(v) for v in (fx, fy, cx, cy, skew)) or fx <= 0 or fy <= 0:
+        k = np.asarray(self._intrinsics.Eval(context), dtype=float)
+        if not np.all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
             return None
-        return np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return intrinsic_matrix(k)
 
     def _desired_features(self, context) -> ImageFeatures:
         desired = self._desired.Eval(context)

@@ -574,6 +574,8 @@ def test_estimator_model_method_in_a_loop(world, space):
     assert not during.initialized and during.source == "" and "not fitted" in during.model_status
     rms_port = est.GetOutputPort("model_rms_px")
     assert np.isnan(rms_port.Eval(est.GetMyContextFromRoot(simulator.get_context()))[0])  # no fit yet
+    intrinsics_port = est.GetOutputPort("model_intrinsics")
+    assert np.all(np.isnan(intrinsics_port.Eval(est.GetMyContextFromRoot(simulator.get_context()))))
 
     simulator.AdvanceTo(PROBE_END + 0.1)
     after = estimate(simulator, est)
@@ -596,6 +598,9 @@ def test_estimator_model_method_in_a_loop(world, space):
     np.testing.assert_allclose(late.singular_values[-2:], np.linalg.svd(J_true, compute_uv=False)[-2:], rtol=0.03)
     K = world.K
     np.testing.assert_allclose(late.model_intrinsics[:4], [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], rtol=0.01)
+    # The planner's K (a visibility turn is drawn with it): the same fit's, against the truth.
+    out = intrinsics_port.Eval(est.GetMyContextFromRoot(simulator.get_context()))
+    np.testing.assert_allclose(out[:4], [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], rtol=0.01)
 
 
 def test_the_model_jacobian_of_fixed_points_does_not_move_with_the_detector_noise(world):
