@@ -343,9 +343,10 @@ class TrajectoryGenerator(LeafSystem):
     speed bound of each new plan (``image_speed_bound``: the clean bound at or
     below ``config.noisy_above_px``, the noisy one above it, unconnected or NaN),
     ``camera_intrinsics`` (vector of size 5, optional): an estimate of (fx, fy, cx,
-    cy, skew), e.g. the JacobianEstimator's ``model_intrinsics``, used only to draw a
-    visibility plan's turn off the geodesic (unconnected or NaN: the principal point at
-    the image centre and fx = fy = (width + height) / 4; see ``make_visible_trajectory_plan``).
+    cy, skew), e.g. the JacobianEstimator's ``model_intrinsics``, used only by visibility
+    plans: to draw a turn off the geodesic, and as a retreat's principal point (unconnected,
+    not finite or fx, fy <= 0: the principal point at the image centre and
+    fx = fy = (width + height) / 4; see ``make_visible_trajectory_plan``).
 
     Planning: every ``period_s`` (and at initialization) an
     unrestricted update reads ``plan_request``; when its value *increases*

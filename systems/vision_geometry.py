@@ -115,6 +115,16 @@ def _value_errors(func: _F) -> _F:
 # Input validation and conditioning.
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x for (..., 3) vectors: the matrix with ``[v]x w = v x w``."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
 def _as_float_array(a: ArrayLike, name: str) -> np.ndarray:
     try:
         arr = np.asarray(a, dtype=float)
@@ -787,16 +797,6 @@ def infinite_homography_power(
 # Trajectory plans (eq. 12 and eq. 20).
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """[v]x for (..., 3) vectors: the matrix with ``[v]x w = v x w``."""
-    v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
 def _smooth_window(s: np.ndarray, start: float, end: float) -> tuple[np.ndarray, np.ndarray]:
     """0 before ``start``, 1 after ``end``, 10x^3 - 15x^4 + 6x^5 between (x the fraction
     of the window: zero speed and acceleration at both edges), and its derivative in s."""
@@ -967,7 +967,7 @@ class ImageTrajectoryPlan:
         return out
 
     def evaluate_at(self, s: float) -> np.ndarray:
-        """(N, 2) planned pixels at one s in [0, 1] (fast path, ~10 us)."""
+        """(N, 2) planned pixels at one s in [0, 1] (fast path, ~10 us; a turn adds ~20 us)."""
         p, _ = self._at(s, derivative=False)
         return p
 
@@ -1107,18 +1107,22 @@ def make_trajectory_plan(
             planned camera's frame by which the camera turns off its geodesic on the
             way, as ``R_c(s) = exp(sin(pi s) [turn]x)`` (none at either end), e.g. to
             look back towards the target; the line is unchanged (for the tool frame,
-            the tool's line: the camera's offset turns with it through ``x``). The
-            image of a frame turned by R_c is ``K R_c^T K^-1`` of the unturned one's,
-            with K taken at ``intrinsics_guess``. With the true K the plan is exactly
-            the image of that motion; with a guess only the turn's image is off (by
-            about the turn's angle times f's error: 4.8 px at most along a 4.9 deg
-            turn with f 17 % and the principal point 14 px off), never the ends.
+            the tool's line: the camera's offset turns with it through ``x``). A
+            turned frame's homogeneous image is ``K R_c^T K^-1 (q + x) - x`` of the
+            unturned one's q (x = 0 for the camera frame), with K taken at
+            ``intrinsics_guess``. With the true K the plan is exactly the image of
+            that motion; with a guess only the turn's image is off, by about the
+            turn's angle times the error of f in px, never the ends (measured on a
+            domain-study start with K guessed from the image size, f 17 % and the
+            principal point 14 px off: 4.8 px at most along a 4.9 deg turn). With a
+            retreat too, the camera backs away along its turned optical axis.
         intrinsics_guess: (3, 3) K, required with a turn (e.g. the camera model's).
 
     Raises:
         ValueError: non-finite or degenerate H / H_inf, bad shapes, no points,
-            a rotation too close to 180 deg, or a point that the planned path
-            takes behind the camera.
+            a rotation too close to 180 deg, a point that the planned path
+            takes behind the camera, a turn that is not a finite 3-vector, or a
+            turn without a usable ``intrinsics_guess``.
     """
     A = normalize_infinite_homography(_as_matrix(H_inf, "H_inf"))
     p1 = _as_pixels(p_desired, "p_desired")
@@ -1244,8 +1248,8 @@ VISIBILITY_RETREATS = (0.01, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0
 #: ``turn``): their peak angles in deg, about each of ``VISIBILITY_TURN_AXES``.
 VISIBILITY_TURNS_DEG = (2.0, 4.0, 7.0, 10.0, 15.0, 20.0, 30.0, 45.0)
 
-#: The axes of those turns, in the planned camera's frame: pan and tilt (x, y and the
-#: diagonals) and roll about the optical axis.
+#: The axes of those turns, in the planned camera's frame: tilt (about x), pan (about y),
+#: their diagonals, and roll (about the optical axis, z).
 VISIBILITY_TURN_AXES = tuple(
     tuple(float(c) for c in a / np.linalg.norm(a))
     for a in np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0],
@@ -1271,7 +1275,7 @@ class VisiblePlan:
     """A plan and why it was chosen (see ``make_visible_trajectory_plan``)."""
 
     plan: ImageTrajectoryPlan
-    kind: str  # "shortest" | "visibility" (its plan.rotation_lag and plan.retreat say how)
+    kind: str  # "shortest" | "visibility" (its plan.rotation_lag, plan.turn and plan.retreat say how)
     margin_px: float  # its predicted smallest distance from the border
     shortest_margin_px: float  # the shortest path's (negative: it leaves the view)
 
@@ -1299,18 +1303,19 @@ def make_visible_trajectory_plan(
        shortest): the smallest |lag| of ``lags`` that keeps ``margin_px``;
     2. else the same straight line, with the camera turning off its geodesic on the
        way to look back towards the target (``make_trajectory_plan``'s ``turn``,
-       beyond the paper; calibrated 2-1/2-D servoing turns off it too, for the same
-       reason): the smallest angle of ``turns_deg`` about any of
-       ``VISIBILITY_TURN_AXES`` (pan, tilt, their diagonals, roll) that keeps the
-       margin, refined by bisection, in step or timed with the lag that came
-       closest, whichever needs the smaller turn. The path stays the straight line;
-       the rotation travelled grows only by the turn's out-and-back, second order
-       when it is across the geodesic's axis;
+       beyond the paper; the calibrated 2-1/2-D variant that servos a point's image
+       with a straight translation, t + (x, y) + theta u_z, leaves the geodesic too):
+       the first of ``turns_deg`` (ascending) at which a turn about one of
+       ``VISIBILITY_TURN_AXES`` keeps the margin, then bisected (5 halvings) along
+       the axis that kept the most, in step or timed with the lag that came closest,
+       whichever needs the smaller turn. The path stays the straight line; the
+       rotation travelled grows only by the turn's out-and-back, second order when
+       it is across the geodesic's axis;
     3. else a detour: the planned frame backs away along its optical axis on the way
-       (the smallest of ``retreats`` that keeps the margin, refined by bisection;
-       ``make_trajectory_plan``'s ``retreat``, the principal point guessed at the
-       image centre), in step or timed with the lag that came closest, whichever
-       needs the smaller retreat.
+       (the smallest of ``retreats`` (ascending) that keeps the margin, refined by
+       6 halvings; ``make_trajectory_plan``'s ``retreat``, the principal point taken
+       from ``intrinsics_guess``, else the image centre), in step or timed with the
+       lag that came closest, whichever needs the smaller retreat.
 
     When none keeps it, the plan with the largest margin of those tried (the caller may
     refuse it).
@@ -1324,9 +1329,13 @@ def make_visible_trajectory_plan(
         image_size: (width, height) in px.
         margin_px: the distance from the border every planned point keeps.
         retreats, lags, turns_deg: the candidates of each kind (empty: none tried).
-        intrinsics_guess: (3, 3) K the turns are drawn with (e.g. the camera
-            model's); None: the principal point at the image centre and
-            fx = fy = (width + height) / 4.
+        intrinsics_guess: (3, 3) K the turns are drawn with, and whose principal
+            point the retreats take (e.g. the camera model's); None: the principal
+            point at the image centre and fx = fy = (width + height) / 4.
+
+    Raises:
+        ValueError: as ``make_trajectory_plan`` for the shortest plan, or an
+            ``intrinsics_guess`` that is not a finite K with fx, fy > 0.
     """
     shortest = make_trajectory_plan(H, H_inf, p_desired, x, **kwargs)
     m0 = plan_view_margin(shortest, image_size)
@@ -1334,14 +1343,16 @@ def make_visible_trajectory_plan(
     margin_px = min(margin_px, m_start - 1e-6)  # (the plans evaluate s = 0 to within 1e-12 px)
     if m0 >= margin_px:
         return VisiblePlan(shortest, "shortest", m0, m0)
-    centre = (image_size[0] / 2.0, image_size[1] / 2.0)
     best = VisiblePlan(shortest, "shortest", m0, m0)
-
     if intrinsics_guess is None:
         f = (image_size[0] + image_size[1]) / 4.0
-        K_guess = np.array([[f, 0.0, centre[0]], [0.0, f, centre[1]], [0.0, 0.0, 1.0]])
+        K_guess = np.array([[f, 0.0, image_size[0] / 2.0], [0.0, f, image_size[1] / 2.0], [0.0, 0.0, 1.0]])
     else:
         K_guess = _as_matrix(intrinsics_guess, "intrinsics_guess")
+        if not (K_guess[0, 0] > 0 and K_guess[1, 1] > 0 and np.allclose(K_guess[2], [0.0, 0.0, 1.0])
+                and K_guess[1, 0] == 0.0):
+            raise ValueError(f"intrinsics_guess must be a K with fx, fy > 0, got {K_guess.tolist()}")
+    centre = (float(K_guess[0, 2]), float(K_guess[1, 2]))
 
     def attempt(retreat: float, lag: float, turn: np.ndarray | None = None) -> VisiblePlan | None:
         try:
@@ -1360,12 +1371,14 @@ def make_visible_trajectory_plan(
             if p.margin_px > best.margin_px:
                 best = p
 
-    def least_turn(lag: float) -> VisiblePlan | None:
-        """The least turn (of ``turns_deg`` about ``VISIBILITY_TURN_AXES``, refined by
-        bisection) that keeps the margin, or None."""
-        low = 0.0
+    def least_turn(lag: float) -> tuple[VisiblePlan | None, VisiblePlan | None]:
+        """(the least turn that keeps the margin or None, the largest-margin turn tried)."""
+        low, widest = 0.0, None
         for size in turns_deg:
             tried = [(axis, attempt(0.0, lag, math.radians(size) * np.asarray(axis))) for axis in VISIBILITY_TURN_AXES]
+            for _, p in tried:
+                if p is not None and (widest is None or p.margin_px > widest.margin_px):
+                    widest = p
             keeping = [(axis, p) for axis, p in tried if p is not None and p.margin_px >= margin_px]
             if keeping:
                 axis, found = max(keeping, key=lambda ap: ap[1].margin_px)
@@ -1377,12 +1390,14 @@ def make_visible_trajectory_plan(
                         high, found = mid, trial
                     else:
                         low = mid
-                return found
+                return found, widest
             low = size
-        return None
+        return None, widest
 
     closest = best.plan.rotation_lag
-    turned = [t for t in (least_turn(lag) for lag in ((0.0,) if closest == 0.0 else (0.0, closest))) if t is not None]
+    lags_tried = (0.0,) if closest == 0.0 else (0.0, closest)
+    turns = [least_turn(lag) for lag in lags_tried]
+    turned = [found for found, _ in turns if found is not None]
     if turned:
         return min(turned, key=lambda t: t.plan.turn_deg)
 
@@ -1410,11 +1425,11 @@ def make_visible_trajectory_plan(
         return None, widest
 
     # The detour in step, and timed with the lag that came closest: the smaller retreat.
-    searched = [least_retreat(lag) for lag in ((0.0,) if closest == 0.0 else (0.0, closest))]
+    searched = [least_retreat(lag) for lag in lags_tried]
     detours = [found for found, _ in searched if found is not None]
     if detours:
         return min(detours, key=lambda d: d.plan.retreat)
-    for _, widest in searched:  # none keeps it: the plan with the largest margin tried
+    for _, widest in turns + searched:  # none keeps it: the plan with the largest margin tried
         if widest is not None and widest.margin_px > best.margin_px:
             best = widest
     return best

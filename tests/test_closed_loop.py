@@ -174,7 +174,8 @@ def test_where_the_shortest_plan_leaves_the_view_a_retimed_one_keeps_the_line_an
     assert margin >= 5.0, margin
 
 
-@pytest.mark.parametrize("method, path_bound", [("ibuvs-r", 1.01), ("ibuvs-c", 1.03)])
+@pytest.mark.parametrize("method, path_bound",
+                         [("ibuvs-r", 1.01), pytest.param("ibuvs-c", 1.03, marks=pytest.mark.slow)])
 def test_where_no_retiming_keeps_the_view_the_camera_looks_back_and_the_frame_keeps_its_line(
         method: str, path_bound: float) -> None:
     """looks_back_at_the_target (domain start 0282, a 136 deg turn): no retiming of the
@@ -258,7 +259,7 @@ def test_noisy_random_starts_where_the_probe_went_wrong_now_reach_the_taught_pos
     assert r["final_translation_error_m"] <= bound and r["final_rotation_error_deg"] <= 0.1 * scenario.feature_noise_px
 
 
-@pytest.mark.parametrize("method", ["ibuvs-c", "ibuvs-r"])
+@pytest.mark.parametrize("method", ["ibuvs-c", pytest.param("ibuvs-r", marks=pytest.mark.slow)])
 def test_both_planned_methods_take_h_inf_from_the_camera_model(method: str) -> None:
     """The HomographyEstimator reads the JacobianEstimator's camera model in either planned
     method, and on clean features at the end of the run (at the taught pose, REFINE's
@@ -275,7 +276,7 @@ def test_both_planned_methods_take_h_inf_from_the_camera_model(method: str) -> N
 def test_ibuvs_c_under_noise_plans_with_the_camera_models_h_inf() -> None:
     """noisy_h_inf_from_the_model (a noise-study start at 0.5 px, a 168 deg turn on a 10 mm
     line): with H_inf from the rig's vanishing points IBUVS-C's camera travelled 4.53x its
-    line; from the camera model 1.17x, within the issue's 0.5 mm / 0.05 deg."""
+    line; from the camera model 1.17x, and it ends within 0.5 mm / 0.05 deg."""
     scenario = load_scenario(str(HERE / "scenarios" / "noisy_h_inf_from_the_model.yaml"))
     r = run_servo_task(scenario, "ibuvs-c", camera="ideal", arm="kinematic").report
     assert r["converged"], r["failure"] or r.get("note")

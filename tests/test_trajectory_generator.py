@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 import pytest
 from pydrake.systems.analysis import Simulator
 
@@ -387,11 +388,13 @@ def test_reference_matches_the_pure_plan(truth) -> None:
     assert np.allclose(y, plan.evaluate_at(status.s), atol=1e-12)
 
 
-@pytest.mark.parametrize("known", [True, False])
-def test_a_visibility_turn_is_drawn_with_the_camera_intrinsics_input(known: bool) -> None:
+@pytest.mark.parametrize("given", ["true K", "NaN", "fx <= 0", "unconnected"])
+def test_a_visibility_turn_is_drawn_with_the_camera_intrinsics_input(given: str) -> None:
     """Where no retiming keeps the margin, the plan turns the camera off its geodesic; its
     image is drawn with the ``camera_intrinsics`` input (the true K here: the plan is then the
-    image of the turned motion), or, unconnected or NaN, with K guessed from the image size."""
+    image of the turned motion), or, unconnected, NaN or not a K, with K guessed from the
+    image size."""
+    known = given == "true K"
     case = syn.random_large_rotation_case(np.random.default_rng(150), 150.0)
     H, H_inf = syn.true_homographies(case.scene, case.X_WC0, case.X_WC1)
     v1 = syn.view(case.scene, case.X_WC1)
@@ -399,8 +402,10 @@ def test_a_visibility_turn_is_drawn_with_the_camera_intrinsics_input(known: bool
     config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, keep_in_view_px=99.9)
     system, simulator, context = build(config=config)
     fix(system, context, H, H_inf, desired_features(v1), request=1.0)
-    intrinsics = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]] if known else [np.nan] * 5
-    system.GetInputPort("camera_intrinsics").FixValue(context, intrinsics)
+    intrinsics = {"true K": [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], "NaN": [np.nan] * 5,
+                  "fx <= 0": [0.0, K[1, 1], K[0, 2], K[1, 2], 0.0]}.get(given)
+    if intrinsics is not None:
+        system.GetInputPort("camera_intrinsics").FixValue(context, intrinsics)
     simulator.Initialize()
     want = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=(640, 480), margin_px=99.9,
                                            intrinsics_guess=K if known else None)
@@ -412,3 +417,9 @@ def test_a_visibility_turn_is_drawn_with_the_camera_intrinsics_input(known: bool
     assert status.turn_deg == pytest.approx(want.plan.turn_deg)
     np.testing.assert_allclose(y, want.plan.evaluate_at(status.s), atol=1e-9)
     assert np.abs(y - other.plan.evaluate_at(status.s)).max() > 1e-3  # the guess matters to the turn's image
+    if known:  # the true motion: the camera on its line, turned by exp(sin(pi s) [w]x) off the geodesic
+        u, _, v, _ = (float(a[0]) for a in vg.plan_timing(np.array([status.s]), want.plan.rotation_lag))
+        w = Rotation.from_matrix(case.X_WC0.R.T @ case.X_WC1.R).as_rotvec()
+        R = case.X_WC0.R @ syn.rot(v * w) @ syn.rot(np.sin(np.pi * status.s) * np.asarray(want.plan.turn))
+        X = syn.Pose(R, (1 - u) * case.X_WC0.p + u * case.X_WC1.p)
+        np.testing.assert_allclose(y, syn.project(K, X, case.scene.plane_W)[0], atol=1e-6)

@@ -1023,11 +1023,14 @@ def test_a_turned_plan_is_the_image_of_the_same_line_with_the_camera_turned_off_
     for plan in (camera, tool):
         assert plan.turn == tuple(w) and plan.turn_deg == pytest.approx(np.degrees(np.linalg.norm(w)))
         _assert_ends_and_fast_path(plan, v0, v1)
-    # A guessed K moves only the turn's image, not the ends: f 10 % off, the centre 10 px off.
+    # A guessed K moves only the turn's image, not the ends: f 10 % off, the centre 10 px off
+    # move the planned pixels at mid-path by about the turn's angle times f's error.
     guess = K @ np.diag([1.1, 1.1, 1.0]) + np.array([[0, 0, 10.0], [0, 0, -10.0], [0, 0, 0]])
-    rough = vg.make_trajectory_plan(H, H_inf, v1.points, turn=w, intrinsics_guess=guess)
+    rough = vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=lag, turn=w, intrinsics_guess=guess)
     np.testing.assert_allclose(rough.evaluate(0.0)[0], v0.points, atol=1e-7)
     np.testing.assert_allclose(rough.evaluate(1.0)[0], v1.points, atol=1e-9)
+    off = np.abs(rough.evaluate(0.5)[0] - camera.evaluate(0.5)[0]).max()
+    assert 0.05 < off <= 3.0 * np.linalg.norm(w) * (0.1 * K[0, 0] + 10.0), off
     with pytest.raises(ValueError, match="intrinsics_guess"):
         vg.make_trajectory_plan(H, H_inf, v1.points, turn=w)
     with pytest.raises(ValueError, match="turn"):
@@ -1051,15 +1054,18 @@ def test_where_no_retiming_keeps_the_view_a_turn_does_on_the_same_line_before_an
     plan = chosen.plan
     assert chosen.kind == "visibility" and chosen.margin_px >= needed
     assert plan.retreat == 0.0 and 0.0 < plan.turn_deg <= max(vg.VISIBILITY_TURNS_DEG)
-    assert plan.rotation_angle_deg == pytest.approx(shortest.rotation_angle_deg)
-    np.testing.assert_allclose(plan.evaluate(0.0)[0], v0.points, atol=1e-7)
-    np.testing.assert_allclose(plan.evaluate(1.0)[0], v1.points, atol=1e-9)
+    # The plan is the image of the camera on the shortest plan's line, turned off its geodesic.
+    s = np.linspace(0, 1, 65)
     seen = np.array([syn.project(K, X, case.scene.plane_W)[0] for X in
-                     _turned_path(case.X_WC0, case.X_WC1, np.linspace(0, 1, 65), plan.rotation_lag, np.asarray(plan.turn))])
+                     _turned_path(case.X_WC0, case.X_WC1, s, plan.rotation_lag, np.asarray(plan.turn))])
+    np.testing.assert_allclose(plan.evaluate(s), seen, atol=1e-6)
     margin = np.minimum(np.minimum(seen[..., 0], 640 - seen[..., 0]), np.minimum(seen[..., 1], 480 - seen[..., 1]))
     assert margin.min() >= needed - 1e-6
     detour = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, turns_deg=())
     assert detour.plan.retreat > 0 and detour.plan.turn_deg == 0.0
+    with pytest.raises(ValueError, match="intrinsics_guess"):
+        vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed,
+                                        intrinsics_guess=np.diag([0.0, K[1, 1], 1.0]))
 
 
 @pytest.mark.parametrize("frame", ["camera", "tool"])
