@@ -1362,6 +1362,18 @@ def make_visible_trajectory_plan(
             return None
         return VisiblePlan(plan, "visibility", plan_view_margin(plan, image_size), m0)
 
+    def least_keeping(low: float, high: float, found: VisiblePlan, plan_at, halvings: int) -> VisiblePlan:
+        """Bisection: the plan of the least value in (low, high] that keeps the margin
+        (``found``, at ``high``, does; ``plan_at(value)`` makes one), to (high - low) / 2**halvings."""
+        for _ in range(halvings):
+            mid = (low + high) / 2.0
+            trial = plan_at(mid)
+            if trial is not None and trial.margin_px >= margin_px:
+                high, found = mid, trial
+            else:
+                low = mid
+        return found
+
     for size in sorted({abs(lag) for lag in lags}):  # the least retiming that keeps the margin
         tried = [p for p in (attempt(0.0, lag) for lag in lags if abs(lag) == size) if p is not None]
         keeping = [p for p in tried if p.margin_px >= margin_px]
@@ -1382,15 +1394,10 @@ def make_visible_trajectory_plan(
             keeping = [(axis, p) for axis, p in tried if p is not None and p.margin_px >= margin_px]
             if keeping:
                 axis, found = max(keeping, key=lambda ap: ap[1].margin_px)
-                high = size
-                for _ in range(5):
-                    mid = (low + high) / 2.0
-                    trial = attempt(0.0, lag, math.radians(mid) * np.asarray(axis))
-                    if trial is not None and trial.margin_px >= margin_px:
-                        high, found = mid, trial
-                    else:
-                        low = mid
-                return found, widest
+                def turn_at(deg: float) -> VisiblePlan | None:
+                    return attempt(0.0, lag, math.radians(deg) * np.asarray(axis))
+
+                return least_keeping(low, size, found, turn_at, 5), widest
             low = size
         return None, widest
 
@@ -1411,16 +1418,8 @@ def make_visible_trajectory_plan(
                 continue
             if widest is None or found.margin_px > widest.margin_px:
                 widest = found
-            if found.margin_px >= margin_px:
-                high = retreat
-                for _ in range(6):  # the smallest retreat that keeps the margin, to 1/64 of the step
-                    mid = (low + high) / 2.0
-                    trial = attempt(mid, lag)
-                    if trial is not None and trial.margin_px >= margin_px:
-                        high, found = mid, trial
-                    else:
-                        low = mid
-                return found, widest
+            if found.margin_px >= margin_px:  # the smallest retreat that keeps it, to 1/64 of the step
+                return least_keeping(low, retreat, found, lambda r: attempt(r, lag), 6), widest
             low = retreat
         return None, widest
 
