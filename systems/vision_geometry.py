@@ -1297,21 +1297,26 @@ def make_visible_trajectory_plan(
     """The shortest plan when it keeps every point ``margin_px`` inside the image,
     otherwise one that does, as short as possible:
 
-    1. the same straight line and geodesic, retimed (``make_trajectory_plan``'s
+    1. the same straight line, with the camera turning off its geodesic on the way to
+       look back towards the target (``make_trajectory_plan``'s ``turn``, beyond the
+       paper; the calibrated 2-1/2-D variant that servos a point's image with a
+       straight translation, t + (x, y) + theta u_z, leaves the geodesic too): the
+       first of ``turns_deg`` (ascending) at which a turn about one of
+       ``VISIBILITY_TURN_AXES`` keeps the margin, then bisected (5 halvings) along the
+       axis that kept the most. The path stays the straight line; the rotation
+       travelled grows only by the turn's out-and-back, second order when it is
+       across the geodesic's axis; and the plan lasts about as long as the shortest;
+    2. else the same straight line and geodesic, retimed (``make_trajectory_plan``'s
        ``rotation_lag``: the frame turns later or earlier along its line, which moves
        where the target appears on the way while the path and the rotation stay the
-       shortest): the smallest |lag| of ``lags`` that keeps ``margin_px``;
-    2. else the same straight line, with the camera turning off its geodesic on the
-       way to look back towards the target (``make_trajectory_plan``'s ``turn``,
-       beyond the paper; the calibrated 2-1/2-D variant that servos a point's image
-       with a straight translation, t + (x, y) + theta u_z, leaves the geodesic too):
-       the first of ``turns_deg`` (ascending) at which a turn about one of
-       ``VISIBILITY_TURN_AXES`` keeps the margin, then bisected (5 halvings) along
-       the axis that kept the most, in step or timed with the lag that came closest,
-       whichever needs the smaller turn. The path stays the straight line; the
-       rotation travelled grows only by the turn's out-and-back, second order when
-       it is across the geodesic's axis;
-    3. else a detour: the planned frame backs away along its optical axis on the way
+       shortest): the smallest |lag| of ``lags`` that keeps ``margin_px``. Second,
+       because a retimed plan runs its turn and its line one after the other under
+       one time scaling and lasts up to ~3.7x as long (25-49 s against 8-16 s for the
+       turn, on 21 domain-study starts), and a real arm drifts over that time where
+       the image barely sees it (measured with the station's arm: 1.089 against
+       1.005 x the straight line on one start);
+    3. else a turn again, timed with the lag that came closest;
+    4. else a detour: the planned frame backs away along its optical axis on the way
        (the smallest of ``retreats`` (ascending) that keeps the margin, refined by
        6 halvings; ``make_trajectory_plan``'s ``retreat``, the principal point taken
        from ``intrinsics_guess``, else the image centre), in step or timed with the
@@ -1374,15 +1379,6 @@ def make_visible_trajectory_plan(
                 low = mid
         return found
 
-    for size in sorted({abs(lag) for lag in lags}):  # the least retiming that keeps the margin
-        tried = [p for p in (attempt(0.0, lag) for lag in lags if abs(lag) == size) if p is not None]
-        keeping = [p for p in tried if p.margin_px >= margin_px]
-        if keeping:  # (of the two signs, the larger margin)
-            return max(keeping, key=lambda p: p.margin_px)
-        for p in tried:
-            if p.margin_px > best.margin_px:
-                best = p
-
     def least_turn(lag: float) -> tuple[VisiblePlan | None, VisiblePlan | None]:
         """(the least turn that keeps the margin or None, the largest-margin turn tried)."""
         low, widest = 0.0, None
@@ -1401,12 +1397,25 @@ def make_visible_trajectory_plan(
             low = size
         return None, widest
 
+    turns = [least_turn(0.0)]  # the least turn in step
+    if turns[0][0] is not None:
+        return turns[0][0]
+
+    for size in sorted({abs(lag) for lag in lags}):  # the least retiming that keeps the margin
+        tried = [p for p in (attempt(0.0, lag) for lag in lags if abs(lag) == size) if p is not None]
+        keeping = [p for p in tried if p.margin_px >= margin_px]
+        if keeping:  # (of the two signs, the larger margin)
+            return max(keeping, key=lambda p: p.margin_px)
+        for p in tried:
+            if p.margin_px > best.margin_px:
+                best = p
+
     closest = best.plan.rotation_lag
     lags_tried = (0.0,) if closest == 0.0 else (0.0, closest)
-    turns = [least_turn(lag) for lag in lags_tried]
-    turned = [found for found, _ in turns if found is not None]
-    if turned:
-        return min(turned, key=lambda t: t.plan.turn_deg)
+    if closest != 0.0:  # a turn timed with the lag that came closest
+        turns.append(least_turn(closest))
+        if turns[1][0] is not None:
+            return turns[1][0]
 
     def least_retreat(lag: float) -> tuple[VisiblePlan | None, VisiblePlan | None]:
         """(the least retreat that keeps the margin or None, the largest-margin plan tried)."""

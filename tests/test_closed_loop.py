@@ -158,39 +158,39 @@ def _true_view_margin(scenario, result) -> float:
                                    np.minimum(uv[..., 1], size[1] - uv[..., 1]))))
 
 
-def test_where_the_shortest_plan_leaves_the_view_a_retimed_one_keeps_the_line_and_the_view() -> None:
+def test_where_the_shortest_plan_leaves_the_view_a_turn_keeps_the_line_and_the_view() -> None:
     """turns_out_of_view (domain start 0292, a 128 deg turn near the optical axis): IBUVS-C's
-    shortest plan takes plate marks 9 px out of the image. Retimed (the translation held back:
-    the camera turns first on its way), the plan keeps every mark in view on the same
-    straight line and geodesic, measured on the true projections over the run; the previous
-    planner backed away along the optical axis instead (a retreat of 0.086 of the depth)."""
+    shortest plan takes plate marks 9 px out of the image. The camera turns 2.2 deg off its
+    geodesic at mid-path, in step with its straight line, and every mark stays in view,
+    measured on the true projections over the run. Earlier planners backed away along the
+    optical axis (a retreat of 0.086 of the depth), then retimed the same line and geodesic
+    (the translation held back: a plan ~2.4x as long, 1.060x the line rendered)."""
     scenario, result = ideal_run(str(HERE / "scenarios" / "turns_out_of_view.yaml"), "ibuvs-c")
     r = result.report
     assert r["converged"], r["failure"] or r.get("note")
-    assert r["plan"] == "visibility" and r["plan_retreat"] == 0.0 and r["plan_rotation_lag"] < 0.0
+    assert r["plan"] == "visibility" and r["plan_retreat"] == 0.0 and r["plan_rotation_lag"] == 0.0
+    assert r["plan_turn_deg"] > 0
     assert r["plan_shortest_margin_px"] < 0 < 10 <= r["plan_margin_px"]
     assert r["camera_path_ratio"] <= 1.01 and r["camera_rotation_ratio"] <= 1.01
     margin = _true_view_margin(scenario, result)
     assert margin >= 5.0, margin
 
 
-@pytest.mark.parametrize("method, path_bound",
-                         [("ibuvs-r", 1.01), pytest.param("ibuvs-c", 1.03, marks=pytest.mark.slow)])
-def test_where_no_retiming_keeps_the_view_the_camera_looks_back_and_the_frame_keeps_its_line(
-        method: str, path_bound: float) -> None:
+@pytest.mark.parametrize("method", ["ibuvs-r", pytest.param("ibuvs-c", marks=pytest.mark.slow)])
+def test_where_no_retiming_keeps_the_view_the_camera_looks_back_and_the_frame_keeps_its_line(method: str) -> None:
     """looks_back_at_the_target (domain start 0282, a 136 deg turn): no retiming of the
     shortest plan keeps the plate marks in view. The camera turns off its geodesic on the way
     (its turn drawn with the camera model's K) while the planned frame keeps its straight
-    line, and every mark stays in view, measured on the true projections over the run. The
-    planner of the version before backed away along the optical axis instead: camera path
-    3.38x its line (IBUVS-C), tool path 5.02x (IBUVS-R); measured now 1.013 and 1.000, the
-    rotation 1.041 and 1.005x the geodesic."""
+    line, and every mark stays in view, measured on the true projections over the run.
+    Earlier planners backed away along the optical axis instead: camera path 3.38x its line
+    (IBUVS-C), tool path 5.02x (IBUVS-R); measured now 1.000 and 1.000, the rotation 1.004
+    and 1.005x the geodesic (turns of 5.2 and 6.2 deg)."""
     scenario, result = ideal_run(str(HERE / "scenarios" / "looks_back_at_the_target.yaml"), method)
     r = result.report
     assert r["converged"], r["failure"] or r.get("note")
     assert r["plan"] == "visibility" and r["plan_retreat"] == 0.0 and r["plan_turn_deg"] > 0
     frame = "camera" if method == "ibuvs-c" else "ee"
-    assert r[f"{frame}_path_ratio"] <= path_bound and r[f"{frame}_rotation_ratio"] <= 1.06
+    assert r[f"{frame}_path_ratio"] <= 1.01 and r[f"{frame}_rotation_ratio"] <= 1.02
     margin = _true_view_margin(scenario, result)
     assert margin >= 5.0, margin
 

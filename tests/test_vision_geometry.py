@@ -1127,8 +1127,13 @@ def test_the_visible_plan_is_the_shortest_when_it_stays_in_view_and_the_least_de
     easy = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=m0 - 1.0)
     assert easy.kind == "shortest" and easy.plan.retreat == 0.0 and easy.plan.rotation_lag == 0.0
     needed = m0 + 15.0  # the shortest path misses this margin by 15 px
-    # First the same line and geodesic, retimed: the least lag that keeps the margin, no detour.
-    retimed = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed)
+    # First the same line, the camera turned off its geodesic in step, no retiming, no detour.
+    turned = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed,
+                                             intrinsics_guess=case.scene.K)
+    assert turned.kind == "visibility" and turned.margin_px >= needed
+    assert turned.plan.rotation_lag == 0.0 and turned.plan.retreat == 0.0 and turned.plan.turn_deg > 0
+    # Without turns, the same line and geodesic retimed: the least lag that keeps the margin.
+    retimed = vg.make_visible_trajectory_plan(H, H_inf, v1.points, image_size=size, margin_px=needed, turns_deg=())
     assert retimed.kind == "visibility" and retimed.margin_px >= needed and retimed.shortest_margin_px == m0
     assert retimed.plan.retreat == 0.0 and retimed.plan.rotation_lag in vg.VISIBILITY_LAGS
     margins = {lag: vg.plan_view_margin(vg.make_trajectory_plan(H, H_inf, v1.points, rotation_lag=lag), size)

@@ -3,7 +3,7 @@
 # point 14 px off) and mount. The shortest plan of either frame takes marks tens of px out
 # of the image and no retiming keeps them in. The planner of the version before backed away
 # along the optical axis (IBUVS-C path 3.38x its line, IBUVS-R 5.02x); now the camera turns
-# off its geodesic on the way (~5-6 deg at mid-path) and the frame keeps its straight line.
+# off its geodesic on the way (~5-6 deg at mid-path, in step) and the frame keeps its line.
 name: looks_back_at_the_target
 camera:
   width: 640

@@ -1,8 +1,9 @@
 # Start 0292 of the domain study (models/studies/domain.yaml): a 128 deg turn about an axis
 # 5 deg off the optical one, 0.15 m of translation, another camera (f 321 px) and mount. The
 # straight line + geodesic of the camera in step (IBUVS-C's shortest plan) takes plate marks
-# 9 px out of the image; the same line and geodesic with the translation held back
-# (rotation_lag < 0) keeps them in, with no detour.
+# 9 px out of the image; the same line with the camera turned ~2 deg off its geodesic at
+# mid-path keeps them in, with no detour (so does the same line and geodesic with the
+# translation held back, rotation_lag < 0, in a plan ~2.4x as long).
 name: turns_out_of_view
 camera:
   width: 640
