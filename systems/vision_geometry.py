@@ -1240,12 +1240,12 @@ def make_trajectory_plan(
     return plan
 
 
-#: Retreats tried, in order, when the shortest plan leaves the view (fractions of the depth);
+#: Retreats tried, in order, when no turn or retiming keeps the view (fractions of the depth);
 #: the smallest that keeps the margin is then refined by bisection.
 VISIBILITY_RETREATS = (0.01, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0)
 
-#: Turns off the geodesic tried when no retiming keeps the view (``make_trajectory_plan``'s
-#: ``turn``): their peak angles in deg, about each of ``VISIBILITY_TURN_AXES``.
+#: Turns off the geodesic tried first when the shortest plan leaves the view
+#: (``make_trajectory_plan``'s ``turn``): their peak angles in deg, about each of ``VISIBILITY_TURN_AXES``.
 VISIBILITY_TURNS_DEG = (2.0, 4.0, 7.0, 10.0, 15.0, 20.0, 30.0, 45.0)
 
 #: The axes of those turns, in the planned camera's frame: tilt (about x), pan (about y),
@@ -1256,7 +1256,7 @@ VISIBILITY_TURN_AXES = tuple(
                        [0, 0, 1], [0, 0, -1]], dtype=float)
 )
 
-#: Rotation lags tried first when the shortest plan leaves the view (``plan_timing``):
+#: Rotation lags tried when no turn in step keeps the view (``plan_timing``):
 #: the same line and geodesic, the rotation held back (> 0) or the translation (< 0).
 VISIBILITY_LAGS = (0.2, -0.2, 0.4, -0.4, 0.6, -0.6, 0.8, -0.8, 0.9, -0.9, 0.99, -0.99)
 
