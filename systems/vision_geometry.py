@@ -915,16 +915,16 @@ class ImageTrajectoryPlan:
 
     def _turned(self, s: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """q, dq of the plan turned off its geodesic (``make_trajectory_plan``'s ``turn``):
-        ``K R_c^T K^-1 (q + x) - x``."""
+        ``M (q + x) - x`` with ``M = K R_c^T K^-1``, and its derivative ``M dq + M' (q + x)``."""
         if self._turn is None:
             return q, dq
         A1, A2, _ = self._turn
         a, b, da, db = (t[:, None, None] for t in self._turn_terms(s))
+        M = np.eye(3) + a * A1 + b * A2  # (S, 3, 3)
+        dM = da * A1 + db * A2
         y = q + self._xT[None]
-        A1y, A2y = np.einsum("ij,sjn->sin", A1, y), np.einsum("ij,sjn->sin", A2, y)
-        q2 = q + a * A1y + b * A2y
-        dq2 = dq + a * np.einsum("ij,sjn->sin", A1, dq) + b * np.einsum("ij,sjn->sin", A2, dq) + da * A1y + db * A2y
-        return q2, dq2
+        return (np.einsum("sij,sjn->sin", M, y) - self._xT[None],
+                np.einsum("sij,sjn->sin", M, dq) + np.einsum("sij,sjn->sin", dM, y))
 
     def _with_retreat(self, s: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._r is None:
@@ -1390,6 +1390,7 @@ def make_visible_trajectory_plan(
             keeping = [(axis, p) for axis, p in tried if p is not None and p.margin_px >= margin_px]
             if keeping:
                 axis, found = max(keeping, key=lambda ap: ap[1].margin_px)
+
                 def turn_at(deg: float) -> VisiblePlan | None:
                     return attempt(0.0, lag, math.radians(deg) * np.asarray(axis))
 
@@ -1397,9 +1398,10 @@ def make_visible_trajectory_plan(
             low = size
         return None, widest
 
-    turns = [least_turn(0.0)]  # the least turn in step
-    if turns[0][0] is not None:
-        return turns[0][0]
+    in_step, widest_in_step = least_turn(0.0)  # the least turn in step
+    if in_step is not None:
+        return in_step
+    widest_turns = [widest_in_step]
 
     for size in sorted({abs(lag) for lag in lags}):  # the least retiming that keeps the margin
         tried = [p for p in (attempt(0.0, lag) for lag in lags if abs(lag) == size) if p is not None]
@@ -1413,9 +1415,10 @@ def make_visible_trajectory_plan(
     closest = best.plan.rotation_lag
     lags_tried = (0.0,) if closest == 0.0 else (0.0, closest)
     if closest != 0.0:  # a turn timed with the lag that came closest
-        turns.append(least_turn(closest))
-        if turns[1][0] is not None:
-            return turns[1][0]
+        lagged, widest_lagged = least_turn(closest)
+        if lagged is not None:
+            return lagged
+        widest_turns.append(widest_lagged)
 
     def least_retreat(lag: float) -> tuple[VisiblePlan | None, VisiblePlan | None]:
         """(the least retreat that keeps the margin or None, the largest-margin plan tried)."""
@@ -1437,7 +1440,7 @@ def make_visible_trajectory_plan(
     detours = [found for found, _ in searched if found is not None]
     if detours:
         return min(detours, key=lambda d: d.plan.retreat)
-    for _, widest in turns + searched:  # none keeps it: the plan with the largest margin tried
+    for widest in widest_turns + [w for _, w in searched]:  # none keeps it: the largest margin tried
         if widest is not None and widest.margin_px > best.margin_px:
             best = widest
     return best
