@@ -235,6 +235,11 @@ class JacobianEstimate:
         model: the fitted camera model while it is used (None otherwise),
             e.g. for :func:`~uvs.systems.camera_model.solve_tool_pose` and
             :func:`~uvs.systems.camera_model.hand_eye_term`.
+        J_ahead: (2N, n) J half a control period ahead, at q + (T / 2) v with v
+            the measured joint velocity: a command held over the period moves the
+            image by J_ahead q̇ T up to third order in T (the midpoint rule), where
+            J q̇ T errs by T² J̇ q̇ / 2. The rows of a joint-space recursive
+            estimate cannot be moved along q and are J's; None (the default): J.
     """
 
     J: np.ndarray
@@ -254,6 +259,7 @@ class JacobianEstimate:
     model_fits: int = 0
     model_intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(0))
     model: CameraModel | None = None
+    J_ahead: np.ndarray | None = None
 
     @classmethod
     def uninitialized(cls, num_points: int, num_joints: int, space: str = "tool", method: str = "model",
@@ -273,6 +279,14 @@ class JacobianEstimate:
             value = np.array(getattr(self, name), dtype=dtype)
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+        if self.J_ahead is None:
+            object.__setattr__(self, "J_ahead", self.J)
+        else:
+            ahead = np.array(self.J_ahead, dtype=float)
+            if ahead.shape != self.J.shape:
+                raise ValueError(f"J_ahead has shape {ahead.shape}, J {self.J.shape}")
+            ahead.setflags(write=False)
+            object.__setattr__(self, "J_ahead", ahead)
 
 
 @dataclass(frozen=True)
@@ -514,7 +528,8 @@ class JacobianEstimator(LeafSystem):
     and why). Fits run in the update, never in the output.
 
     Output ``jacobian`` (JacobianEstimate), computed from the state and the
-    present ``joint_state`` (tool space) and ``features`` (the rows valid now,
+    present ``joint_state`` (tool space; ``J_ahead`` at q + v ``period_s`` / 2,
+    the middle of the coming period when ``period_s`` is the control period) and ``features`` (the rows valid now,
     for the singular values; method "model": the pixels the model's
     Jacobian is evaluated at for the rig edges' midpoints, which are no fixed
     points; the rigid marks' rows are at the model's own projections, which
@@ -865,17 +880,12 @@ class JacobianEstimator(LeafSystem):
         ok = ms is not None and ms.ok and ms.model is not None
         output.SetFromVector(np.asarray(ms.model.intrinsics, dtype=float) if ok else np.full(5, math.nan))
 
-    def _calc_jacobian(self, context, output) -> None:
-        st = self._get_state(context)
+    def _jacobian_at(self, st: _EstimatorState, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+        """(J at the joints q, its rows, its source) from the state; ``points`` the
+        measured pixels (the rig edges' rows of a model Jacobian are evaluated there)."""
         ms = st.model
         use_model = ms is not None and ms.ok and ms.model is not None
-        if not (st.initialized or use_model):
-            output.set_value(self._uninitialized_output(st))
-            return
         n = self._num_joints
-        q = np.asarray(self._joint_state.Eval(context)[:n], dtype=float)
-        features = self._features.Eval(context)
-        _, valid_now = _feature_vector(features, self._num_points)
         q_ok = bool(np.all(np.isfinite(q)))
         J_F = self._kinematics.tool_jacobian(q) if q_ok and (use_model or self._config.space == "tool") else None
         if self._config.space == "joint":
@@ -897,7 +907,7 @@ class JacobianEstimator(LeafSystem):
             # to 0.000 px, rendered in our station within the 0.25 px that would repeat a probe).
             # The rig edges' midpoints are no fixed points (the model holds an effective
             # position for each): their rows stay at the measured pixels.
-            at = np.where(self._rigid[:, None], np.nan, np.asarray(features.points, dtype=float))
+            at = np.where(self._rigid[:, None], np.nan, points)
             L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4(), at)
             J = np.where(rows[:, None], L @ J_F, J)
             row_valid = row_valid | rows
@@ -905,6 +915,28 @@ class JacobianEstimator(LeafSystem):
         elif use_model:
             J = np.full((2 * self._num_points, n), np.nan)
             source = "model"
+        return J, row_valid, source
+
+    def _calc_jacobian(self, context, output) -> None:
+        st = self._get_state(context)
+        ms = st.model
+        use_model = ms is not None and ms.ok and ms.model is not None
+        if not (st.initialized or use_model):
+            output.set_value(self._uninitialized_output(st))
+            return
+        n = self._num_joints
+        x = np.asarray(self._joint_state.Eval(context), dtype=float)
+        q, v = x[:n], x[n:]
+        features = self._features.Eval(context)
+        _, valid_now = _feature_vector(features, self._num_points)
+        points = np.asarray(features.points, dtype=float)
+        J, row_valid, source = self._jacobian_at(st, q, points)
+        # Half a period ahead at the measured joint velocity: the command about to be
+        # held over the period moves the image by J(q + T v / 2) qdot T to second order
+        # (the midpoint rule). A joint-space estimate cannot be moved (it is J itself).
+        J_ahead = J
+        if (self._config.space == "tool" or use_model) and np.all(np.isfinite(v)) and np.any(v != 0.0):
+            J_ahead, _, _ = self._jacobian_at(st, q + 0.5 * self._period * v, points)
         rows = row_valid & valid_now & np.all(np.isfinite(J), axis=1)
         # Features constrain the camera's 6-DOF pose: J has rank min(6, n) at most, and a
         # redundant arm's (n > 6) trailing singular values are zero by construction.
@@ -914,6 +946,7 @@ class JacobianEstimator(LeafSystem):
         output.set_value(
             JacobianEstimate(
                 J=J,
+                J_ahead=J_ahead,
                 row_valid=row_valid,
                 initialized=True,
                 singular_values=sv,

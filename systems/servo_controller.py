@@ -3,7 +3,9 @@ estimated image Jacobian.
 
 Classical regulation q̇ = -λ J⁺ (y - y*) for IBUVS and trajectory tracking
 q̇ = J⁺ (ẏ* - λ (y - y*(t))) for IBUVS-C/R (ẏ* the plan's feedforward, by
-default its velocity over the coming control period), with a damped least-squares
+default its velocity at the middle of the coming control period, and J the
+estimate's there: a command held over the period moves the image by
+J(q(t + T/2)) q̇ T, the midpoint rule), with a damped least-squares
 pseudoinverse near singularities, an optional image-speed cap and the joint
 speed limits. The Supervisor's phase decides who commands the arm; in every
 doubtful case the command is exactly zero (the arm stops).
@@ -358,11 +360,13 @@ class ServoController(LeafSystem):
         - joint_velocity_command
         - feature_error_rms_px
 
-    Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate, J at
-    the current q), ``reference_features`` y*(t) and ``reference_velocity``
-    ẏ*, the feedforward in px/s (2N each; an unconnected velocity reads as zero;
-    for a command held over the control period, the plan's direction at the
-    pace it keeps over that period, as TrajectoryGenerator gives it), ``phase`` (1) and
+    Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate: the
+    law maps through its ``J_ahead``, J half a control period ahead, which is J
+    itself unless the estimator fills it), ``reference_features`` y*(t) and
+    ``reference_velocity`` ẏ*, the feedforward in px/s (2N each; an unconnected
+    velocity reads as zero; for a command held over the control period, the
+    plan's image velocity at the middle of that period, as TrajectoryGenerator
+    gives it), ``phase`` (1) and
     ``override_velocity`` (n, the Supervisor's own motion command) and
     ``joint_state`` ([q; v], 2n; read for the noise measurement and, for a
     redundant arm whose ``kinematics`` is given, in TRACK the joint-centring motion of
@@ -482,7 +486,9 @@ class ServoController(LeafSystem):
         estimate: JacobianEstimate = self._jacobian.Eval(context)
         if not estimate.initialized:
             return zero
-        J = np.asarray(estimate.J, dtype=float)
+        # The command is held over the period: J half a period ahead maps it to the
+        # image's motion over the period (see JacobianEstimate.J_ahead).
+        J = np.asarray(estimate.J_ahead, dtype=float)
         if J.shape != (2 * self._num_points, self._n):
             raise ValueError(f"jacobian J has shape {J.shape}, expected {(2 * self._num_points, self._n)}")
         features = self._features_now(context)

@@ -46,6 +46,9 @@ __all__ = [
 
 TimeScaling = Literal["quintic", "cubic"]
 
+#: What ``reference_velocity`` can give (see :class:`TrajectoryGeneratorConfig`).
+VELOCITY_KINDS = ("period", "start", "instant")
+
 
 def time_scaling(kind: TimeScaling, tau: float) -> tuple[float, float]:
     """Path parameter s(tau) and ds/dtau on normalized time tau in [0, 1]
@@ -107,18 +110,24 @@ class TrajectoryGeneratorConfig:
             does (the planned frame backs away along its optical axis while it
             turns; ``make_visible_trajectory_plan``).
         visibility: False plans the shortest path always (the paper's method).
-        velocity: what ``reference_velocity`` gives. "period" (default): the
-            plan's direction now, dy*/ds at s(t), at the pace the plan keeps over
-            the coming control period T, (s(t + T) - s(t)) / T: the feedforward of
-            a command held over the period (a zero-order hold). "instant": dy*/dt
-            at t, for a continuous-time controller; held over a period it falls
-            behind while the plan accelerates (half a period of lag), which the
-            feedback then turned into an overshoot past the end of the line
-            (4.6 mm, 1.5 %, on a 0.29 m IBUVS-C move at 20 Hz with exact
-            features). Not the pixels' chord (y*(t + T) - y*(t)) / T: over a turn
-            the points move on arcs whose chords point inwards, and the pseudo-
-            inverse of J reads that as a move along the optical axis (IBUVS-R's tool
-            path 1.10 x its line on a 167 deg turn).
+        velocity: what ``reference_velocity`` gives, for a command held over
+            the control period T (a zero-order hold). "period" (default): the
+            plan's direction at the middle of the period, dy*/ds at s(t + T/2),
+            at the pace it keeps over the period, (s(t + T) - s(t)) / T. Mapped
+            through the image Jacobian at the middle of the period
+            (``JacobianEstimate.J_ahead``, which ServoController uses), the held
+            command lands on y*(t + T) up to third order in T: the midpoint rule.
+            "start": the direction at s(t) at that pace, for a controller that
+            maps through J at the start of the period. The first-order errors of
+            the two halves nearly cancel there (the plan's image curves much as a
+            held joint velocity bends it), but not entirely: exact features, 20 Hz,
+            a 51 deg turn over an 18 mm line, IBUVS-R fell 0.57 px behind and its
+            tool path was 1.021 x the line ("period": 0.05 px, 1.0004); either
+            half alone is far worse (1.19 and 1.58). "instant": dy*/dt at t, for a
+            continuous-time controller; held over a period it falls behind while
+            the plan accelerates (half a period of lag), which the feedback then
+            turned into an overshoot past the end of the line (4.6 mm, 1.5 %, on a
+            0.29 m IBUVS-C move at 20 Hz with exact features).
     """
 
     max_image_speed_px_per_s: float = 90.0
@@ -129,7 +138,7 @@ class TrajectoryGeneratorConfig:
     max_rotation_deg: float = DEFAULT_MAX_ROTATION_DEG
     keep_in_view_px: float = 10.0
     visibility: bool = True
-    velocity: Literal["period", "instant"] = "period"
+    velocity: Literal["period", "start", "instant"] = "period"
 
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
@@ -148,8 +157,8 @@ class TrajectoryGeneratorConfig:
             raise ValueError(f"keep_in_view_px: must lie in [0, 100), got {self.keep_in_view_px}")
         if not isinstance(self.visibility, bool):
             raise ValueError(f"visibility: must be true or false, got {self.visibility!r}")
-        if self.velocity not in ("period", "instant"):
-            raise ValueError(f"velocity: must be 'period' or 'instant', got {self.velocity!r}")
+        if self.velocity not in VELOCITY_KINDS:
+            raise ValueError(f"velocity: must be one of {', '.join(VELOCITY_KINDS)}, got {self.velocity!r}")
 
 
 def reference_velocity(
@@ -157,7 +166,7 @@ def reference_velocity(
     s_of_t: Callable[[float], tuple[float, float]],
     t: float,
     period_s: float,
-    kind: Literal["period", "instant"] = "period",
+    kind: Literal["period", "start", "instant"] = "period",
 ) -> np.ndarray:
     """The feedforward image velocity (N, 2) of a plan at time t, in px/s.
 
@@ -166,19 +175,21 @@ def reference_velocity(
         s_of_t: t -> (s, ds/dt) of its playback (s held at 0 before and at 1 after it).
         t: now.
         period_s: T, the control period.
-        kind: "period": dy*/ds at s(t) times (s(t + T) - s(t)) / T, the plan's
-            direction now at the pace it keeps over the coming period; "instant":
-            dy*/ds ds/dt at t (see :class:`TrajectoryGeneratorConfig`).
+        kind: "period": dy*/ds at s(t + T/2) times (s(t + T) - s(t)) / T, the
+            plan's direction at the middle of the coming period at the pace it
+            keeps over the period; "start": the same at s(t); "instant": dy*/ds
+            ds/dt at t (see :class:`TrajectoryGeneratorConfig`).
     """
-    if kind not in ("period", "instant"):
-        raise ValueError(f"kind: must be 'period' or 'instant', got {kind!r}")
+    if kind not in VELOCITY_KINDS:
+        raise ValueError(f"kind: must be one of {', '.join(VELOCITY_KINDS)}, got {kind!r}")
     if not (period_s > 0 and math.isfinite(period_s)):
         raise ValueError(f"period_s: must be positive and finite, got {period_s}")
     s0, ds_dt = s_of_t(t)
     if kind == "instant":
         return plan.derivative_at(s0) * ds_dt
     s1, _ = s_of_t(t + period_s)
-    return plan.derivative_at(s0) * ((s1 - s0) / period_s)
+    direction_at = s0 if kind == "start" else s_of_t(t + 0.5 * period_s)[0]
+    return plan.derivative_at(direction_at) * ((s1 - s0) / period_s)
 
 
 @_value_errors
@@ -360,9 +371,10 @@ class TrajectoryGenerator(LeafSystem):
 
     Outputs: ``reference_features`` y*(t) = [u0, v0, u1, v1, ...] (2N), from
     s(t) = time_scaling((t - start) / duration), and ``reference_velocity``
-    in px/s, the feedforward: by default the plan's direction at s(t) at the
-    pace it keeps over the coming control period, for a command held over the
-    period (dy*/dt with ``config.velocity = "instant"``; see
+    in px/s, the feedforward: by default the plan's direction at the middle of
+    the coming control period at the pace it keeps over the period, for a
+    command held over the period and mapped through J there (at its start with
+    ``config.velocity = "start"``, dy*/dt with ``"instant"``; see
     :func:`reference_velocity`); ``plan_status`` (PlanStatus). Before the first plan
     both hold the desired features with zero velocity; after a plan ends they
     hold its end point (the desired features) with zero velocity. Note the

@@ -20,6 +20,7 @@ from uvs.diagrams.runner import run_servo_task
 from uvs.diagrams.scenario import load_scenario, scenario_from_mapping
 from uvs.diagrams.servo_diagram import build_servo_loop
 from uvs.run import save_run
+from uvs.systems.phase import Phase
 
 HERE = Path(__file__).resolve().parent
 OTHER = HERE / "scenarios" / "other_camera_and_mount.yaml"
@@ -142,6 +143,21 @@ def test_random_starts_stay_on_the_line_to_its_end(name: str, method: str) -> No
     goal = scenario.X_WC_desired() if method == "ibuvs-c" else scenario.X_WF_desired()
     off, past = _line_excursions([poses[i] for i in seg], goal)
     assert off <= 1.0e-3 and past <= 1.0e-3, (off, past)
+
+
+def test_a_fast_turn_is_tracked_through_the_jacobian_half_a_period_ahead() -> None:
+    """fast_turn_short_line (domain start 0172, a 51 deg turn in 3 s over 18 mm), IBUVS-R,
+    exact features. The marks move on arcs at up to ~30 deg/s of turn: a command held over
+    the 50 ms period, with the feedforward and J taken at the period's start, fell 0.50 px
+    (RMS) behind the plan and the tool path was 1.021 x its line; at the period's middle
+    (the feedforward's direction and JacobianEstimate.J_ahead) measured 0.03 px and 1.0004."""
+    _, result = ideal_run(str(HERE / "scenarios" / "fast_turn_short_line.yaml"), "ibuvs-r")
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    track = np.rint(result.log.phase) == int(Phase.TRACK)
+    lag = float(np.nanmax(result.log.error_rms_px[track]))
+    assert lag <= 0.15, lag
+    assert r["ee_path_ratio"] <= 1.005 and r["ee_rotation_ratio"] <= 1.005
 
 
 def _true_view_margin(scenario, result) -> float:

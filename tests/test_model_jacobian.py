@@ -514,7 +514,9 @@ class ScriptedWorld(LeafSystem):
         output.set_value(ImageFeatures(points=p, point_valid=np.ones(p.shape[0], bool), image_size=syn.IMAGE_SIZE))
 
     def _calc_state(self, context, output):
-        output.SetFromVector(np.concatenate([self._q(context.get_time()), np.zeros(6)]))
+        t, h = context.get_time(), 1e-6
+        v = (self._q(t + h) - self._q(t - h)) / (2.0 * h)  # the script's own joint velocity
+        output.SetFromVector(np.concatenate([self._q(t), v]))
 
     def _calc_phase(self, context, output):
         output.SetAtIndex(0, float(self._phase(context.get_time())))
@@ -601,6 +603,31 @@ def test_estimator_model_method_in_a_loop(world, space):
     # The planner's K (a visibility turn is drawn with it): the same fit's, against the truth.
     out = intrinsics_port.Eval(est.GetMyContextFromRoot(simulator.get_context()))
     np.testing.assert_allclose(out[:4], [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], rtol=0.01)
+
+
+def test_j_ahead_predicts_the_image_motion_of_a_command_held_over_the_period(world):
+    """Mid-sweep, the joints moving at v: holding q̇ = v over the control period T moves
+    the true image by J_ahead v T (J half a period ahead) far better than by J v T (J
+    now), whose error is the first-order T^2 J' v / 2; J_ahead is the true J there."""
+    diagram, est = build(world, JacobianEstimatorConfig(method="model"))
+    simulator = Simulator(diagram)
+    t = PROBE_END + 0.2 + 1.0  # the middle of the sweep, its fastest
+    simulator.AdvanceTo(t)
+    estimate_now = estimate(simulator, est)
+    assert estimate_now.source == "model"
+    T, h = 1.0 / RATE_HZ, 1e-6
+    q = scripted_q(t)
+    v = (scripted_q(t + h) - scripted_q(t - h)) / (2.0 * h)
+    moved = (world.pixels(q + v * T) - world.pixels(q)).reshape(-1)  # the true image motion, v held
+    error_now = np.abs(estimate_now.J @ v * T - moved).max()
+    error_ahead = np.abs(estimate_now.J_ahead @ v * T - moved).max()
+    assert np.abs(moved).max() > 3.0  # a real motion: px per period
+    assert error_ahead < 0.02 * error_now, (error_ahead, error_now)  # measured 6e-5 against 0.054 px
+    assert rel(estimate_now.J_ahead, world.J(q + 0.5 * T * v)) < 0.01
+    # At rest there is nothing to look ahead to: J_ahead is J.
+    simulator.AdvanceTo(PROBE_END + 2.6)
+    at_rest = estimate(simulator, est)
+    np.testing.assert_array_equal(at_rest.J_ahead, at_rest.J)
 
 
 def test_the_model_jacobian_of_fixed_points_does_not_move_with_the_detector_noise(world):

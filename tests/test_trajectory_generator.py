@@ -158,11 +158,13 @@ def test_holds_the_desired_features_before_the_first_plan(truth) -> None:
     assert status.plan_id == 0 and not status.active and not status.finished and math.isnan(status.start_time)
 
 
-@pytest.mark.parametrize("kind,velocity", [("quintic", "period"), ("cubic", "period"), ("quintic", "instant")])
+@pytest.mark.parametrize("kind,velocity", [("quintic", "period"), ("cubic", "period"), ("quintic", "start"),
+                                           ("quintic", "instant")])
 def test_camera_plan_plays_the_true_camera_motion(case, truth, kind, velocity) -> None:
-    """y*(t) is the image of the true camera motion; the feedforward is its direction at s(t)
-    at the pace of the coming control period (for a command held over the period), or with
-    velocity="instant" its derivative."""
+    """y*(t) is the image of the true camera motion; the feedforward is its direction at
+    the middle of the coming control period (at s(t) with velocity="start") at the pace of
+    the period (for a command held over the period), or with velocity="instant" its
+    derivative."""
     H, H_inf, v0, v1 = truth
     config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, time_scaling=kind,
                                        velocity=velocity)
@@ -173,21 +175,26 @@ def test_camera_plan_plays_the_true_camera_motion(case, truth, kind, velocity) -
     assert status.plan_id == 1 and status.start_time == 0.0 and status.ok and status.active
     T = status.duration
     assert T > config.min_duration_s  # the speed bound, not the minimum, set it here
+
+    def true_direction(s: float) -> np.ndarray:  # d(true pixels)/ds, central differences
+        h = 1e-5
+        lo, hi = max(s - h, 0.0), min(s + h, 1.0)
+        P_lo, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([lo]))
+        P_hi, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([hi]))
+        return (P_hi[0] - P_lo[0]) / (hi - lo)
+
     for t in list(np.linspace(0.0, T, 13)) + [T - PERIOD_S / 2]:  # the last: a period clipped by the end
         y, ydot, status = outputs(system, context, t)
         s, ds_dtau = time_scaling(kind, t / T)
         P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([s]))
         assert np.abs(y - P_true[0]).max() <= 1e-6
         assert status.s == pytest.approx(s)
-        h = 1e-5
-        lo, hi = max(s - h, 0.0), min(s + h, 1.0)
-        P_lo, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([lo]))
-        P_hi, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([hi]))
         if velocity == "instant":
-            ydot_true = (P_hi[0] - P_lo[0]) / (hi - lo) * ds_dtau / T
+            ydot_true = true_direction(s) * ds_dtau / T
         else:
-            s_next, _ = time_scaling(kind, (t + PERIOD_S) / T)
-            ydot_true = (P_hi[0] - P_lo[0]) / (hi - lo) * (s_next - s) / PERIOD_S
+            s_next, _ = time_scaling(kind, min((t + PERIOD_S) / T, 1.0))
+            s_mid, _ = time_scaling(kind, min((t + PERIOD_S / 2) / T, 1.0))
+            ydot_true = true_direction(s if velocity == "start" else s_mid) * (s_next - s) / PERIOD_S
         assert np.abs(ydot - ydot_true).max() <= 1e-4 * max(1.0, np.abs(ydot_true).max())
     y, ydot, status = outputs(system, context, T + 0.5)
     assert np.abs(y - v1.points).max() <= 1e-9 and not ydot.any()
