@@ -529,8 +529,8 @@ class JacobianEstimator(LeafSystem):
 
     Output ``jacobian`` (JacobianEstimate), computed from the state and the
     present ``joint_state`` (tool space; ``J_ahead`` at q + v ``period_s`` / 2,
-    the middle of the coming period when ``period_s`` is the control period) and ``features`` (the rows valid now,
-    for the singular values; method "model": the pixels the model's
+    the middle of the coming period when ``period_s`` is the control period)
+    and ``features`` (the rows valid now, for the singular values; method "model": the pixels the model's
     Jacobian is evaluated at for the rig edges' midpoints, which are no fixed
     points; the rigid marks' rows are at the model's own projections, which
     detector noise does not move); it does not depend on ``phase``. Before
@@ -932,8 +932,8 @@ class JacobianEstimator(LeafSystem):
         points = np.asarray(features.points, dtype=float)
         J, row_valid, source = self._jacobian_at(st, q, points)
         # Half a period ahead at the measured joint velocity: the command about to be
-        # held over the period moves the image by J(q + T v / 2) qdot T to second order
-        # (the midpoint rule). A joint-space estimate cannot be moved (it is J itself).
+        # held over the period moves the image by J(q + T v / 2) qdot T, wrong only in the
+        # third order of T (the midpoint rule). A joint-space estimate cannot be moved.
         J_ahead = J
         if (self._config.space == "tool" or use_model) and np.all(np.isfinite(v)) and np.any(v != 0.0):
             J_ahead, _, _ = self._jacobian_at(st, q + 0.5 * self._period * v, points)

@@ -2,9 +2,9 @@
 estimated image Jacobian.
 
 Classical regulation q̇ = -λ J⁺ (y - y*) for IBUVS and trajectory tracking
-q̇ = J⁺ (ẏ* - λ (y - y*(t))) for IBUVS-C/R (ẏ* the plan's feedforward, by
-default its velocity at the middle of the coming control period, and J the
-estimate's there: a command held over the period moves the image by
+q̇ = J_ff⁺ ẏ* - λ J⁺ (y - y*(t)) for IBUVS-C/R (ẏ* the plan's feedforward, by
+default its velocity at the middle of the coming control period, and J_ff the
+estimate's J there: a command held over the period moves the image by
 J(q(t + T/2)) q̇ T, the midpoint rule), with a damped least-squares
 pseudoinverse near singularities, an optional image-speed cap and the joint
 speed limits. The Supervisor's phase decides who commands the arm; in every
@@ -135,12 +135,15 @@ def servo_law(
     max_damping: float = 0.0,
     max_feature_speed_px_per_s: float = math.inf,
     rank: int | None = TASK_DOF,
+    J_feedforward: np.ndarray | None = None,
 ) -> np.ndarray:
     """Image-based servo law q̇ = J⁺ (ẏ* - gain (y - y*)) over the usable rows.
 
     With ydot_ref = 0 it is the classical regulation q̇ = -gain J⁺ (y - y*).
-    Only rows that are valid (``row_valid``) and finite in y, y_ref, ydot_ref
-    and J take part; J⁺ is :func:`damped_pseudoinverse` of those rows. If the
+    With ``J_feedforward`` (e.g. J half a control period ahead) the feedforward
+    is mapped through it instead: q̇ = J_ff⁺ ẏ* - gain J⁺ (y - y*).
+    Only rows that are valid (``row_valid``) and finite in y, y_ref, ydot_ref,
+    J and J_feedforward take part; J⁺ is :func:`damped_pseudoinverse` of those rows. If the
     commanded image velocity J q̇ of some point (the norm of its two rows)
     exceeds ``max_feature_speed_px_per_s``, q̇ is scaled down uniformly.
 
@@ -152,6 +155,8 @@ def servo_law(
         row_valid: (2N,) rows to use.
         J: (2N, n) joint-space image Jacobian.
         gain: lambda in 1/s.
+        J_feedforward: (2N, n) the Jacobian the feedforward is mapped through
+            (None: J).
         sigma_threshold, max_damping: see :func:`damped_pseudoinverse`.
         max_feature_speed_px_per_s: image-speed cap (inf: none).
         rank: the task's rank (6: the camera's pose), see :func:`damped_pseudoinverse`.
@@ -169,12 +174,21 @@ def servo_law(
             f"and J {J.shape} disagree"
         )
     rows &= np.isfinite(y) & np.isfinite(y_ref) & np.isfinite(ydot_ref) & np.all(np.isfinite(J), axis=1)
+    if J_feedforward is not None:
+        J_feedforward = np.asarray(J_feedforward, dtype=float)
+        if J_feedforward.shape != J.shape:
+            raise ValueError(f"J_feedforward {J_feedforward.shape} and J {J.shape} disagree")
+        rows &= np.all(np.isfinite(J_feedforward), axis=1)
     qdot = np.zeros(J.shape[1])
     if not rows.any():
         return qdot
     Jr = J[rows]
-    ydot_cmd = ydot_ref[rows] - float(gain) * (y[rows] - y_ref[rows])
-    qdot = damped_pseudoinverse(Jr, sigma_threshold, max_damping, rank) @ ydot_cmd
+    feedback = -float(gain) * (y[rows] - y_ref[rows])
+    if J_feedforward is None:
+        qdot = damped_pseudoinverse(Jr, sigma_threshold, max_damping, rank) @ (ydot_ref[rows] + feedback)
+    else:
+        qdot = (damped_pseudoinverse(J_feedforward[rows], sigma_threshold, max_damping, rank) @ ydot_ref[rows]
+                + damped_pseudoinverse(Jr, sigma_threshold, max_damping, rank) @ feedback)
     if math.isfinite(max_feature_speed_px_per_s):
         ydot = np.zeros(y.shape[0])
         ydot[rows] = Jr @ qdot
@@ -361,8 +375,9 @@ class ServoController(LeafSystem):
         - feature_error_rms_px
 
     Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate: the
-    law maps through its ``J_ahead``, J half a control period ahead, which is J
-    itself unless the estimator fills it), ``reference_features`` y*(t) and
+    feedback is mapped through its J, J at the current q, the feedforward through
+    its ``J_ahead``, J half a control period ahead, which is J itself unless the
+    estimator fills it), ``reference_features`` y*(t) and
     ``reference_velocity`` ẏ*, the feedforward in px/s (2N each; an unconnected
     velocity reads as zero; for a command held over the control period, the
     plan's image velocity at the middle of that period, as TrajectoryGenerator
@@ -486,9 +501,7 @@ class ServoController(LeafSystem):
         estimate: JacobianEstimate = self._jacobian.Eval(context)
         if not estimate.initialized:
             return zero
-        # The command is held over the period: J half a period ahead maps it to the
-        # image's motion over the period (see JacobianEstimate.J_ahead).
-        J = np.asarray(estimate.J_ahead, dtype=float)
+        J = np.asarray(estimate.J, dtype=float)
         if J.shape != (2 * self._num_points, self._n):
             raise ValueError(f"jacobian J has shape {J.shape}, expected {(2 * self._num_points, self._n)}")
         features = self._features_now(context)
@@ -530,6 +543,10 @@ class ServoController(LeafSystem):
             sigma_threshold=c.sigma_threshold,
             max_damping=c.max_damping,
             max_feature_speed_px_per_s=c.max_feature_speed_px_per_s,
+            # The feedforward is held over the period: J half a period ahead maps it to the
+            # image's motion over the period (JacobianEstimate.J_ahead, the midpoint rule).
+            # The feedback, and with it the classical law (no feedforward), keeps J now.
+            J_feedforward=estimate.J_ahead if np.any(ydot_ref[rows] != 0.0) else None,
         )
         # TRACK only: SETTLE waits for every joint to come to rest.
         if self._null_space is not None and c.null_space_gain > 0.0 and phase is Phase.TRACK:

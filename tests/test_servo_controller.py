@@ -186,6 +186,24 @@ def test_reference_velocity_alone_is_realised(cam):
     np.testing.assert_allclose(qdot, v, rtol=1e-9)
 
 
+def test_feedforward_through_its_own_jacobian_and_feedback_through_j(cam):
+    """q̇ = J_ff⁺ ẏ* - gain J⁺ (y - y*): each part realised through its own Jacobian; with
+    J_ff = J it is the one-Jacobian law."""
+    J, J_ff = cam.J(Q0), cam.J(Q0 + np.radians([3.0, -2.0, 2.0, 4.0, -3.0, 5.0]))
+    v = np.radians([2.0, -1.0, 3.0, 1.0, -2.0, 4.0])
+    y = cam.y(Q0)
+    e = np.random.default_rng(5).normal(scale=1.0, size=y.size)
+    rows = np.ones(16, bool)
+    feedforward_only = servo_law(y, y, J_ff @ v, rows, J, 1.0, J_feedforward=J_ff)
+    np.testing.assert_allclose(feedforward_only, v, rtol=1e-9)
+    both = servo_law(y + e, y, J_ff @ v, rows, J, 0.7, J_feedforward=J_ff)
+    np.testing.assert_allclose(both - v, -0.7 * np.linalg.pinv(J) @ e, rtol=1e-9, atol=1e-12)
+    one = servo_law(y + e, y, J @ v, rows, J, 0.7)
+    np.testing.assert_allclose(servo_law(y + e, y, J @ v, rows, J, 0.7, J_feedforward=J), one, rtol=1e-12)
+    with pytest.raises(ValueError, match="J_feedforward"):
+        servo_law(y, y, J @ v, rows, J, 1.0, J_feedforward=J[:, :5])
+
+
 def test_classical_regulation_converges_with_the_true_jacobian(cam):
     """Euler steps of q̇ = -λ J(q)⁺ (y - y*) from 3 deg per joint off the goal."""
     q_goal = Q0 + np.radians([3.0, -3.0, 3.0, 3.0, -3.0, 3.0])
@@ -239,10 +257,12 @@ def test_feature_error_rms():
 V_LIMIT = np.array([2.0, 2.0, 3.0, 3.0, 3.0, 3.0])
 
 
-def estimate(J: np.ndarray, initialized: bool = True, row_valid: np.ndarray | None = None) -> JacobianEstimate:
+def estimate(J: np.ndarray, initialized: bool = True, row_valid: np.ndarray | None = None,
+             J_ahead: np.ndarray | None = None) -> JacobianEstimate:
     rows = np.ones(J.shape[0], bool) if row_valid is None else row_valid
     return JacobianEstimate(
         J=J,
+        J_ahead=J_ahead,
         row_valid=rows if initialized else np.zeros(J.shape[0], bool),
         initialized=initialized,
         singular_values=np.zeros(0),
@@ -308,6 +328,31 @@ def test_track_runs_the_tracking_law(rig, cam):
     )
     np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=1e-12)
     assert np.any(out != 0.0)
+
+
+def test_a_command_held_over_the_period_lands_on_the_reference_through_j_ahead(rig, cam):
+    """The plan: the true image motion of a joint velocity v held over T (0.4 rad/s, a
+    fast turn). Fed forward at that pace with no error, the command is v again, to
+    O(T^2), when the law maps through J at the period's middle (J_ahead, the true one
+    here); through J at its start it errs to first order."""
+    T = 0.05
+    v = np.array([0.3, -0.4, 0.35, 0.4, -0.3, 0.4])
+    y0 = cam.y(Q0)
+    ydot = (cam.y(Q0 + v * T) - y0) / T
+    common = dict(features=ImageFeatures(points=y0.reshape(-1, 2), point_valid=np.ones(N, bool)),
+                  reference_features=y0, reference_velocity=ydot, phase=Phase.TRACK)
+    _, _, _, fix = rig
+    at_start = fix(jacobian=estimate(cam.J(Q0)), **common)
+    ahead = fix(jacobian=estimate(cam.J(Q0), J_ahead=cam.J(Q0 + 0.5 * T * v)), **common)
+    miss_start = np.abs(cam.y(Q0 + at_start * T) - cam.y(Q0 + v * T)).max()
+    miss_ahead = np.abs(cam.y(Q0 + ahead * T) - cam.y(Q0 + v * T)).max()
+    assert np.abs(ahead - v).max() < 0.1 * np.abs(at_start - v).max()
+    assert miss_ahead < 0.02 * miss_start  # measured 0.0015 against 0.46 px, on a 15 px step
+    # The feedback keeps J now: without a feedforward (the classical law) J_ahead plays no part.
+    off_target = y0 + np.random.default_rng(3).normal(scale=2.0, size=y0.size)
+    regulate = dict(common, reference_features=off_target, reference_velocity=np.zeros_like(y0))
+    np.testing.assert_array_equal(fix(jacobian=estimate(cam.J(Q0), J_ahead=cam.J(Q0 + 0.5 * T * v)), **regulate),
+                                  fix(jacobian=estimate(cam.J(Q0)), **regulate))
 
 
 @pytest.mark.parametrize("phase", [Phase.TRACK, Phase.SETTLE, Phase.PROBE])
