@@ -236,10 +236,16 @@ class JacobianEstimate:
             e.g. for :func:`~uvs.systems.camera_model.solve_tool_pose` and
             :func:`~uvs.systems.camera_model.hand_eye_term`.
         J_ahead: (2N, n) J half a control period ahead, at q + (T / 2) v with v
-            the measured joint velocity: a command held over the period moves the
-            image by J_ahead q̇ T up to third order in T (the midpoint rule), where
-            J q̇ T errs by T² J̇ q̇ / 2. The rows of a joint-space recursive
-            estimate cannot be moved along q and are J's; None (the default): J.
+            the measured joint velocity (the command held over the last period,
+            taken for the one about to be held; at rest, as at the start of TRACK,
+            there is none): a command held over the period moves the image by
+            J_ahead q̇ T up to third order in T (the midpoint rule) where J q̇ T
+            errs by T² J̇ q̇ / 2 — for the camera model's rows; a tool-space
+            recursive estimate moves only its arm's part, L J_F(q + T v / 2), and a
+            joint-space one not at all. None (the default, and what the estimator
+            gives when it cannot look ahead): J itself; read
+            :attr:`feedforward_J`, which resolves it (so that
+            ``dataclasses.replace(estimate, J=...)`` leaves no stale value).
     """
 
     J: np.ndarray
@@ -279,14 +285,22 @@ class JacobianEstimate:
             value = np.array(getattr(self, name), dtype=dtype)
             value.setflags(write=False)
             object.__setattr__(self, name, value)
-        if self.J_ahead is None:
-            object.__setattr__(self, "J_ahead", self.J)
-        else:
+        if self.J_ahead is not None:
             ahead = np.array(self.J_ahead, dtype=float)
             if ahead.shape != self.J.shape:
                 raise ValueError(f"J_ahead has shape {ahead.shape}, J {self.J.shape}")
             ahead.setflags(write=False)
             object.__setattr__(self, "J_ahead", ahead)
+
+    @property
+    def feedforward_J(self) -> np.ndarray:
+        """The Jacobian to map a command held over the coming period through:
+        ``J_ahead`` where it is given and finite, J elsewhere (row by row)."""
+        if self.J_ahead is None:
+            return self.J
+        out = np.where(np.all(np.isfinite(self.J_ahead), axis=1)[:, None], self.J_ahead, self.J)
+        out.setflags(write=False)
+        return out
 
 
 @dataclass(frozen=True)
@@ -528,9 +542,10 @@ class JacobianEstimator(LeafSystem):
     and why). Fits run in the update, never in the output.
 
     Output ``jacobian`` (JacobianEstimate), computed from the state and the
-    present ``joint_state`` (tool space; ``J_ahead`` at q + v ``period_s`` / 2,
-    the middle of the coming period when ``period_s`` is the control period)
-    and ``features`` (the rows valid now, for the singular values; method "model": the pixels the model's
+    present ``joint_state`` (tool space, and the model's rows in either space:
+    ``J_ahead`` at q + v ``period_s`` / 2, the middle of the coming period when
+    ``period_s`` is the control period; the rig edges' rows there are evaluated
+    at the pixels measured now) and ``features`` (the rows valid now, for the singular values; method "model": the pixels the model's
     Jacobian is evaluated at for the rig edges' midpoints, which are no fixed
     points; the rigid marks' rows are at the model's own projections, which
     detector noise does not move); it does not depend on ``phase``. Before
@@ -550,7 +565,8 @@ class JacobianEstimator(LeafSystem):
         kinematics: the arm's kinematic model (never the camera's).
         num_points: N, the number of point features.
         config: estimator settings.
-        period_s: update period in s.
+        period_s: update period in s; also the look-ahead of ``J_ahead`` (half of
+            it), so give the control period the servo's command is held over.
         num_rigid_points: method "model": how many of the features, from the first,
             are fixed points of the scene (e.g. the plate's marks, with the rig
             edges' image midpoints after them); only those determine the camera
@@ -934,9 +950,10 @@ class JacobianEstimator(LeafSystem):
         # Half a period ahead at the measured joint velocity: the command about to be
         # held over the period moves the image by J(q + T v / 2) qdot T, wrong only in the
         # third order of T (the midpoint rule). A joint-space estimate cannot be moved.
-        J_ahead = J
+        J_ahead = None
         if (self._config.space == "tool" or use_model) and np.all(np.isfinite(v)) and np.any(v != 0.0):
             J_ahead, _, _ = self._jacobian_at(st, q + 0.5 * self._period * v, points)
+            # A row that is not usable ahead is J's (JacobianEstimate.feedforward_J).
         rows = row_valid & valid_now & np.all(np.isfinite(J), axis=1)
         # Features constrain the camera's 6-DOF pose: J has rank min(6, n) at most, and a
         # redundant arm's (n > 6) trailing singular values are zero by construction.

@@ -141,9 +141,10 @@ def servo_law(
 
     With ydot_ref = 0 it is the classical regulation q̇ = -gain J⁺ (y - y*).
     With ``J_feedforward`` (e.g. J half a control period ahead) the feedforward
-    is mapped through it instead: q̇ = J_ff⁺ ẏ* - gain J⁺ (y - y*).
-    Only rows that are valid (``row_valid``) and finite in y, y_ref, ydot_ref,
-    J and J_feedforward take part; J⁺ is :func:`damped_pseudoinverse` of those rows. If the
+    is mapped through it instead: q̇ = J_ff⁺ ẏ* - gain J⁺ (y - y*), each
+    pseudoinverse damped on its own; a row of J_ff that is not finite is J's.
+    Only rows that are valid (``row_valid``) and finite in y, y_ref, ydot_ref
+    and J take part; J⁺ is :func:`damped_pseudoinverse` of those rows. If the
     commanded image velocity J q̇ of some point (the norm of its two rows)
     exceeds ``max_feature_speed_px_per_s``, q̇ is scaled down uniformly.
 
@@ -151,7 +152,8 @@ def servo_law(
         y: (2N,) current features [u0, v0, u1, v1, ...] in px.
         y_ref: (2N,) reference y*(t).
         ydot_ref: (2N,) feedforward image velocity ẏ* in px/s (e.g. the plan's
-            velocity over the coming control period).
+            direction at the middle of the coming control period at the pace it
+            keeps over the period).
         row_valid: (2N,) rows to use.
         J: (2N, n) joint-space image Jacobian.
         gain: lambda in 1/s.
@@ -178,7 +180,7 @@ def servo_law(
         J_feedforward = np.asarray(J_feedforward, dtype=float)
         if J_feedforward.shape != J.shape:
             raise ValueError(f"J_feedforward {J_feedforward.shape} and J {J.shape} disagree")
-        rows &= np.all(np.isfinite(J_feedforward), axis=1)
+        J_feedforward = np.where(np.all(np.isfinite(J_feedforward), axis=1)[:, None], J_feedforward, J)
     qdot = np.zeros(J.shape[1])
     if not rows.any():
         return qdot
@@ -376,8 +378,8 @@ class ServoController(LeafSystem):
 
     Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate: the
     feedback is mapped through its J, J at the current q, the feedforward through
-    its ``J_ahead``, J half a control period ahead, which is J itself unless the
-    estimator fills it), ``reference_features`` y*(t) and
+    its ``feedforward_J``, J half a control period ahead where the estimator
+    gives it, J itself elsewhere), ``reference_features`` y*(t) and
     ``reference_velocity`` ẏ*, the feedforward in px/s (2N each; an unconnected
     velocity reads as zero; for a command held over the control period, the
     plan's image velocity at the middle of that period, as TrajectoryGenerator
@@ -546,7 +548,7 @@ class ServoController(LeafSystem):
             # The feedforward is held over the period: J half a period ahead maps it to the
             # image's motion over the period (JacobianEstimate.J_ahead, the midpoint rule).
             # The feedback, and with it the classical law (no feedforward), keeps J now.
-            J_feedforward=estimate.J_ahead if np.any(ydot_ref[rows] != 0.0) else None,
+            J_feedforward=estimate.feedforward_J if np.any(ydot_ref[rows] != 0.0) else None,
         )
         # TRACK only: SETTLE waits for every joint to come to rest.
         if self._null_space is not None and c.null_space_gain > 0.0 and phase is Phase.TRACK:

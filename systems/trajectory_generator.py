@@ -410,9 +410,11 @@ class TrajectoryGenerator(LeafSystem):
                 the desired midpoints once it has ended (for settling).
             period_s: the control period: how often the plan request input is
                 checked (the plan starts at the first check after the request),
-                and the period T over which the default feedforward keeps the
-                plan's pace (``config.velocity = "period"``): it must be the
-                period of the controller's held command.
+                and the period T over which the feedforward keeps the plan's pace
+                (``config.velocity`` "period", whose direction is taken at T / 2, or
+                "start"): it must be the period of the controller's held command,
+                and the JacobianEstimator's ``period_s`` (its ``J_ahead`` looks
+                T / 2 ahead).
         """
         super().__init__()
         if frame not in ("camera", "tool"):

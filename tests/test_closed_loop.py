@@ -149,8 +149,9 @@ def test_a_fast_turn_is_tracked_through_the_jacobian_half_a_period_ahead() -> No
     """fast_turn_short_line (domain start 0172, a 51 deg turn in 3 s over 18 mm), IBUVS-R,
     exact features. The marks move on arcs at up to ~30 deg/s of turn: a command held over
     the 50 ms period, with the feedforward and J taken at the period's start, fell 0.50 px
-    (RMS) behind the plan and the tool path was 1.021 x its line; at the period's middle
-    (the feedforward's direction and JacobianEstimate.J_ahead) measured 0.03 px and 1.0004."""
+    (RMS; 0.57 px at the worst point) behind the plan and the tool path was 1.021 x its
+    line; at the period's middle (the feedforward's direction and JacobianEstimate.J_ahead)
+    measured 0.03 px (RMS; 0.05 px) and 1.0004."""
     _, result = ideal_run(str(HERE / "scenarios" / "fast_turn_short_line.yaml"), "ibuvs-r")
     r = result.report
     assert r["converged"], r["failure"] or r.get("note")
@@ -412,14 +413,15 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
         assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
 
 
-# One rendered noisy run costs 4-7 min here: with a second one (Case I IBUVS-R at 1.0 px,
-# measured passing: ~0.23 mm, path 1.11) the whole suite took 14 min of the 15 allowed, so
-# the 1.0 px bound is checked rendered by measurement (README) and in fast mode above.
+# One rendered noisy run costs ~3 min here (185 s for Case II IBUVS-R): both planned methods
+# at 0.5 px; the 1.0 px bound is checked rendered by measurement (README) and in fast mode above.
 @pytest.mark.slow
-# The issue asks 1.05 x the straight line at 0.5 px. This run gave 1.034, then 1.051 (a new noise
+# The issue asks 1.05 x the straight line at 0.5 px. IBUVS-C gave 1.034, then 1.051 (a new noise
 # draw once the block took its frames 1 us before each tick), and 1.025 since a noisy probe is
-# repeated at its largest amplitude.
-@pytest.mark.parametrize("name, method, noise_px, max_path_ratio", [("case2", "ibuvs-c", 0.5, 1.05)])
+# repeated at its largest amplitude. IBUVS-R, measured on the version that added it: 0.225 mm /
+# 0.0096 deg, tool path 1.0215 (Case I, the same seed: 0.209 mm, but 1.052, outside 1.05).
+@pytest.mark.parametrize("name, method, noise_px, max_path_ratio",
+                         [("case2", "ibuvs-c", 0.5, 1.05), ("case2", "ibuvs-r", 0.5, 1.05)])
 def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bounds(
     name: str, method: str, noise_px: float, max_path_ratio: float
 ) -> None:

@@ -202,6 +202,13 @@ def test_feedforward_through_its_own_jacobian_and_feedback_through_j(cam):
     np.testing.assert_allclose(servo_law(y + e, y, J @ v, rows, J, 0.7, J_feedforward=J), one, rtol=1e-12)
     with pytest.raises(ValueError, match="J_feedforward"):
         servo_law(y, y, J @ v, rows, J, 1.0, J_feedforward=J[:, :5])
+    # A row of J_ff that is not finite is J's: the feedback keeps every row.
+    partly = J_ff.copy()
+    partly[2] = np.nan
+    patched = J_ff.copy()
+    patched[2] = J[2]
+    np.testing.assert_allclose(servo_law(y + e, y, J_ff @ v, rows, J, 0.7, J_feedforward=partly),
+                               servo_law(y + e, y, J_ff @ v, rows, J, 0.7, J_feedforward=patched), rtol=1e-12)
 
 
 def test_classical_regulation_converges_with_the_true_jacobian(cam):
