@@ -243,9 +243,10 @@ class JacobianEstimate:
             errs by T² J̇ q̇ / 2 — for the camera model's rows; a tool-space
             recursive estimate moves only its arm's part, L J_F(q + T v / 2), and a
             joint-space one not at all. None (the default, and what the estimator
-            gives when it cannot look ahead): J itself; read
-            :attr:`feedforward_J`, which resolves it (so that
-            ``dataclasses.replace(estimate, J=...)`` leaves no stale value).
+            gives when it cannot look ahead): J itself (kept None, not filled in,
+            so that ``dataclasses.replace(estimate, J=...)`` leaves no stale
+            value). A row that is not finite ahead counts as J's
+            (:func:`~uvs.systems.servo_controller.servo_law`).
     """
 
     J: np.ndarray
@@ -291,16 +292,6 @@ class JacobianEstimate:
                 raise ValueError(f"J_ahead has shape {ahead.shape}, J {self.J.shape}")
             ahead.setflags(write=False)
             object.__setattr__(self, "J_ahead", ahead)
-
-    @property
-    def feedforward_J(self) -> np.ndarray:
-        """The Jacobian to map a command held over the coming period through:
-        ``J_ahead`` where it is given and finite, J elsewhere (row by row)."""
-        if self.J_ahead is None:
-            return self.J
-        out = np.where(np.all(np.isfinite(self.J_ahead), axis=1)[:, None], self.J_ahead, self.J)
-        out.setflags(write=False)
-        return out
 
 
 @dataclass(frozen=True)
@@ -379,6 +370,11 @@ class _ModelState(Immutable):
             ModelSamples(np.zeros((0, 4, 4)), np.zeros((0, num_points, 2)), np.zeros((0, num_points), dtype=bool)),
             np.zeros(0, dtype=bool),
         )
+
+    @property
+    def in_use(self) -> CameraModel | None:
+        """The fitted model when J comes from it (the latest fit is good), else None."""
+        return self.model if self.ok else None
 
 
 def add_model_sample(
@@ -545,7 +541,8 @@ class JacobianEstimator(LeafSystem):
     present ``joint_state`` (tool space, and the model's rows in either space:
     ``J_ahead`` at q + v ``period_s`` / 2, the middle of the coming period when
     ``period_s`` is the control period; the rig edges' rows there are evaluated
-    at the pixels measured now) and ``features`` (the rows valid now, for the singular values; method "model": the pixels the model's
+    at the pixels measured now) and ``features`` (the rows valid now, for the
+    singular values; method "model": the pixels the model's
     Jacobian is evaluated at for the rig edges' midpoints, which are no fixed
     points; the rigid marks' rows are at the model's own projections, which
     detector noise does not move); it does not depend on ``phase``. Before
@@ -893,14 +890,14 @@ class JacobianEstimator(LeafSystem):
 
     def _calc_model_intrinsics(self, context, output) -> None:
         ms = self._get_state(context).model
-        ok = ms is not None and ms.ok and ms.model is not None
-        output.SetFromVector(np.asarray(ms.model.intrinsics, dtype=float) if ok else np.full(5, math.nan))
+        model = None if ms is None else ms.in_use
+        output.SetFromVector(np.full(5, math.nan) if model is None else np.asarray(model.intrinsics, dtype=float))
 
     def _jacobian_at(self, st: _EstimatorState, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
         """(J at the joints q, its rows, its source) from the state; ``points`` the
         measured pixels (the rig edges' rows of a model Jacobian are evaluated there)."""
-        ms = st.model
-        use_model = ms is not None and ms.ok and ms.model is not None
+        model = None if st.model is None else st.model.in_use
+        use_model = model is not None
         n = self._num_joints
         q_ok = bool(np.all(np.isfinite(q)))
         J_F = self._kinematics.tool_jacobian(q) if q_ok and (use_model or self._config.space == "tool") else None
@@ -924,7 +921,7 @@ class JacobianEstimator(LeafSystem):
             # The rig edges' midpoints are no fixed points (the model holds an effective
             # position for each): their rows stay at the measured pixels.
             at = np.where(self._rigid[:, None], np.nan, points)
-            L, rows = ms.model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4(), at)
+            L, rows = model.tool_jacobian(self._kinematics.tool_pose(q).GetAsMatrix4(), at)
             J = np.where(rows[:, None], L @ J_F, J)
             row_valid = row_valid | rows
             source = "model"
@@ -935,8 +932,7 @@ class JacobianEstimator(LeafSystem):
 
     def _calc_jacobian(self, context, output) -> None:
         st = self._get_state(context)
-        ms = st.model
-        use_model = ms is not None and ms.ok and ms.model is not None
+        use_model = st.model is not None and st.model.in_use is not None
         if not (st.initialized or use_model):
             output.set_value(self._uninitialized_output(st))
             return
@@ -953,7 +949,6 @@ class JacobianEstimator(LeafSystem):
         J_ahead = None
         if (self._config.space == "tool" or use_model) and np.all(np.isfinite(v)) and np.any(v != 0.0):
             J_ahead, _, _ = self._jacobian_at(st, q + 0.5 * self._period * v, points)
-            # A row that is not usable ahead is J's (JacobianEstimate.feedforward_J).
         rows = row_valid & valid_now & np.all(np.isfinite(J), axis=1)
         # Features constrain the camera's 6-DOF pose: J has rank min(6, n) at most, and a
         # redundant arm's (n > 6) trailing singular values are zero by construction.

@@ -378,8 +378,8 @@ class ServoController(LeafSystem):
 
     Inputs: ``features`` (ImageFeatures), ``jacobian`` (JacobianEstimate: the
     feedback is mapped through its J, J at the current q, the feedforward through
-    its ``feedforward_J``, J half a control period ahead where the estimator
-    gives it, J itself elsewhere), ``reference_features`` y*(t) and
+    its ``J_ahead``, J half a control period ahead where the estimator gives it,
+    J itself elsewhere), ``reference_features`` y*(t) and
     ``reference_velocity`` ẏ*, the feedforward in px/s (2N each; an unconnected
     velocity reads as zero; for a command held over the control period, the
     plan's image velocity at the middle of that period, as TrajectoryGenerator
@@ -548,7 +548,7 @@ class ServoController(LeafSystem):
             # The feedforward is held over the period: J half a period ahead maps it to the
             # image's motion over the period (JacobianEstimate.J_ahead, the midpoint rule).
             # The feedback, and with it the classical law (no feedforward), keeps J now.
-            J_feedforward=estimate.feedforward_J if np.any(ydot_ref[rows] != 0.0) else None,
+            J_feedforward=estimate.J_ahead if np.any(ydot_ref[rows] != 0.0) else None,
         )
         # TRACK only: SETTLE waits for every joint to come to rest.
         if self._null_space is not None and c.null_space_gain > 0.0 and phase is Phase.TRACK:

@@ -625,22 +625,16 @@ def test_j_ahead_predicts_the_image_motion_of_a_command_held_over_the_period(wor
     assert np.abs(moved).max() > 3.0  # a real motion: px per period
     assert error_ahead < 0.02 * error_now, (error_ahead, error_now)  # measured 6e-5 against 0.054 px
     assert rel(estimate_now.J_ahead, world.J(q + 0.5 * T * v)) < 0.01
-    # At rest there is nothing to look ahead to: the feedforward's Jacobian is J.
+    # At rest there is nothing to look ahead to: J_ahead is None (J itself), and stays
+    # None through a replace of J (no stale value).
     simulator.AdvanceTo(PROBE_END + 2.6)
     at_rest = estimate(simulator, est)
     assert at_rest.J_ahead is None
-    np.testing.assert_array_equal(at_rest.feedforward_J, at_rest.J)
-    # A hand-made estimate: J_ahead is checked, frozen, and never stale after a replace.
+    assert dataclasses.replace(at_rest, J=2.0 * at_rest.J).J_ahead is None
+    # A hand-made estimate: J_ahead is checked and frozen.
     with pytest.raises(ValueError, match="J_ahead"):
         dataclasses.replace(estimate_now, J_ahead=estimate_now.J[:, :5])
     assert not estimate_now.J_ahead.flags.writeable
-    moved_J = dataclasses.replace(at_rest, J=2.0 * at_rest.J)
-    np.testing.assert_array_equal(moved_J.feedforward_J, 2.0 * at_rest.J)
-    partly = estimate_now.J_ahead.copy()
-    partly[3] = np.nan  # a row not usable ahead is J's
-    mixed = dataclasses.replace(estimate_now, J_ahead=partly).feedforward_J
-    np.testing.assert_array_equal(mixed[3], estimate_now.J[3])
-    np.testing.assert_array_equal(mixed[4], estimate_now.J_ahead[4])
 
 
 def test_the_model_jacobian_of_fixed_points_does_not_move_with_the_detector_noise(world):
