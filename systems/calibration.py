@@ -304,11 +304,15 @@ class CalibrationPhase:
             if source == "model":
                 return self._fail(state, t, f"hand-eye term: {why}")
             state = self._event(state, t, f"camera model not used for the hand-eye term: {why}")
+        # Per mark of the taught image; one it lacks (hidden there) has none and is not planned.
+        seen = np.flatnonzero(inp.desired.point_valid & np.all(np.isfinite(inp.desired.points), axis=1))
         try:
-            solution = solve_hand_eye_term(est0.H, state.rotations, inp.desired.points, H_inf=est0.H_inf)
+            solution = solve_hand_eye_term(est0.H, state.rotations, inp.desired.points[seen], H_inf=est0.H_inf)
         except ValueError as err:
             return self._fail(state, t, f"hand-eye term: {err}")
-        state = replace(state, hand_eye_term=np.array(solution.x), hand_eye_rank=int(solution.rank),
+        x = np.full((inp.desired.num_points, 3), np.nan)
+        x[seen] = solution.x
+        state = replace(state, hand_eye_term=x, hand_eye_rank=int(solution.rank),
                         hand_eye_source="homography")
         state = self._event(state, t, f"hand-eye term from {len(state.rotations)} rotations (rank {solution.rank})")
         return self._enter(state, Phase.PLAN, t, motion=Motion())

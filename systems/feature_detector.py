@@ -20,10 +20,18 @@ large they look:
   has a tenth of its area; the edges of a colour are its elongated blobs of a
   tenth of the largest one's area or more, none when there are more than the rig
   has of that colour.
+* Whole: the plane marks are discs of one size on one plane, so the area each
+  covers in the image follows from where it is: the cube root of a small disc's
+  imaged area is an affine function of its image position (the plane-to-image
+  homography scales areas by the cube of its projective denominator). A mark
+  that covers clearly less than the other marks' fit predicts at its place is
+  partly hidden (an occluder that leaves the blob convex, which the shape test
+  cannot see) and reported invalid: its centre would be off by up to a pixel.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import cv2
@@ -61,6 +69,13 @@ class DetectorConfig:
         border_px: a blob closer than this to the image border is no candidate (the
             border may cut it), so a mark there is reported invalid.
         weight_radius_px: how far beyond a blob anti-aliased pixels are weighed in.
+        min_area_ratio: a plane mark whose imaged area (anti-aliased coverage) is
+            below this fraction of what the other marks predict at its place is
+            taken as partly hidden and reported invalid (see
+            :func:`partly_hidden_marks`; judged when at least 6 marks are seen).
+            Whole marks come within 3 % of the prediction on rendered views;
+            a tenth of a disc hidden moves its centre by ~0.1 of its radius.
+            0 turns the test off, for a target whose plane marks differ in size.
     """
 
     min_chroma: float = 0.08
@@ -73,6 +88,7 @@ class DetectorConfig:
     min_edge_elongation: float = 2.5
     border_px: float = 1.0
     weight_radius_px: int = 2
+    min_area_ratio: float = 0.9
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_chroma < 0.8:
@@ -87,6 +103,8 @@ class DetectorConfig:
             raise ValueError(f"max_area_fraction: must be in (0, 1], got {self.max_area_fraction}")
         if not self.max_point_elongation >= 1.0:
             raise ValueError(f"max_point_elongation: must be >= 1, got {self.max_point_elongation}")
+        if not 0.0 <= self.min_area_ratio < 1.0:
+            raise ValueError(f"min_area_ratio: must be in [0, 1), got {self.min_area_ratio}")
 
 
 @dataclass(frozen=True)
@@ -146,6 +164,95 @@ def _upper_quartile(values: np.ndarray) -> float:
     return float(part[lo] + (pos - lo) * (part[hi] - part[lo]))
 
 
+#: Fewest plane marks seen for :func:`partly_hidden_marks` to judge: a fit of 5 others, one of
+#: them perhaps hidden too, leaves the law's 3 coefficients over-determined.
+MIN_MARKS_FOR_AREA_TEST = 6
+
+
+def _area_law_ratios(X: np.ndarray, root: np.ndarray, fitted: np.ndarray) -> np.ndarray:
+    """(m,) each mark's area over the area law's prediction at its place, the law (the cube
+    root of the area affine in the position, rows of X = [1, u, v]) fitted by least squares
+    to the ``fitted`` marks other than itself; inf where those fit no plane (fewer than 4,
+    or on a line)."""
+    m = len(root)
+    W = np.repeat(fitted[None, :].astype(float), m, axis=0)
+    W[np.arange(m), np.arange(m)] = 0.0
+    A = np.einsum("ik,kp,kq->ipq", W, X, X)
+    b = np.einsum("ik,kp,k->ip", W, X, root)
+    usable = (W.sum(axis=1) >= 4) & (np.linalg.cond(A) < 1e8)
+    A[~usable] = np.eye(3)
+    predicted = np.einsum("ip,ip->i", X, np.linalg.solve(A, b[..., None])[..., 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(usable & (predicted > 0.0), (root / predicted) ** 3, np.inf)
+
+
+def _tightest_fit(X: np.ndarray, root: np.ndarray, leave_out: int) -> np.ndarray:
+    """(m,) bool: the marks left when the ``leave_out`` marks whose removal makes the area
+    law fit the rest most tightly (least RMS relative residual) are taken out."""
+    m = len(root)
+    if leave_out <= 0:
+        return np.ones(m, dtype=bool)
+    sets = np.array(list(itertools.combinations(range(m), leave_out)))
+    W = np.ones((len(sets), m))
+    W[np.arange(len(sets))[:, None], sets] = 0.0
+    A = np.einsum("ck,kp,kq->cpq", W, X, X)
+    b = np.einsum("ck,kp,k->cp", W, X, root)
+    usable = np.linalg.cond(A) < 1e8
+    A[~usable] = np.eye(3)
+    residual = (np.linalg.solve(A, b[..., None])[..., 0] @ X.T) / root - 1.0
+    rms = np.where(usable, np.sqrt((W * residual**2).sum(axis=1) / W.sum(axis=1)), np.inf)
+    return W[int(np.argmin(rms))].astype(bool)
+
+
+def partly_hidden_marks(
+    points: np.ndarray, valid: np.ndarray, areas: np.ndarray, min_area_ratio: float
+) -> np.ndarray:
+    """Which plane marks cover too little of the image for where they are: partly hidden.
+
+    Equal small discs on one plane image with areas ``a`` whose cube roots are an
+    affine function of the image position p: the image-to-plane homography G
+    scales areas by det(G) / (g3 . [p, 1])^3, whose inverse is the disc's imaged
+    area over its true one. Each mark's area is compared with that law fitted (by
+    least squares) to the other marks, and flagged when below ``min_area_ratio``
+    times the prediction. A second hidden mark among the others would lower the
+    prediction and tilt the fit, so the marks (one with 6 marks seen, two with 7
+    or more) whose removal lets the law fit the rest most tightly are left out of
+    every fit; with whole marks that costs a fit of 5 or more marks nothing. The
+    mark furthest below is flagged, left out, and the rest judged again, while at
+    least :data:`MIN_MARKS_FOR_AREA_TEST` are left. A fit whose marks lie on a
+    line predicts nothing (the mark is kept).
+
+    Args:
+        points: (N, 2) image positions.
+        valid: (N,) marks seen.
+        areas: (N,) imaged areas (pixels); ignored where not valid.
+        min_area_ratio: in [0, 1); 0 flags nothing.
+
+    Returns:
+        (N,) bool, True for the marks taken as partly hidden (all valid ones).
+    """
+    points, areas = np.asarray(points, dtype=float), np.asarray(areas, dtype=float)
+    flagged = np.zeros(len(points), dtype=bool)
+    if min_area_ratio <= 0.0:
+        return flagged
+    ok = np.asarray(valid, dtype=bool) & np.all(np.isfinite(points), axis=1) & np.isfinite(areas) & (areas > 0)
+    while np.count_nonzero(ok) >= MIN_MARKS_FOR_AREA_TEST:
+        kept = np.flatnonzero(ok)
+        m = kept.size
+        # Centred and scaled positions keep the 3x3 normal equations well conditioned.
+        p = points[kept] - points[kept].mean(axis=0)
+        X = np.column_stack([np.ones(m), p / max(float(np.abs(p).max()), 1e-9)])
+        root = np.cbrt(areas[kept])
+        fitted = _tightest_fit(X, root, min(2, m - 5))
+        ratios = _area_law_ratios(X, root, fitted)
+        worst = int(np.argmin(ratios))
+        if not ratios[worst] < min_area_ratio:
+            break
+        flagged[kept[worst]] = True
+        ok[kept[worst]] = False
+    return flagged
+
+
 @dataclass(frozen=True)
 class _Blob:
     area: int
@@ -155,6 +262,11 @@ class _Blob:
     solidity: float
     coords: np.ndarray  # (n, 2) continuous coordinates of weighted pixels
     weights: np.ndarray  # (n,)
+
+    @property
+    def coverage(self) -> float:
+        """Area in pixels with anti-aliased pixels counted by their coverage (sub-pixel exact)."""
+        return float(self.weights.sum())
 
     @property
     def elongation(self) -> float:
@@ -171,7 +283,9 @@ class FeatureExtractor:
     tolerance) joined into blobs; blobs touching the border or covering more
     than ``max_area_fraction`` of the image are dropped; a point is then the
     largest compact blob of its colour (solidity and elongation), an edge an
-    elongated one. Whatever shares a mark's hue but not its size and shape is
+    elongated one, and a plane mark that covers clearly less of the image than
+    the other marks predict at its place is partly hidden: invalid
+    (:func:`partly_hidden_marks`). Whatever shares a mark's hue but not its size and shape is
     ignored, so it neither becomes the mark nor makes it ambiguous.
 
     Args:
@@ -365,6 +479,7 @@ class FeatureExtractor:
         labels, (rows, cols, classes) = self._classify(rgb)
         points = np.full((self.num_points, 2), np.nan)
         point_valid = np.zeros(self.num_points, dtype=bool)
+        point_area = np.full(self.num_points, np.nan)
         segments = np.full((self.num_segments, 2, 2), np.nan)
         segment_valid = np.zeros(self.num_segments, dtype=bool)
         # One pass over the labelled pixels, grouped by class (a scan per class is slow).
@@ -382,6 +497,7 @@ class FeatureExtractor:
                 if len(discs) == 1 or (len(discs) > 1 and discs[1].area < 0.1 * discs[0].area):
                     points[index] = discs[0].centre
                     point_valid[index] = True
+                    point_area[index] = discs[0].coverage
             else:
                 bars = [(b, seg) for b in blobs if (seg := self._segment(b)) is not None]
                 kept = [seg for b, seg in bars if b.area >= 0.1 * bars[0][0].area] if bars else []
@@ -390,6 +506,9 @@ class FeatureExtractor:
                 for index, seg in zip(cls.segments, kept):
                     segments[index] = seg
                     segment_valid[index] = True
+        hidden = partly_hidden_marks(points, point_valid, point_area, self.config.min_area_ratio)
+        points[hidden] = np.nan
+        point_valid &= ~hidden
         return ImageFeatures(
             points=points,
             point_valid=point_valid,

@@ -136,6 +136,23 @@ def _names(indices) -> str:
     return ", ".join(f"P{i}" for i in indices)
 
 
+def taught_marks_problem(point_valid: np.ndarray, min_visible_points: int) -> str:
+    """Why the taught image's plane marks cannot set the task's goal ("" when they can).
+
+    Every mark seen serves; a taught image that lacks marks (hidden or cut at
+    the taught pose) serves when it keeps ``min_visible_points`` of them (and at
+    least 4, for the homography): the task goes on without the others, as it
+    does with a mark lost while tracking.
+    """
+    valid = np.asarray(point_valid, dtype=bool)
+    need = max(4, int(min_visible_points))
+    if valid.size < 4:
+        return f"has {valid.size} plane marks; the servo needs at least 4"
+    if not valid.all() and valid.sum() < need:
+        return f"misses {_names(np.flatnonzero(~valid))} (only {int(valid.sum())} marks seen; the servo needs {need})"
+    return ""
+
+
 #: Phases that go on with a mark missing (as long as min_visible_points are seen).
 _GO_ON_PHASES = (Phase.TRACK, Phase.SETTLE, Phase.REFINE)
 #: Phases where the servo law drives the arm, which may hold still (too few marks, stale frames).
@@ -219,12 +236,14 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
     def _check_features(self, state: SupervisorState, inp: SupervisorInputs) -> tuple[SupervisorState, str, str]:
         """Counts missing features: (state, failure reason when one is gone for good, why to hold still)."""
         f = inp.features
-        valid = np.asarray(f.point_valid, dtype=bool)
+        # Only the marks with a goal count: one the taught image lacks plays no part.
+        goal = np.asarray(inp.desired.point_valid, dtype=bool)
+        valid = np.asarray(f.point_valid, dtype=bool) & goal
         last = state.last_seen if state.last_seen is not None else np.full((f.num_points, 2), np.nan)
         last = np.where(valid[:, None], f.points, last)
         counts = np.array(state.invalid_steps or (0,) * f.num_points)
         back = np.flatnonzero(valid & (counts >= self.config.lost_feature_steps))
-        counts = np.where(valid, 0, counts + 1)
+        counts = np.where(valid | ~goal, 0, counts + 1)
         state = replace(state, invalid_steps=tuple(int(c) for c in counts), last_seen=last)
         if back.size and state.phase in _GO_ON_PHASES:
             state = self._event(state, inp.t, f"{_names(back)} seen again ({int(valid.sum())} marks seen)")
@@ -389,10 +408,17 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
 
     def _teach(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
         d, f = inp.desired, inp.features
-        if not np.all(d.point_valid):
-            return self._fail(state, inp.t, f"the taught image misses {_names(np.flatnonzero(~d.point_valid))}")
-        if not np.all(f.point_valid):
-            return self._fail(state, inp.t, f"the start image misses {_names(np.flatnonzero(~f.point_valid))}")
+        taught = np.asarray(d.point_valid, dtype=bool)
+        problem = taught_marks_problem(taught, self.config.min_visible_points)
+        if problem:
+            return self._fail(state, inp.t, f"the taught image {problem}")
+        missing = taught & ~np.asarray(f.point_valid, dtype=bool)
+        if missing.any():
+            return self._fail(state, inp.t, f"the start image misses {_names(np.flatnonzero(missing))}")
+        if not taught.all():
+            # A mark the taught image lacks (hidden or cut there) has no goal: the task goes on without it.
+            state = self._event(state, inp.t, f"{_names(np.flatnonzero(~taught))} not seen in the taught image: "
+                                              f"the task goes on with {int(taught.sum())} marks")
         if self.method != "ibuvs":
             est = estimate_homographies(f, d)
             if not est.quality.ok:

@@ -347,7 +347,8 @@ class TrajectoryGenerator(LeafSystem):
 
     Inputs: ``homography`` and ``infinite_homography`` (3x3 ndarrays,
     desired -> current, e.g. from HomographyEstimator), ``desired_features``
-    (ImageFeatures, all N points valid), ``hand_eye_term`` ((N, 3) ndarray x,
+    (ImageFeatures: the taught image; its valid plane marks, at least 4, are
+    planned, and an invalid one has a NaN reference), ``hand_eye_term`` ((N, 3) ndarray x,
     only read when frame="tool"; may stay unconnected for "camera"),
     ``plan_request`` (vector of size 1) and ``feature_noise_px`` (vector of size
     1, optional): the features' measured noise in px RMS, which picks the image
@@ -510,15 +511,19 @@ class TrajectoryGenerator(LeafSystem):
             if not port.HasValue(context):
                 raise ValueError(f"input port {port.get_name()} is not connected")
         desired = self._desired_features(context)
-        if not np.all(desired.point_valid):
-            bad = np.flatnonzero(~np.asarray(desired.point_valid))
-            raise ValueError(f"desired features {bad.tolist()} are invalid; the plan needs all {self._n_plane}")
+        # The plane marks of the taught image are planned; one it lacks (hidden there) is not.
+        plane = np.flatnonzero(np.asarray(desired.point_valid, dtype=bool) & np.all(np.isfinite(desired.points), axis=1))
+        if plane.size < 4:
+            raise ValueError(f"desired features: {plane.size} of {self._n_plane} plane marks valid, the plan needs 4")
         x = None
         if self._frame == "tool":
             if not self._hand_eye.HasValue(context):
                 raise ValueError("input port hand_eye_term is not connected (needed for frame='tool')")
-            x = np.asarray(self._hand_eye.Eval(context), dtype=float)
-        rows = np.arange(self._n_plane)
+            x = np.asarray(self._hand_eye.Eval(context), dtype=float)[plane]
+            if not np.all(np.isfinite(x)):
+                bad = plane[~np.all(np.isfinite(x), axis=1)]
+                raise ValueError(f"hand_eye_term: not finite for the taught marks {bad.tolist()}")
+        rows = plane
         off = {}
         if self._m and self._plan_off_plane:
             if not self._current.HasValue(context):
@@ -535,7 +540,7 @@ class TrajectoryGenerator(LeafSystem):
         chosen = make_visible_trajectory_plan(
             np.asarray(self._H.Eval(context), dtype=float),
             np.asarray(self._H_inf.Eval(context), dtype=float),
-            desired.points,
+            desired.points[plane],
             x,
             image_size=desired.image_size,
             margin_px=c.keep_in_view_px,

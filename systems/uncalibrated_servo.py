@@ -30,7 +30,7 @@ from uvs.systems.robot_kinematics import RobotKinematics
 from uvs.systems.servo_config import ServoConfig
 from uvs.systems.servo_controller import ServoController
 from uvs.systems.servo_feature_selector import ServoFeatureSelector
-from uvs.systems.supervision import METHODS
+from uvs.systems.supervision import METHODS, taught_marks_problem
 from uvs.systems.supervisor import Supervisor
 from uvs.systems.trajectory_generator import TrajectoryGenerator
 
@@ -98,12 +98,11 @@ def _image_size(value) -> tuple[int, int]:
     return width, height
 
 
-def _check_taught(taught: ImageFeatures, method: str, what: str) -> None:
+def _check_taught(taught: ImageFeatures, method: str, what: str, min_visible_points: int) -> None:
     """What the task will need from the taught image, checked now rather than in TEACH."""
-    missing = [i for i in range(taught.num_points) if not taught.point_valid[i]]
-    if taught.num_points < 4 or missing:
-        raise ValueError(f"{what}: every plane mark must be seen (at least 4); "
-                         f"{taught.num_points} marks, missing {', '.join(f'P{i}' for i in missing) or 'none'}")
+    problem = taught_marks_problem(taught.point_valid, min_visible_points)
+    if problem:
+        raise ValueError(f"{what}: {problem} (supervisor.min_visible_points)")
     if method in FRAME_OF_METHOD:
         directions = taught.segment_direction[taught.segment_valid]
         seen = sum(1 for d in np.unique(directions) if np.sum(directions == d) >= 2)
@@ -160,7 +159,9 @@ class UncalibratedServo(Diagram):
     (IBUVS-C/R), ``jacobian_estimator``, ``servo_controller``, ``supervisor``,
     ``command_hold``.
 
-    The task: TEACH checks the taught image; PROBE moves each joint a little and
+    The task: TEACH checks the taught image (a plane mark it lacks, hidden or cut
+    at the taught pose, has no goal: the task goes on with the others, as long
+    as ``min_visible_points`` are left); PROBE moves each joint a little and
     back (the image Jacobian's first estimate); CALIBRATE (IBUVS-R) turns the tool
     about two axes for the hand-eye term of eq. 20 (40 deg instead of 25 under detector
     noise, and IBUVS-C then turns too, for its camera model's sake); PLAN holds still, estimates H
@@ -198,8 +199,8 @@ class UncalibratedServo(Diagram):
 
     Raises:
         ValueError or TypeError: naming the argument that is missing, of the
-            wrong type or inconsistent (e.g. a taught image that misses marks is
-            reported at run time, in TEACH, as the status' failure).
+            wrong type or inconsistent (e.g. a taught image with fewer than
+            ``config.supervisor.min_visible_points`` plane marks).
     """
 
     def __init__(
@@ -273,7 +274,8 @@ class UncalibratedServo(Diagram):
                 return out
 
             features = None  # the exported input "features", connected to the gate below
-        _check_taught(taught, method, "taught_image" if from_image else "taught_features")
+        _check_taught(taught, method, "taught_image" if from_image else "taught_features",
+                      config.supervisor.min_visible_points)
         # One frame per tick, taken just before it: every system of the tick sees the same one.
         sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(period, taught))
         if features is None:
@@ -300,9 +302,10 @@ class UncalibratedServo(Diagram):
                 raise ValueError(f"taught_dither_frames: expected {expected} frames (one per taught_dither_offsets), "
                                  f"got {len(dither)}")
             samples = [servo_features(f) for f in frames_of(dither, "taught_dither_frames")]
-            if not all(f.point_valid.all() for f in samples):
-                raise DitherFrameError("taught_dither_frames: a frame misses a feature")
-            refined = np.mean([f.point_vector() for f in samples], axis=0)
+            if not all(np.all(f.point_valid | ~taught_servo.point_valid) for f in samples):
+                raise DitherFrameError("taught_dither_frames: a frame misses a feature the taught image has")
+            refined = np.where(np.repeat(taught_servo.point_valid, 2),
+                               np.mean([f.point_vector() for f in samples], axis=0), np.nan)
         else:
             refined = taught_servo.point_vector()
 

@@ -413,6 +413,24 @@ def test_rendered_runs_do_what_fast_mode_says(name: str, method: str) -> None:
         assert r["hand_eye_source"] == "model"  # the default "auto", with a model that fits
 
 
+@pytest.mark.slow
+def test_a_mark_partly_hidden_at_the_taught_pose_is_left_out_of_the_goal() -> None:
+    """large_rotation_short_line (167 deg, 10 mm), rendered, IBUVS-C: at the taught pose a
+    dark body of the station hides part of mark P3, whose centre the detector then took
+    1.23 px off its projection; the plan ran toward the pose that image implies (19 mm off
+    for the tool) and SETTLE walked back: camera path 1.25x its line. The detector now
+    leaves P3 out of that image (its area is 0.77 of what the other marks predict at its
+    place), the task goes on with 7 marks: measured 1.044, 0.33 mm from the goal."""
+    scenario = load_scenario(str(HERE / "scenarios" / "large_rotation_short_line.yaml"))
+    result = run_servo_task(scenario, "ibuvs-c", camera="rendered")
+    r = result.report
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
+    assert "P3 not seen in the taught image: the task goes on with 7 marks" in r["events"][0]
+    assert not result.loop.taught_features.point_valid[3]
+    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert r["camera_path_ratio"] <= 1.1 and r["camera_rotation_ratio"] <= 1.01
+
+
 # One rendered noisy run costs ~3 min here (185 s for Case II IBUVS-R): both planned methods
 # at 0.5 px; the 1.0 px bound is checked rendered by measurement (README) and in fast mode above.
 @pytest.mark.slow

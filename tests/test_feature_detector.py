@@ -294,12 +294,19 @@ def test_a_grey_image_has_no_valid_features(extractor) -> None:
         assert np.all(np.isnan(f.points)) and np.all(np.isnan(f.segments))
 
 
+def plane_law_radius(centres: np.ndarray) -> np.ndarray:
+    """Radii (4.6-9 px over the image) of equal discs on a slanted plane: the cube root of
+    the imaged area affine in the image position, as a plane's homography makes it."""
+    w = 1.0 + 0.0008 * (centres[:, 0] - 320.0) - 0.0005 * (centres[:, 1] - 240.0)
+    return 6.5 * w**1.5
+
+
 def test_discs_with_known_subpixel_centres_are_found_to_5_hundredths(extractor, target) -> None:
     rng = np.random.default_rng(17)
     image = grey_image()
     centres = np.column_stack([60.0 + 70.0 * np.arange(8) + rng.uniform(0, 1, 8), rng.uniform(100.0, 380.0, 8)])
-    for mark, (cu, cv) in zip(target.plane_marks, centres):
-        paint(image, supersampled_coverage(*disc(cu, cv, rng.uniform(4.0, 9.0))), mark.rgba)
+    for mark, (cu, cv), r in zip(target.plane_marks, centres, plane_law_radius(centres)):
+        paint(image, supersampled_coverage(*disc(cu, cv, r)), mark.rgba)
     f = extractor.detect(to_uint8(image))
     assert f.point_valid.all()
     err = np.linalg.norm(f.points - centres, axis=1)
@@ -355,6 +362,64 @@ def test_a_partly_hidden_disc_is_no_candidate(extractor, target) -> None:
     paint(image, supersampled_coverage(*disc(400.3, 300.8, 7.0)), target.plane_marks[2].rgba)
     f = extractor.detect(to_uint8(image))
     assert np.flatnonzero(f.point_valid).tolist() == [2]
+
+
+@pytest.mark.parametrize("hidden", [[5], [1, 6]])
+def test_a_disc_partly_hidden_behind_a_straight_edge_is_invalid(extractor, target, hidden) -> None:
+    # A straight occluder leaves the blob convex (the shape test passes it) and moves its
+    # centre: the area the other marks predict at its place gives it away.
+    rng = np.random.default_rng(5 + len(hidden))
+    centres = np.column_stack([60.0 + 70.0 * np.arange(8) + rng.uniform(0, 1, 8), rng.uniform(100.0, 380.0, 8)])
+    radii = plane_law_radius(centres)
+    image = grey_image()
+    for i, (mark, (cu, cv), r) in enumerate(zip(target.plane_marks, centres, radii)):
+        inside, box = disc(cu, cv, r)
+        if i in hidden:  # 15 % of the disc behind an edge at 0.52 r from its centre
+            inside = (lambda f, cu: lambda u, v: f(u, v) & (u < cu + 0.52 * r))(inside, cu)
+        paint(image, supersampled_coverage(inside, box), mark.rgba)
+    f = extractor.detect(to_uint8(image))
+    assert np.flatnonzero(~f.point_valid).tolist() == hidden
+    assert np.all(np.isnan(f.points[hidden]))
+    assert np.linalg.norm(f.points[f.point_valid] - centres[f.point_valid], axis=1).max() < 0.05
+    # Without the test the hidden discs pass, their centres off by more than a pixel's tenth of the radius.
+    blind = FeatureExtractor(target.appearance(), SIZE, DetectorConfig(min_area_ratio=0.0)).detect(to_uint8(image))
+    assert blind.point_valid.all()
+    assert np.all(np.linalg.norm(blind.points[hidden] - centres[hidden], axis=1) > 0.1 * radii[hidden])
+
+
+def test_partly_hidden_marks_follow_the_area_law_of_a_plane(target) -> None:
+    """Property, on the target's layout seen from random poses by random cameras (areas
+    within 1 %, as rendered): whole marks are never flagged; one mark 15 % smaller (two
+    with all 8 seen) is flagged, and only it; fewer than 6 marks are not judged."""
+    from uvs.systems.feature_detector import MIN_MARKS_FOR_AREA_TEST, partly_hidden_marks
+
+    rng = np.random.default_rng(11)
+    layout = target.plane_points_T()[:, :2]
+    radius = target.plane_marks[0].radius_m
+    tried = 0
+    while tried < 300:
+        f = rng.uniform(240.0, 340.0)
+        K = np.array([[f, 0.0, 320.0], [0.0, f, 240.0], [0.0, 0.0, 1.0]])
+        tilt = RotationMatrix(AngleAxis(np.radians(rng.uniform(0.0, 60.0)), [np.cos(a := rng.uniform(0, 6.3)), np.sin(a), 0.0]))
+        R = (tilt @ RotationMatrix.MakeZRotation(rng.uniform(-np.pi, np.pi))).matrix()
+        H = K @ np.column_stack([R[:, 0], R[:, 1], [*rng.uniform(-0.1, 0.1, 2), rng.uniform(0.4, 1.5)]])
+        w = np.column_stack([layout, np.ones(len(layout))]) @ H.T
+        points = w[:, :2] / w[:, 2:]
+        if np.any(w[:, 2] <= 0.0) or np.any(points < 10.0) or np.any(points > [630.0, 470.0]):
+            continue
+        tried += 1
+        # The imaged area of a small disc: its area times |det dH/dX| = |det H| / w^3.
+        areas = np.pi * radius**2 * abs(np.linalg.det(H)) / w[:, 2] ** 3 * rng.uniform(0.99, 1.01, len(w))
+        seen = np.zeros(len(w), bool)
+        seen[rng.choice(len(w), size=int(rng.integers(MIN_MARKS_FOR_AREA_TEST, len(w) + 1)), replace=False)] = True
+        assert not partly_hidden_marks(points, seen, areas, 0.9).any(), tried
+        shrunk = np.sort(rng.choice(np.flatnonzero(seen), size=2 if seen.all() else 1, replace=False))
+        cut = areas.copy()
+        cut[shrunk] *= 0.85
+        assert np.flatnonzero(partly_hidden_marks(points, seen, cut, 0.9)).tolist() == shrunk.tolist(), tried
+        assert not partly_hidden_marks(points, seen, cut, 0.0).any()
+        few = seen & (np.cumsum(seen) < MIN_MARKS_FOR_AREA_TEST)
+        assert not partly_hidden_marks(points, few, cut, 0.9).any()
 
 
 def test_a_region_of_a_mark_colour_touching_the_border_does_not_hide_the_mark(extractor, target) -> None:

@@ -60,8 +60,14 @@ def test_bad_arguments_are_refused_naming_them() -> None:
         UncalibratedServo("ibuvs", taught_features=[{"points": []}])
     # What the task needs from the taught image is checked when the block is built.
     three = ImageFeatures(points=np.zeros((3, 2)), point_valid=np.ones(3, bool))
-    with pytest.raises(ValueError, match="taught_features: every plane mark must be seen"):
+    with pytest.raises(ValueError, match="taught_features: has 3 plane marks; the servo needs at least 4"):
         UncalibratedServo("ibuvs", taught_features=three)
+    # A taught image may lack marks (hidden at the taught pose) while min_visible_points are left.
+    sparse = ImageFeatures(points=np.zeros((8, 2)), point_valid=np.arange(8) >= 4)
+    with pytest.raises(ValueError, match=r"taught_features: misses P0, P1, P2, P3 \(only 4 marks seen; the servo "
+                                         r"needs 5\) \(supervisor.min_visible_points\)"):
+        UncalibratedServo("ibuvs", taught_features=sparse)
+    UncalibratedServo("ibuvs", taught_features=ImageFeatures(points=np.zeros((8, 2)), point_valid=np.arange(8) != 3))
     with pytest.raises(ValueError, match="ibuvs-c plans with the infinite homography.* got 0"):
         UncalibratedServo("ibuvs-c", taught_features=taught)  # points only, no rig edges
     with pytest.raises(ValueError, match="image_size: .*set ImageFeatures.image_size"):

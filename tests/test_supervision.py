@@ -63,12 +63,12 @@ def _inputs(world, q, t, v=None, error=math.inf, jac=None, plan_status=None, fea
     )
 
 
-def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None):
+def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None, desired=None):
     """Steps the logic with exact kinematics until ``stop(state)``; returns (state, q, t, trace)."""
     trace = []
     for _ in range(max_steps):
         qdot = motion_command(state.motion, q, t, logic.kinematics, logic.config, DT)
-        state = logic.step(state, _inputs(world, q, t, v=qdot, jac=jac))
+        state = logic.step(state, _inputs(world, q, t, v=qdot, jac=jac, desired=desired))
         # The fields Immutable does not walk (declared scalar-only) hold no array in any state.
         assert not arrays_in_skipped_fields(state) and not arrays_in_skipped_fields(state.motion)
         trace.append((t, state.phase, q.copy()))
@@ -81,15 +81,33 @@ def _run_until(logic, state, world, q, t, stop, max_steps=2000, jac=None):
     raise AssertionError(f"did not stop within {max_steps} steps (phase {state.phase.name}, step {state.step})")
 
 
-def test_teach_refuses_a_taught_image_with_missing_marks(world, poses):
+def _without(features, marks):
+    valid = features.point_valid.copy()
+    valid[list(marks)] = False
+    return replace(features, points=np.where(valid[:, None], features.points, np.nan), point_valid=valid)
+
+
+def test_teach_goes_on_without_a_mark_the_taught_image_lacks(world, poses):
     logic = SupervisorLogic("ibuvs", world.kinematics, SupervisorConfig(), DT)
-    desired = world.features(poses[1])
-    valid = desired.point_valid.copy()
-    valid[3] = False
-    broken = replace(desired, points=np.where(valid[:, None], desired.points, np.nan), point_valid=valid)
-    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=broken))
+    desired = _without(world.features(poses[1]), [3])
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=desired))
+    assert state.phase == Phase.PROBE
+    assert any("P3 not seen in the taught image: the task goes on with 7 marks" in e for e in state.events)
+    # The start image need not see it either; it must see every mark the taught image has.
+    start = _without(world.features(poses[0]), [3])
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=desired, features=start))
+    assert state.phase == Phase.PROBE
+    start = _without(world.features(poses[0]), [5])
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=desired, features=start))
+    assert state.phase == Phase.FAILED and state.reason.endswith("the start image misses P5")
+
+
+def test_teach_refuses_a_taught_image_with_fewer_marks_than_the_servo_needs(world, poses):
+    logic = SupervisorLogic("ibuvs", world.kinematics, SupervisorConfig(min_visible_points=5), DT)
+    desired = _without(world.features(poses[1]), [1, 3, 4, 6])
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=desired))
     assert state.phase == Phase.FAILED
-    assert "taught image misses P3" in state.reason
+    assert "taught image misses P1, P3, P4, P6 (only 4 marks seen; the servo needs 5)" in state.reason
 
 
 def test_probe_moves_each_joint_out_and_back(world, poses):
@@ -275,20 +293,25 @@ def test_a_joint_near_its_upper_limit_probes_downwards_and_stays_within_its_limi
     np.testing.assert_allclose(np.max(np.abs(qs - q0), axis=0), np.radians(1.5), rtol=0.1)  # every joint probed
 
 
-def test_calibration_recovers_the_true_hand_eye_term(world, poses):
-    """Two pure tool rotations (about tool z and x) give x_i to numerical precision in an ideal world."""
+@pytest.mark.parametrize("lacking", [[], [3]])
+def test_calibration_recovers_the_true_hand_eye_term(world, poses, lacking):
+    """Two pure tool rotations (about tool z and x) give x_i to numerical precision in an ideal world;
+    a mark the taught image lacks gets none (NaN), the others the same."""
     config = SupervisorConfig(probe_step_deg=1.0, probe_leg_s=0.3)
     logic = SupervisorLogic("ibuvs-r", world.kinematics, config, DT)
     state, q, t, _ = _run_until(
         logic, logic.initial_state(), world, poses[0].copy(), 0.0, lambda s: s.phase in (Phase.PLAN, Phase.FAILED),
-        max_steps=4000,
+        max_steps=4000, desired=_without(world.features(world.desired_q), lacking),
     )
     assert state.phase == Phase.PLAN, state.reason
     assert len(state.calibration_angles_deg) == 2
     assert min(state.calibration_angles_deg) >= config.min_calibration_angle_deg
     assert state.hand_eye_rank == 3
     truth = world.true_hand_eye_term(world.scenario.X_WC_desired())
-    rel = np.linalg.norm(state.hand_eye_term - truth) / np.linalg.norm(truth)
+    seen = np.ones(len(truth), bool)
+    seen[lacking] = False
+    assert np.all(np.isnan(state.hand_eye_term[~seen]))
+    rel = np.linalg.norm(state.hand_eye_term[seen] - truth[seen]) / np.linalg.norm(truth[seen])
     assert rel < 1e-4, rel
     # Four rest-to-rest moves (each rotation of 25 deg at 30 deg/s, reached in 0.15 s, and
     # its return), each over within a period or two of its profile: 3.9 s here. The
@@ -315,6 +338,29 @@ def test_a_feature_lost_inside_the_image_fails_the_task_naming_it(world, poses):
         state = logic.step(state, _inputs(world, poses[0], DT * (k + 1), features=hidden))
     assert state.phase == Phase.FAILED
     assert state.reason.startswith("feature lost: P5")
+
+
+def test_a_mark_the_taught_image_lacks_plays_no_part_in_the_feature_checks(world, poses):
+    """Hidden at the taught pose, P3 has no goal: it may come and go (a dither at the goal
+    cuts it in and out of view) without events, holds or failures; it is not counted
+    among the marks seen, so losing others still fails when too few with goals are left."""
+    config = SupervisorConfig(lost_feature_steps=2, min_visible_points=5)
+    logic = SupervisorLogic("ibuvs", world.kinematics, config, DT)
+    desired = _without(world.features(world.desired_q), [3])
+    state = logic.step(logic.initial_state(), _inputs(world, poses[0], 0.0, desired=desired))
+    state = logic._enter(replace(state, motion=Motion()), Phase.TRACK, 0.0)
+    f = world.features(poses[0])
+    for k in range(8):  # P3 flickers (and is even gone for good in the first phases' sense)
+        seen = f if k % 3 == 0 else _without(f, [3])
+        state = logic.step(state, _inputs(world, poses[0], DT * (k + 1), desired=desired, features=seen))
+        assert state.phase == Phase.TRACK and not state.hold, state.reason
+    assert not [e for e in state.events if "P3" in e and "taught image" not in e], state.events
+    # P0, P1, P2 lost: 4 marks with goals seen (P3, seen, does not count) -> a hold, not "going on".
+    lost = _without(f, [0, 1, 2])
+    for k in range(2):
+        state = logic.step(state, _inputs(world, poses[0], DT * (k + 10), desired=desired, features=lost))
+    assert state.phase == Phase.TRACK and state.hold, state.events
+    assert not [e for e in state.events if "going on with" in e], state.events
 
 
 def test_a_feature_last_seen_at_the_border_has_left_the_image(world, poses):

@@ -341,16 +341,40 @@ def test_tool_frame_without_hand_eye_term_is_reported(truth) -> None:
     assert not status.ok and "hand_eye_term" in status.reason
 
 
-def test_invalid_desired_features_are_reported(truth) -> None:
+@pytest.mark.parametrize("frame", ["camera", "tool"])
+def test_a_mark_the_taught_image_lacks_is_not_planned_and_the_others_play_the_true_motion(case, truth, frame) -> None:
+    """A plane mark hidden at the taught pose has no goal: its reference is NaN, and the
+    other marks' references are the images of the true shortest motion."""
     H, H_inf, v0, v1 = truth
     valid = np.ones(8, bool)
     valid[3] = False
+    desired = ImageFeatures(points=np.where(valid[:, None], v1.points, np.nan), point_valid=valid)
+    x_true = syn.true_hand_eye_term(case.scene, case.X_WC1)
+    x_true[3] = np.nan  # the hand-eye term of a mark the taught image lacks is unknown too
+    system, simulator, context = build(frame=frame)
+    fix(system, context, H, H_inf, desired, request=1.0, x=x_true if frame == "tool" else None)
+    simulator.Initialize()
+    status = outputs(system, context)[2]
+    assert status.ok, status.reason
+    for t in np.linspace(0.0, status.duration, 7):
+        y, ydot, status = outputs(system, context, t)
+        trajectory = syn.true_tool_trajectory if frame == "tool" else syn.true_camera_trajectory
+        X0, X1 = (case.X_WF0, case.X_WF1) if frame == "tool" else (case.X_WC0, case.X_WC1)
+        P_true, _ = trajectory(case.scene, X0, X1, np.array([status.s]))
+        assert np.all(np.isnan(y[3])) and np.all(np.isnan(ydot[3]))
+        assert np.abs(y[valid] - P_true[0][valid]).max() <= 1e-6
+
+
+def test_too_few_valid_desired_features_are_reported(truth) -> None:
+    H, H_inf, v0, v1 = truth
+    valid = np.zeros(8, bool)
+    valid[[0, 2, 5]] = True
     desired = ImageFeatures(points=v1.points, point_valid=valid)
     system, simulator, context = build()
     fix(system, context, H, H_inf, desired, request=1.0)
     simulator.Initialize()
     status = outputs(system, context)[2]
-    assert not status.ok and "[3]" in status.reason
+    assert not status.ok and "3 of 8 plane marks valid, the plan needs 4" in status.reason
 
 
 def test_rotation_near_180_is_reported(case) -> None:
