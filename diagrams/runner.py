@@ -122,6 +122,8 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
     refine_tool = frame_path_metrics([log.X_WF[i] for i in refine], X_WF1)
     t_err, r_err = pose_errors(log.X_WF[-1], X_WF1)
     ct_err, cr_err = pose_errors(log.X_WC[-1], X_WC1)
+    # Where the path ratios stop counting (REFINE's start, or the end): what is left to REFINE.
+    settled_t, settled_r = pose_errors(log.X_WF[servo[-1]], X_WF1) if servo.size else (math.nan, math.nan)
     start_t, start_r = pose_errors(scenario.X_WF_start(), X_WF1)
     v_limit = loop.simulation.plant.GetVelocityUpperLimits()
     out.update(
@@ -143,6 +145,8 @@ def measure(loop: ServoLoop, log: RunLog, scenario: Scenario, tolerances: Tolera
         final_rotation_error_deg=r_err,
         final_camera_translation_error_m=ct_err,
         final_camera_rotation_error_deg=cr_err,
+        settled_translation_error_m=_finite(settled_t),
+        settled_rotation_error_deg=_finite(settled_r),
         final_feature_error_rms_px=_finite(float(log.error_rms_px[-1])),
         # The fastest joint, measured and commanded, against its speed limit (1: at it), at
         # the control ticks: exact on the kinematic arm (its speed is linear between ticks);

@@ -41,7 +41,8 @@ BASE_COLUMNS = ("scenario", "method", "status", "failure", "note", "camera", "ar
 START_COLUMNS = ("start_rotation_deg", "start_translation_m", "focal_px", "feature_noise_px")
 METRIC_COLUMNS = (
     "ee_path_ratio", "ee_rotation_ratio", "camera_path_ratio", "camera_rotation_ratio",
-    "final_translation_error_m", "final_rotation_error_deg", "ee_path_length_m", "straight_line_m",
+    "final_translation_error_m", "final_rotation_error_deg", "settled_translation_error_m",
+    "settled_rotation_error_deg", "ee_path_length_m", "straight_line_m",
     "ee_rotation_traveled_deg", "geodesic_deg", "camera_path_length_m", "camera_straight_line_m",
     "final_feature_error_rms_px", "phase", "refine_cycles", "plan_requests", "plan", "plan_retreat",
     "plan_rotation_lag", "plan_turn_deg", "plan_margin_px", "plan_shortest_margin_px",

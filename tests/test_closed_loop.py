@@ -143,6 +143,12 @@ def test_random_starts_stay_on_the_line_to_its_end(name: str, method: str) -> No
     goal = scenario.X_WC_desired() if method == "ibuvs-c" else scenario.X_WF_desired()
     off, past = _line_excursions([poses[i] for i in seg], goal)
     assert off <= 1.0e-3 and past <= 1.0e-3, (off, past)
+    # The ratios stop where REFINE starts: what is left there is reported, and small here.
+    refine = np.flatnonzero(np.rint(result.log.phase) == int(Phase.REFINE))
+    assert refine.size and seg[-1] == refine[0] - 1
+    left = result.log.X_WF[seg[-1]].translation() - scenario.X_WF_desired().translation()
+    assert r["settled_translation_error_m"] == pytest.approx(np.linalg.norm(left), abs=1e-12)
+    assert r["settled_translation_error_m"] <= 0.1e-3 and r["settled_rotation_error_deg"] <= 0.01
 
 
 def test_a_fast_turn_is_tracked_through_the_jacobian_half_a_period_ahead() -> None:
