@@ -334,6 +334,8 @@ class CalibrationPhase:
         if X_WF is None:
             return None, why
         x = hand_eye_term(model, X_WF)[: inp.desired.num_points]
-        if not np.all(np.isfinite(x)):
+        goal = np.asarray(inp.desired.point_valid, dtype=bool)
+        if not np.all(np.isfinite(x[goal])):
             return None, "a taught point is not modelled"
+        x[~goal] = np.nan  # a mark the taught image lacks has no goal, and no term
         return x, f"taught pose reprojects at {rms:.2f} px RMS"

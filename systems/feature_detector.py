@@ -22,8 +22,9 @@ large they look:
   has of that colour.
 * Whole: the plane marks are discs of one size on one plane, so the area each
   covers in the image follows from where it is: the cube root of a small disc's
-  imaged area is an affine function of its image position (the plane-to-image
-  homography scales areas by the cube of its projective denominator). A mark
+  imaged area is an affine function of its image position (the image-to-plane
+  homography G scales areas by det G / (g3 . [p, 1])^3, g3 . [p, 1] affine in the
+  image position p; its inverse is the disc's magnification). A mark
   that covers clearly less than the other marks' fit predicts at its place is
   partly hidden (an occluder that leaves the blob convex, which the shape test
   cannot see) and reported invalid: its centre would be off by up to a pixel.

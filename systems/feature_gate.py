@@ -195,7 +195,9 @@ class FeatureGate(LeafSystem):
     others). Outliers are found with :func:`homography_outliers` against the taught
     image, frame by frame, so a mark is accepted again as soon as it fits. The
     rejections and returns are kept as events (with times) in the state, read with
-    :meth:`events`. Rig edges pass unchanged.
+    :meth:`events`. A plane mark the taught image lacks (hidden there) cannot be checked
+    against it, and has no goal: it is reported not seen too, without events. Rig
+    edges pass unchanged.
 
     Args:
         taught: the taught features (their plane marks).
@@ -206,6 +208,8 @@ class FeatureGate(LeafSystem):
     def __init__(self, taught: ImageFeatures, config: FeatureGateConfig, period_s: float) -> None:
         super().__init__()
         self._taught = np.array(taught.points, dtype=float)
+        self._goal = np.asarray(taught.point_valid, dtype=bool) & np.all(np.isfinite(self._taught), axis=1)
+        self._taught[~self._goal] = np.nan
         self._config = config
         model = taught
         self._input = TypedInputPort(self, "features", model)
@@ -234,9 +238,10 @@ class FeatureGate(LeafSystem):
             value.set_value((f, np.zeros(f.num_points, dtype=bool), np.full(f.num_points, np.nan)))
             return
         outlier, residual = homography_outliers(f.points, f.point_valid, self._taught, c.outlier_px, c.max_outliers)
-        if outlier.any():
-            points = np.where(outlier[:, None], np.nan, f.points)
-            f = ImageFeatures(points, f.point_valid & ~outlier, f.segments, f.segment_valid, f.segment_direction,
+        unseen = outlier | (np.asarray(f.point_valid, dtype=bool) & ~self._goal)
+        if unseen.any():
+            points = np.where(unseen[:, None], np.nan, f.points)
+            f = ImageFeatures(points, f.point_valid & ~unseen, f.segments, f.segment_valid, f.segment_direction,
                               f.image_size)
         value.set_value((f, outlier, residual))
 

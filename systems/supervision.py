@@ -624,7 +624,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if reason:
             return self._fail(state, t, reason)
         n = max(int(round(cfg.settle_hold_s / self.period_s)) + 1, 2)
-        error = (servo_features(inp.features).points - servo_features(inp.desired).points).reshape(-1)
+        error = servo_features(inp.features).point_vector() - servo_features(inp.desired).point_vector()
         window = (state.settle_window + ((error, np.array(inp.v, dtype=float)),))[-n:]
         state = replace(state, settle_window=window)
         rms = inp.error_rms_px

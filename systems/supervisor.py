@@ -50,7 +50,7 @@ class Supervisor(LeafSystem):
     is the joint velocity of the Supervisor's own motions (probe, calibration
     rotations, returns), computed when evaluated from the current joint state,
     so it has no sampling delay. ``hand_eye_term`` is the (N, 3) x of eq. 18
-    once calibrated (zeros before). ``hold`` is 1 while the arm must hold still
+    once calibrated (zeros before; NaN rows for marks the taught image lacks). ``hold`` is 1 while the arm must hold still
     in track or settle (fewer than ``min_visible_points`` marks seen, or stale
     camera frames: see :class:`SupervisorConfig`), else 0; the ServoController
     commands zero then. ``status`` is a SupervisorStatus with the phase

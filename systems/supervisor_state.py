@@ -108,7 +108,9 @@ class SupervisorConfig:
             still (zero command) for up to ``lost_hold_s`` waiting for marks to
             return, then resumes (a re-plan from the image seen then) or fails
             with "features lost". Fewer while refining, or a mark that left the
-            image (holding still cannot bring it back): fails at once.
+            image (holding still cannot bring it back): fails at once. Only
+            marks with a goal count; the taught image itself may lack marks
+            (hidden at the taught pose) as long as this many are left.
         lost_hold_s: see ``min_visible_points``.
         frame_timeout_s: a camera frame repeated bit for bit (no new image)
             while the joints moved enough to move the image by

@@ -607,7 +607,7 @@ class TrajectoryGenerator(LeafSystem):
 
     def _desired_servo_points(self, context) -> np.ndarray:
         desired = self._desired_features(context)
-        points = desired.points
+        points = np.where(np.asarray(desired.point_valid, dtype=bool)[:, None], desired.points, np.nan)
         if self._m:
             points = np.vstack([points, np.where(desired.segment_valid[:, None], desired.segments.mean(axis=1), np.nan)])
         return points

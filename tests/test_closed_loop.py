@@ -426,7 +426,7 @@ def test_a_mark_partly_hidden_at_the_taught_pose_is_left_out_of_the_goal() -> No
     1.23 px off its projection; the plan ran toward the pose that image implies (19 mm off
     for the tool) and SETTLE walked back: camera path 1.25x its line. The detector now
     leaves P3 out of that image (its area is 0.77 of what the other marks predict at its
-    place), the task goes on with 7 marks: measured 1.044, 0.33 mm from the goal."""
+    place), the task goes on with 7 marks: measured 1.049, 0.32 mm from the goal."""
     scenario = load_scenario(str(HERE / "scenarios" / "large_rotation_short_line.yaml"))
     result = run_servo_task(scenario, "ibuvs-c", camera="rendered")
     r = result.report

@@ -267,3 +267,27 @@ def test_a_sweep_varies_faults_and_each_row_says_what_was_injected():
         assert row["final_translation_error_m"] <= 0.5e-3
         assert row["vary.fault0_features"] in [f"dot_{i}" for i in range(8)] and 20 <= row["vary.fault0_offset_px"] <= 40
         assert row["faults_acted"] == 1
+
+
+def test_the_gate_reports_a_mark_the_taught_image_lacks_as_not_seen():
+    """Hidden at the taught pose, P3 cannot be checked against the taught image and has no
+    goal: the gate reports it not seen (NaN), while the others, true projections, pass."""
+    from uvs.systems.feature_gate import FeatureGate, FeatureGateConfig
+
+    world = KinematicWorld.of("case1")
+    taught = world.features(world.desired_q)
+    lacking = taught.point_valid.copy()
+    lacking[3] = False
+    # Whatever a detector left at an invalid place (here the true one) is not read.
+    taught_lacking = ImageFeatures(taught.points, lacking, taught.segments, taught.segment_valid,
+                                   taught.segment_direction, taught.image_size)
+    seen = world.features(world.start_q)
+    assert seen.point_valid.all()
+    for given, expected in ((taught, seen.point_valid), (taught_lacking, lacking)):
+        gate = FeatureGate(given, FeatureGateConfig(), 0.05)
+        context = gate.CreateDefaultContext()
+        gate.get_input_port().FixValue(context, seen)
+        out = gate.get_output_port().Eval(context)
+        assert out.point_valid.tolist() == expected.tolist()
+        np.testing.assert_array_equal(out.points[expected], seen.points[expected])
+        assert np.all(np.isnan(out.points[~expected]))

@@ -374,7 +374,7 @@ def test_a_disc_partly_hidden_behind_a_straight_edge_is_invalid(extractor, targe
     image = grey_image()
     for i, (mark, (cu, cv), r) in enumerate(zip(target.plane_marks, centres, radii)):
         inside, box = disc(cu, cv, r)
-        if i in hidden:  # 15 % of the disc behind an edge at 0.52 r from its centre
+        if i in hidden:  # 18 % of the disc behind an edge at 0.52 r from its centre
             inside = (lambda f, cu: lambda u, v: f(u, v) & (u < cu + 0.52 * r))(inside, cu)
         paint(image, supersampled_coverage(inside, box), mark.rgba)
     f = extractor.detect(to_uint8(image))

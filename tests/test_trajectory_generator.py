@@ -348,11 +348,14 @@ def test_a_mark_the_taught_image_lacks_is_not_planned_and_the_others_play_the_tr
     H, H_inf, v0, v1 = truth
     valid = np.ones(8, bool)
     valid[3] = False
-    desired = ImageFeatures(points=np.where(valid[:, None], v1.points, np.nan), point_valid=valid)
+    # Whatever a detector left at the invalid place (here the true one) is not read.
+    desired = ImageFeatures(points=v1.points, point_valid=valid)
     x_true = syn.true_hand_eye_term(case.scene, case.X_WC1)
     x_true[3] = np.nan  # the hand-eye term of a mark the taught image lacks is unknown too
     system, simulator, context = build(frame=frame)
-    fix(system, context, H, H_inf, desired, request=1.0, x=x_true if frame == "tool" else None)
+    fix(system, context, H, H_inf, desired, request=0.0, x=x_true if frame == "tool" else None)
+    assert np.all(np.isnan(outputs(system, context)[0][3]))  # no plan yet: the taught image, P3 NaN
+    system.GetInputPort("plan_request").FixValue(context, [1.0])
     simulator.Initialize()
     status = outputs(system, context)[2]
     assert status.ok, status.reason
@@ -363,6 +366,8 @@ def test_a_mark_the_taught_image_lacks_is_not_planned_and_the_others_play_the_tr
         P_true, _ = trajectory(case.scene, X0, X1, np.array([status.s]))
         assert np.all(np.isnan(y[3])) and np.all(np.isnan(ydot[3]))
         assert np.abs(y[valid] - P_true[0][valid]).max() <= 1e-6
+    y, _, status = outputs(system, context, status.duration + 1.0)  # finished: the taught image
+    assert status.finished and np.all(np.isnan(y[3])) and np.abs(y[valid] - v1.points[valid]).max() <= 1e-9
 
 
 def test_too_few_valid_desired_features_are_reported(truth) -> None:
