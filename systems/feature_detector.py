@@ -170,19 +170,25 @@ def _upper_quartile(values: np.ndarray) -> float:
 MIN_MARKS_FOR_AREA_TEST = 6
 
 
+def _area_law_fits(X: np.ndarray, root: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares fits of the area law (the cube root of the area affine in the position,
+    rows of X = [1, u, v]), one per row of the 0/1 weights W (c, m): (coefficients (c, 3),
+    usable (c,)); a fit of fewer than 4 marks, or of marks on a line, is not usable."""
+    A = np.einsum("ck,kp,kq->cpq", W, X, X)
+    b = np.einsum("ck,kp,k->cp", W, X, root)
+    usable = (W.sum(axis=1) >= 4) & (np.linalg.cond(A) < 1e8)
+    A[~usable] = np.eye(3)
+    return np.linalg.solve(A, b[..., None])[..., 0], usable
+
+
 def _area_law_ratios(X: np.ndarray, root: np.ndarray, fitted: np.ndarray) -> np.ndarray:
-    """(m,) each mark's area over the area law's prediction at its place, the law (the cube
-    root of the area affine in the position, rows of X = [1, u, v]) fitted by least squares
-    to the ``fitted`` marks other than itself; inf where those fit no plane (fewer than 4,
-    or on a line)."""
+    """(m,) each mark's area over the area law's prediction at its place, the law fitted to
+    the ``fitted`` marks other than itself; inf where those fit no plane."""
     m = len(root)
     W = np.repeat(fitted[None, :].astype(float), m, axis=0)
     W[np.arange(m), np.arange(m)] = 0.0
-    A = np.einsum("ik,kp,kq->ipq", W, X, X)
-    b = np.einsum("ik,kp,k->ip", W, X, root)
-    usable = (W.sum(axis=1) >= 4) & (np.linalg.cond(A) < 1e8)
-    A[~usable] = np.eye(3)
-    predicted = np.einsum("ip,ip->i", X, np.linalg.solve(A, b[..., None])[..., 0])
+    coef, usable = _area_law_fits(X, root, W)
+    predicted = np.einsum("ip,ip->i", X, coef)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(usable & (predicted > 0.0), (root / predicted) ** 3, np.inf)
 
@@ -196,11 +202,8 @@ def _tightest_fit(X: np.ndarray, root: np.ndarray, leave_out: int) -> np.ndarray
     sets = np.array(list(itertools.combinations(range(m), leave_out)))
     W = np.ones((len(sets), m))
     W[np.arange(len(sets))[:, None], sets] = 0.0
-    A = np.einsum("ck,kp,kq->cpq", W, X, X)
-    b = np.einsum("ck,kp,k->cp", W, X, root)
-    usable = np.linalg.cond(A) < 1e8
-    A[~usable] = np.eye(3)
-    residual = (np.linalg.solve(A, b[..., None])[..., 0] @ X.T) / root - 1.0
+    coef, usable = _area_law_fits(X, root, W)
+    residual = (coef @ X.T) / root - 1.0
     rms = np.where(usable, np.sqrt((W * residual**2).sum(axis=1) / W.sum(axis=1)), np.inf)
     return W[int(np.argmin(rms))].astype(bool)
 

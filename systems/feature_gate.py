@@ -21,7 +21,8 @@ class FeatureGateConfig:
     """When a detected plane mark is an outlier.
 
     Attributes:
-        enabled: False passes every feature through (no gating).
+        enabled: False rejects no outlier (a mark the taught image lacks is
+            still reported not seen: it has no goal).
         outlier_px: a mark farther than this from where the homography of the
             other marks (taught -> current image) puts it is an outlier (coplanar
             marks under a pinhole camera obey one homography exactly; detection
@@ -234,10 +235,14 @@ class FeatureGate(LeafSystem):
     def _calc_gated(self, context, value) -> None:
         f: ImageFeatures = self._input.Eval(context)
         c = self._config
-        if not c.enabled or f.num_points != len(self._taught):
+        if f.num_points != len(self._taught):
             value.set_value((f, np.zeros(f.num_points, dtype=bool), np.full(f.num_points, np.nan)))
             return
-        outlier, residual = homography_outliers(f.points, f.point_valid, self._taught, c.outlier_px, c.max_outliers)
+        if c.enabled:
+            outlier, residual = homography_outliers(f.points, f.point_valid, self._taught, c.outlier_px,
+                                                    c.max_outliers)
+        else:
+            outlier, residual = np.zeros(f.num_points, dtype=bool), np.full(f.num_points, np.nan)
         unseen = outlier | (np.asarray(f.point_valid, dtype=bool) & ~self._goal)
         if unseen.any():
             points = np.where(unseen[:, None], np.nan, f.points)

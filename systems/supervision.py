@@ -590,7 +590,7 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
             and not t - state.last_plan_time < cfg.replan_min_interval_s
         ):
             f, d = inp.features, inp.desired
-            valid = np.flatnonzero(np.asarray(f.point_valid, dtype=bool))
+            valid = np.flatnonzero(np.asarray(f.point_valid, dtype=bool) & np.asarray(d.point_valid, dtype=bool))
             margin = _border_margin(f.points[valid], f.image_size)
             taught = _border_margin(d.points[valid], d.image_size)
             predicted = status.view_margin_px if math.isfinite(status.view_margin_px) else math.inf

@@ -276,9 +276,6 @@ class UncalibratedServo(Diagram):
             features = None  # the exported input "features", connected to the gate below
         _check_taught(taught, method, "taught_image" if from_image else "taught_features",
                       config.supervisor.min_visible_points)
-        # A mark the taught image lacks is NaN wherever its place is read, whatever a detector left there.
-        taught = ImageFeatures(np.where(taught.point_valid[:, None], taught.points, np.nan), taught.point_valid,
-                               taught.segments, taught.segment_valid, taught.segment_direction, taught.image_size)
         # One frame per tick, taken just before it: every system of the tick sees the same one.
         sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(period, taught))
         if features is None:

@@ -283,8 +283,10 @@ def test_the_gate_reports_a_mark_the_taught_image_lacks_as_not_seen():
                                    taught.segment_direction, taught.image_size)
     seen = world.features(world.start_q)
     assert seen.point_valid.all()
-    for given, expected in ((taught, seen.point_valid), (taught_lacking, lacking)):
-        gate = FeatureGate(given, FeatureGateConfig(), 0.05)
+    cases = [(taught, seen.point_valid, True), (taught_lacking, lacking, True),
+             (taught_lacking, lacking, False)]  # no outlier test: still no goal for P3
+    for given, expected, enabled in cases:
+        gate = FeatureGate(given, FeatureGateConfig(enabled=enabled), 0.05)
         context = gate.CreateDefaultContext()
         gate.get_input_port().FixValue(context, seen)
         out = gate.get_output_port().Eval(context)
