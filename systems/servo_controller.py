@@ -319,14 +319,25 @@ def measured_noise2(previous: float, feature_change: np.ndarray, predicted_chang
     two frames' noise: the mean square
     of what is left, halved, is the noise variance (a running mean, weight ``beta``;
     the first value, previous NaN, starts it). Jacobian error adds its share while
-    the arm moves (1 % of a 1.5 px step: 1e-4 px^2).
+    the arm moves (1 % of a 1.5 px step: 1e-4 px^2). Features that did not change at
+    all are the same frame again (a camera slower than the control rate), not a
+    measurement: the previous value is kept.
     """
-    d = np.asarray(feature_change, dtype=float) - np.asarray(predicted_change, dtype=float)
-    d = d[np.isfinite(d)]
-    if d.size == 0:
+    change = np.asarray(feature_change, dtype=float)
+    d = change - np.asarray(predicted_change, dtype=float)
+    finite = np.isfinite(d)
+    if not finite.any() or np.all(change[finite] == 0.0):
         return previous
+    d = d[finite]
     value = 0.5 * float(np.mean(d**2))
     return value if not math.isfinite(previous) else float(previous + beta * (value - previous))
+
+
+#: Joint motion (rad) over a control period below which the arm is at rest for the noise
+#: measurement: it moves no feature by more than ~0.015 px (J's largest singular values are
+#: ~1400 px/rad), against noise of tenths of a pixel. A dynamic arm holding still moves
+#: ~5e-7 rad per period (median, Case I).
+AT_REST_RAD = 1e-5
 
 
 #: The noise-scheduled gain never falls below this fraction of the gain (SETTLE must still
@@ -372,6 +383,7 @@ class ServoController(LeafSystem):
         - override_velocity
         - joint_state
         - hold (optional)
+        - still_features (optional)
         output_ports:
         - joint_velocity_command
         - feature_error_rms_px
@@ -414,7 +426,15 @@ class ServoController(LeafSystem):
     term uses it; the same update measures the detector's noise (what the features'
     change over the period leaves once the arm's measured motion through J is taken
     out: :func:`measured_noise2`, reading
-    ``joint_state``), and the feedback gain falls with it (``noise_gain_px``).
+    ``joint_state``; in any phase while the arm rests, where no J is needed, so
+    that the first TRACK command already knows it), and the feedback gain falls
+    with it (``noise_gain_px``). A restarted filter starts from the error of
+    ``still_features`` (ImageFeatures of the N points, optional: the features
+    averaged over the frames they stood still in, e.g. FeatureAverager's, from
+    which a plan starts) where they are valid, and from the raw error elsewhere
+    or when unconnected: at the start of TRACK the arm is still, and one noisy
+    frame's error, fed back, swung IBUVS-R's tool 4-6 mm off its line within
+    half a second under 0.5 px of noise (Case I, seeds 0-3).
 
     Args:
         num_joints: n.
@@ -456,6 +476,7 @@ class ServoController(LeafSystem):
         self._override = self.DeclareVectorInputPort("override_velocity", self._n)
         self._joint_state = self.DeclareVectorInputPort("joint_state", 2 * self._n)
         self._hold = self.DeclareVectorInputPort("hold", 1)
+        self._still = TypedInputPort(self, "still_features", empty_features(self._num_points))
         if kinematics is not None and kinematics.num_joints != self._n:
             raise ValueError(f"kinematics has {kinematics.num_joints} joints, the controller {self._n}")
         # Only a redundant arm has a null space to use (and reads joint_state for it).
@@ -532,9 +553,11 @@ class ServoController(LeafSystem):
         if self._filter_state is not None:
             held = context.get_abstract_state(self._filter_state).get_value()
             gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
-            if held.phase == int(phase) and held.error is not None:
-                # The feedback acts on the filtered error; rows it has no value for keep the raw one.
-                y = np.where(np.isfinite(held.error), y_ref + held.error, y)
+            # The feedback acts on the filtered error (before the filter's first update in this
+            # phase, on the still features' error); rows it has no value for keep the raw one.
+            filtered = held.error if held.phase == int(phase) else self._seed_error(context, y_ref)
+            if filtered is not None:
+                y = np.where(np.isfinite(filtered), y_ref + filtered, y)
         qdot = servo_law(
             y,
             y_ref,
@@ -563,28 +586,46 @@ class ServoController(LeafSystem):
     def _update_filter(self, context, state) -> None:
         phase = self._read_phase(context)
         held = context.get_abstract_state(self._filter_state).get_value()
-        if phase is None or not phase.servoing or self._holding(context):
-            # The filter restarts; the noise measured so far is kept.
-            state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState(noise2=held.noise2))
-            return
         features = self._features_now(context)
         y = features.point_vector()
-        y_ref = np.asarray(self._reference.Eval(context), dtype=float)
-        error = y - y_ref
-        same = held.phase == int(phase)
-        previous = held.error if same else None
-        noise2 = held.noise2
         q = (np.asarray(self._joint_state.Eval(context), dtype=float)[: self._n]
              if self._joint_state.HasValue(context) else None)
-        estimate: JacobianEstimate = self._jacobian.Eval(context)
-        if same and held.features is not None and held.q is not None and q is not None and estimate.initialized:
-            J = np.asarray(estimate.J, dtype=float)
-            if J.shape == (error.size, self._n):
-                noise2 = measured_noise2(noise2, y - held.features, J @ (q - held.q), self._noise_beta)
+        noise2 = held.noise2
+        servoing = phase is not None and phase.servoing and not self._holding(context)
+        same = servoing and held.phase == int(phase)
+        if held.features is not None and held.q is not None and q is not None:
+            dq = q - held.q
+            if np.all(np.abs(dq) <= AT_REST_RAD):
+                noise2 = measured_noise2(noise2, y - held.features, np.zeros_like(y), self._noise_beta)
+            elif same:
+                estimate: JacobianEstimate = self._jacobian.Eval(context)
+                J = np.asarray(estimate.J, dtype=float)
+                if estimate.initialized and J.shape == (y.size, self._n):
+                    noise2 = measured_noise2(noise2, y - held.features, J @ dq, self._noise_beta)
+        if not servoing:
+            # The filter restarts; the noise measured so far is kept.
+            state.get_mutable_abstract_state(self._filter_state).set_value(
+                _FilterState(noise2=noise2, features=y, q=None if q is None else q.copy()))
+            return
+        y_ref = np.asarray(self._reference.Eval(context), dtype=float)
+        error = y - y_ref
+        previous = held.error if same else self._seed_error(context, y_ref)
         state.get_mutable_abstract_state(self._filter_state).set_value(
             _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha), features=y,
                          q=None if q is None else q.copy(), noise2=noise2)
         )
+
+    def _seed_error(self, context, y_ref: np.ndarray) -> np.ndarray | None:
+        """The error of the still features (``still_features``) where they are valid, NaN elsewhere;
+        None when that input is unconnected."""
+        if not self._still.HasValue(context):
+            return None
+        still: ImageFeatures = self._still.Eval(context)
+        if still.num_points != self._num_points:
+            raise ValueError(f"still_features have {still.num_points} points, the controller was built for "
+                             f"{self._num_points}")
+        y = np.where(np.repeat(np.asarray(still.point_valid, dtype=bool), 2), still.point_vector(), np.nan)
+        return y - y_ref
 
     def _calc_command(self, context, output) -> None:
         phase = self._read_phase(context)

@@ -36,6 +36,8 @@ __all__ = [
     "TimeScaling",
     "TrajectoryGenerator",
     "TrajectoryGeneratorConfig",
+    "blended_reference",
+    "start_offset",
     "image_speed_bound",
     "peak_image_rate",
     "plan_duration",
@@ -128,6 +130,14 @@ class TrajectoryGeneratorConfig:
             the plan accelerates (half a period of lag), which the feedback then
             turned into an overshoot past the end of the line (4.6 mm, 1.5 %, on a
             0.29 m IBUVS-C move at 20 Hz with exact features).
+        start_at_current_image: with ``current_features`` connected, play each plan
+            as y*(s) + (1 - s) r, r the current features less the plan's start H P1
+            (:func:`start_offset`): the reference starts on the features the plan
+            was made from and ends on the taught image. Under 0.5 px of noise the
+            residual r is a few tenths of a pixel, which along the image
+            Jacobian's weak directions is millimetres: a feedback closing it at
+            the start swung IBUVS-R's tool 4-6 mm off its line within half a
+            second (Case I, seeds 0-3). False: the plan starts at H P1.
     """
 
     max_image_speed_px_per_s: float = 90.0
@@ -139,6 +149,7 @@ class TrajectoryGeneratorConfig:
     keep_in_view_px: float = 10.0
     visibility: bool = True
     velocity: Literal["period", "start", "instant"] = "period"
+    start_at_current_image: bool = True
 
     def __post_init__(self) -> None:
         if not self.max_image_speed_px_per_s > 0:
@@ -159,6 +170,8 @@ class TrajectoryGeneratorConfig:
             raise ValueError(f"visibility: must be true or false, got {self.visibility!r}")
         if self.velocity not in VELOCITY_KINDS:
             raise ValueError(f"velocity: must be one of {', '.join(VELOCITY_KINDS)}, got {self.velocity!r}")
+        if not isinstance(self.start_at_current_image, bool):
+            raise ValueError(f"start_at_current_image: must be true or false, got {self.start_at_current_image!r}")
 
 
 def reference_velocity(
@@ -167,6 +180,7 @@ def reference_velocity(
     t: float,
     period_s: float,
     kind: Literal["period", "start", "instant"] = "period",
+    start_offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """The feedforward image velocity (N, 2) of a plan at time t, in px/s.
 
@@ -179,17 +193,47 @@ def reference_velocity(
             plan's direction at the middle of the coming period at the pace it
             keeps over the period; "start": the same at s(t); "instant": dy*/ds
             ds/dt at t (see :class:`TrajectoryGeneratorConfig`).
+        start_offset: (N, 2) r of a reference played as y*(s) + (1 - s) r
+            (see :func:`blended_reference`): its velocity is dy*/ds - r at the
+            same pace. None: zero.
     """
     if kind not in VELOCITY_KINDS:
         raise ValueError(f"kind: must be one of {', '.join(VELOCITY_KINDS)}, got {kind!r}")
     if not (period_s > 0 and math.isfinite(period_s)):
         raise ValueError(f"period_s: must be positive and finite, got {period_s}")
+    r = 0.0 if start_offset is None else np.asarray(start_offset, dtype=float)
     s0, ds_dt = s_of_t(t)
     if kind == "instant":
-        return plan.derivative_at(s0) * ds_dt
+        return (plan.derivative_at(s0) - r) * ds_dt
     s1, _ = s_of_t(t + period_s)
     direction_at = s0 if kind == "start" else s_of_t(t + 0.5 * period_s)[0]
-    return plan.derivative_at(direction_at) * ((s1 - s0) / period_s)
+    return (plan.derivative_at(direction_at) - r) * ((s1 - s0) / period_s)
+
+
+def start_offset(plan: ImageTrajectoryPlan, current: np.ndarray) -> np.ndarray:
+    """r = current - y*(0) per planned point, zero where ``current`` is not finite.
+
+    A plan starts at H P1, the current image up to the homography's residual. Under
+    detector noise that residual is noise (of the current and the taught frames)
+    spread over the points, and along the image Jacobian's weak directions (a planar
+    target's tilt plus shift) a few tenths of a pixel are millimetres of the arm: a
+    feedback that closes it at the start swings the planned frame off its line.
+    Played as y*(s) + (1 - s) r (:func:`blended_reference`), the reference starts
+    where the features are and still ends on the taught image.
+
+    Args:
+        plan: the frozen plan (N points).
+        current: (N, 2) the features the plan was made from (NaN: unknown).
+    """
+    current = np.asarray(current, dtype=float).reshape(-1, 2)
+    r = current - plan.evaluate_at(0.0)
+    return np.where(np.isfinite(r), r, 0.0)
+
+
+def blended_reference(plan: ImageTrajectoryPlan, s: float, offset: np.ndarray | None) -> np.ndarray:
+    """(N, 2) y*(s) + (1 - s) r: the plan with its start offset r faded out by s = 1."""
+    y = plan.evaluate_at(s)
+    return y if offset is None else y + (1.0 - s) * np.asarray(offset, dtype=float)
 
 
 @_value_errors
@@ -323,6 +367,7 @@ class _GeneratorState(Immutable):
     shortest_margin_px: float = math.nan
     image_speed_px_per_s: float = math.nan
     feature_noise_px: float = math.nan
+    offset: np.ndarray | None = None  # (len(rows), 2) start offset r (start_at_current_image)
 
 
 class TrajectoryGenerator(LeafSystem):
@@ -337,7 +382,7 @@ class TrajectoryGenerator(LeafSystem):
         - desired_features
         - hand_eye_term
         - plan_request
-        - current_features (num_off_plane > 0)
+        - current_features (optional; needed when num_off_plane > 0)
         - feature_noise_px (optional)
         - camera_intrinsics (optional)
         output_ports:
@@ -350,6 +395,9 @@ class TrajectoryGenerator(LeafSystem):
     (ImageFeatures: the taught image; its valid plane marks, at least 4, are
     planned, and an invalid one has a NaN reference), ``hand_eye_term`` ((N, 3) ndarray x,
     only read when frame="tool"; may stay unconnected for "camera"),
+    ``current_features`` (ImageFeatures with the N plane marks, optional: the
+    features the plan is made from, e.g. FeatureAverager's still frames; read
+    for the off-plane points and the start offset),
     ``plan_request`` (vector of size 1) and ``feature_noise_px`` (vector of size
     1, optional): the features' measured noise in px RMS, which picks the image
     speed bound of each new plan (``image_speed_bound``: the clean bound at or
@@ -378,8 +426,11 @@ class TrajectoryGenerator(LeafSystem):
     ``config.velocity = "start"``, dy*/dt with ``"instant"``; see
     :func:`reference_velocity`); ``plan_status`` (PlanStatus). Before the first plan
     both hold the desired features with zero velocity; after a plan ends they
-    hold its end point (the desired features) with zero velocity. Note the
-    plan starts at H P1, which equals the current image up to H's residual.
+    hold its end point (the desired features) with zero velocity. A plan starts
+    at H P1, which equals the current image up to H's residual; with
+    ``current_features`` connected (and ``config.start_at_current_image``) that
+    residual is faded out over the plan (:func:`blended_reference`), so that the
+    reference starts on the current features.
 
     The frozen plan lives in the Context (abstract state), so contexts are
     independent; the system holds no mutable Python state. The outputs depend
@@ -525,10 +576,17 @@ class TrajectoryGenerator(LeafSystem):
                 raise ValueError(f"hand_eye_term: not finite for the taught marks {bad.tolist()}")
         rows = plane
         off = {}
+        current = self._current.Eval(context) if self._current.HasValue(context) else None
+        if current is not None and current.num_points != self._n_plane:
+            raise ValueError(f"current_features: {current.num_points} points, the generator was built for "
+                             f"{self._n_plane}")
+        current_rows = None
+        if current is not None:
+            current_rows = np.where(np.asarray(current.point_valid, dtype=bool)[plane, None], current.points[plane],
+                                    np.nan)
         if self._m and self._plan_off_plane:
-            if not self._current.HasValue(context):
+            if current is None:
                 raise ValueError("input port current_features is not connected (needed for off-plane points)")
-            current = self._current.Eval(context)
             use = np.flatnonzero(np.asarray(desired.segment_valid) & np.asarray(current.segment_valid))
             if use.size:
                 off = dict(
@@ -536,6 +594,7 @@ class TrajectoryGenerator(LeafSystem):
                     p_current_off_plane=current.segments[use].mean(axis=1),
                 )
                 rows = np.concatenate([rows, self._n_plane + use])
+                current_rows = np.vstack([current_rows, off["p_current_off_plane"]])
         c = self._config
         chosen = make_visible_trajectory_plan(
             np.asarray(self._H.Eval(context), dtype=float),
@@ -552,7 +611,11 @@ class TrajectoryGenerator(LeafSystem):
             **off,
         )
         rows.setflags(write=False)
-        return chosen, rows
+        offset = None
+        if c.start_at_current_image and current_rows is not None:
+            offset = start_offset(chosen.plan, current_rows)
+            offset.setflags(write=False)
+        return chosen, rows, offset
 
     def _update(self, context, state) -> None:
         old: _GeneratorState = context.get_abstract_state(self._state_index).get_value()
@@ -563,7 +626,7 @@ class TrajectoryGenerator(LeafSystem):
             new = replace(old, last_request=request)
         else:
             try:
-                chosen, rows = self._freeze(context)
+                chosen, rows, offset = self._freeze(context)
                 plan = chosen.plan
                 noise = self._feature_noise(context)
                 speed = image_speed_bound(self._config, noise)
@@ -588,6 +651,7 @@ class TrajectoryGenerator(LeafSystem):
                     shortest_margin_px=chosen.shortest_margin_px,
                     image_speed_px_per_s=speed,
                     feature_noise_px=noise,
+                    offset=offset,
                 )
         state.get_mutable_abstract_state(self._state_index).set_value(new)
 
@@ -621,7 +685,7 @@ class TrajectoryGenerator(LeafSystem):
             y = np.full((self._n, 2), np.nan)
             if s >= 1.0 and not self._plan_off_plane:
                 y = self._desired_servo_points(context)
-            y[st.rows] = st.plan.evaluate_at(s)
+            y[st.rows] = blended_reference(st.plan, s, st.offset)
         output.SetFromVector(np.asarray(y, dtype=float).reshape(-1))
 
     def _calc_velocity(self, context, output) -> None:
@@ -630,7 +694,7 @@ class TrajectoryGenerator(LeafSystem):
         if st.plan is not None:
             ydot = np.full((self._n, 2), np.nan)
             ydot[st.rows] = reference_velocity(st.plan, lambda t: self._s(st, t), context.get_time(),
-                                               self._period_s, self._config.velocity)
+                                               self._period_s, self._config.velocity, st.offset)
         output.SetFromVector(ydot.reshape(-1))
 
     def _status(self, st: _GeneratorState, t: float) -> PlanStatus:

@@ -155,9 +155,11 @@ class UncalibratedServo(Diagram):
     Inside, each its own LeafSystem reachable by name (``GetSubsystemByName``):
     ``feature_detector`` (when built from an image), ``frame_sampler``, ``feature_gate`` (plane marks
     that do not fit the plane's homography are treated as not seen: outliers
-    rejected, ``config.gate``), ``servo_feature_selector``, ``feature_averager``, ``homography_estimator`` and ``trajectory_generator``
-    (IBUVS-C/R), ``jacobian_estimator``, ``servo_controller``, ``supervisor``,
-    ``command_hold``.
+    rejected, ``config.gate``), ``servo_feature_selector``, ``feature_averager``,
+    ``still_feature_selector`` (the averaged frames' servo points: a plan starts on them,
+    and so does the controller's feedback filter), ``homography_estimator`` and
+    ``trajectory_generator`` (IBUVS-C/R), ``jacobian_estimator``, ``servo_controller``,
+    ``supervisor``, ``command_hold``.
 
     The task: TEACH checks the taught image (a plane mark it lacks, hidden or cut
     at the taught pose, has no goal: the task goes on with the others, as long
@@ -355,6 +357,11 @@ class UncalibratedServo(Diagram):
             averager = builder.AddNamedSystem("feature_averager", FeatureAverager(period, config.averager, taught))
             connect_features(averager.get_input_port())
             still = averager.GetOutputPort("averaged_features")
+            still_selector = builder.AddNamedSystem(
+                "still_feature_selector", ServoFeatureSelector(taught.num_points, taught.num_segments, size)
+            )
+            builder.Connect(still, still_selector.get_input_port())
+            builder.Connect(still_selector.get_output_port(), controller.GetInputPort("still_features"))
             # H_inf from the camera model (see model_infinite_homography) rather than the rig's
             # vanishing points: exact on clean features, and under noise the model's poses of all
             # the marks beat short bars' vanishing points once the calibration rotations (IBUVS-C's

@@ -33,7 +33,7 @@ SERVO_BLOCK_SYSTEMS = {
     "feature_detector", "servo_feature_selector", "jacobian_estimator", "servo_controller", "supervisor",
     "homography_estimator", "feature_averager", "trajectory_generator", "taught_features",
     "taught_refine_reference", "taught_reference", "zero_reference_velocity", "command_hold", "feature_gate",
-    "frame_sampler",
+    "frame_sampler", "still_feature_selector",
 }
 
 

@@ -442,7 +442,7 @@ def test_output_ports_and_feedthrough():
     names = [ctrl.get_input_port(i).get_name() for i in range(ctrl.num_input_ports())]
     assert names == [
         "features", "jacobian", "reference_features", "reference_velocity", "phase", "override_velocity", "joint_state",
-        "hold",
+        "hold", "still_features",
     ]
     err = ctrl.GetOutputPort("feature_error_rms_px").get_index()
     cmd = ctrl.GetOutputPort("joint_velocity_command").get_index()
@@ -479,6 +479,9 @@ def test_measured_noise_is_the_detector_noise_whatever_the_arm_does() -> None:
     change = np.r_[np.full(4, np.nan), rng.normal(0, 0.5, 36) - rng.normal(0, 0.5, 36)]
     assert math.isfinite(measured_noise2(math.nan, change, np.zeros(40), 0.05))
     assert measured_noise2(0.3, np.full(40, np.nan), np.zeros(40), 0.05) == 0.3
+    # The same frame twice (a camera slower than the control rate) measures nothing.
+    assert measured_noise2(0.3, np.zeros(40), np.full(40, 0.2), 0.05) == 0.3
+    assert math.isnan(measured_noise2(math.nan, np.zeros(40), np.zeros(40), 0.05))
 
 
 def test_noise_scheduled_gain_falls_with_the_noise_and_is_the_gain_without_it() -> None:
@@ -492,3 +495,76 @@ def test_noise_scheduled_gain_falls_with_the_noise_and_is_the_gain_without_it() 
     assert gains[0] > 0.99 * 2.0 and all(a > b for a, b in zip(gains, gains[1:]))
     # Never below a third of the gain (SETTLE must still converge).
     assert noise_scheduled_gain(2.0, 1.0, 0.3) == pytest.approx(2.0 / 3.0)
+
+
+# --------------------------------------------------------------------------
+# How the feedback filter starts a servoing phase
+
+
+def filtered_rig(cam, still: bool, joint_state: bool):
+    """The controller with its default error filter and noise schedule, stepped by a Simulator
+    with inputs the test changes between periods: the arm at Q0, the reference on the true image
+    there, no feedforward."""
+    from pydrake.systems.analysis import Simulator
+
+    ctrl = ServoController(6, N, ServoControllerConfig(gain=1.0), V_LIMIT, 0.05)
+    simulator = Simulator(ctrl)
+    context = simulator.get_mutable_context()
+    y = cam.y(Q0)
+    ctrl.GetInputPort("jacobian").FixValue(context, AbstractValue.Make(estimate(cam.J(Q0))))
+    ctrl.GetInputPort("reference_features").FixValue(context, y)
+    ctrl.GetInputPort("reference_velocity").FixValue(context, np.zeros(16))
+    ctrl.GetInputPort("override_velocity").FixValue(context, np.zeros(6))
+    if joint_state:
+        ctrl.GetInputPort("joint_state").FixValue(context, np.concatenate([Q0, np.zeros(6)]))
+    if still:  # the plan starts on the still frames' average: the true image here
+        ctrl.GetInputPort("still_features").FixValue(
+            context, AbstractValue.Make(ImageFeatures(points=y.reshape(-1, 2), point_valid=np.ones(N, bool))))
+
+    def show(points: np.ndarray, phase: Phase) -> np.ndarray:
+        ctrl.GetInputPort("features").FixValue(
+            context, AbstractValue.Make(ImageFeatures(points=points.reshape(-1, 2), point_valid=np.ones(N, bool))))
+        ctrl.GetInputPort("phase").FixValue(context, [float(phase)])
+        return ctrl.GetOutputPort("joint_velocity_command").Eval(context)
+
+    return ctrl, simulator, context, y, show
+
+
+def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam) -> None:
+    """Frames with 0.2 px of noise while the arm rests in PLAN: the first TRACK command
+    already runs at the gain scheduled for that noise (1 / (1 + 0.2^2 / 0.3^2) = 0.69 of it),
+    not at the full gain that would chase the noise until TRACK had measured it."""
+    from uvs.systems.servo_controller import noise_scheduled_gain
+
+    ctrl, simulator, context, y, show = filtered_rig(cam, still=False, joint_state=True)
+    rng = np.random.default_rng(5)
+    for k in range(60):
+        show(y + rng.normal(0.0, 0.2, 16), Phase.PLAN)
+        simulator.AdvanceTo((k + 1) * 0.05)
+    noisy = y + rng.normal(0.0, 0.2, 16)
+    out = show(noisy, Phase.TRACK)
+    expected = servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0),
+                         noise_scheduled_gain(1.0, 0.2**2, 0.3), sigma_threshold=2.0, max_damping=2.0)
+    np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=0.06)
+
+
+def test_a_servoing_phase_starts_its_filter_on_the_still_features(cam) -> None:
+    """A plan starts on the still frames' average (``still_features``). With it the first
+    TRACK command does not act on the one noisy frame (1 px here) at all, and one period
+    later it acts on alpha = T / (tau + T) of that frame's error, as the filter has weighed
+    it in; without it the first command is the law on the raw error."""
+    T, tau = 0.05, ServoControllerConfig().error_filter_s
+    alpha = T / (tau + T)
+    noisy = cam.y(Q0) + np.random.default_rng(8).normal(0.0, 1.0, 16)
+
+    def law(y_fb: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return limit_joint_velocity(servo_law(y_fb, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), 1.0,
+                                              sigma_threshold=2.0, max_damping=2.0), V_LIMIT)
+
+    _, simulator, _, y, show = filtered_rig(cam, still=False, joint_state=False)
+    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(noisy, y), rtol=1e-12)
+    assert np.linalg.norm(law(noisy, y)) > 1e-3
+    _, simulator, _, y, show = filtered_rig(cam, still=True, joint_state=False)
+    assert np.all(show(noisy, Phase.TRACK) == 0.0)
+    simulator.AdvanceTo(T)  # one periodic update (at t = 0; the one at T starts the next step)
+    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(y + alpha * (noisy - y), y), rtol=1e-9)

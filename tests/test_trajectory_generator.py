@@ -3,6 +3,7 @@ on request, reports what it cannot plan, keeps its plan in the Context."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -459,3 +460,59 @@ def test_a_visibility_turn_is_drawn_with_the_camera_intrinsics_input(given: str)
         R = case.X_WC0.R @ syn.rot(v * w) @ syn.rot(np.sin(np.pi * status.s) * np.asarray(want.plan.turn))
         X = syn.Pose(R, (1 - u) * case.X_WC0.p + u * case.X_WC1.p)
         np.testing.assert_allclose(y, syn.project(K, X, case.scene.plane_W)[0], atol=1e-6)
+
+
+# --------------------------------------------------------------------------
+# The plan starts where the features are.
+
+
+@pytest.mark.parametrize("velocity", ["period", "instant"])
+def test_a_plan_starts_on_the_current_features_and_ends_on_the_taught_image(case, truth, velocity) -> None:
+    """Under detector noise H P1 misses the current image by H's residual. With
+    ``current_features`` connected the reference starts on the features the plan was made
+    from and fades that offset out by its end: at every t it is the true camera motion's
+    image plus (1 - s) times the offset, and the feedforward is the derivative of that
+    (its pace over the period with velocity="period")."""
+    H, H_inf, v0, v1 = truth
+    rng = np.random.default_rng(12)
+    noisy = v0.points + rng.normal(0.0, 0.5, v0.points.shape)
+    offset = noisy - v0.points  # H P1 is the true current image (exact homographies)
+    config = TrajectoryGeneratorConfig(max_image_speed_px_per_s=150.0, min_duration_s=1.0, velocity=velocity)
+    system, simulator, context = build(config=config)
+    fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+    current = ImageFeatures(points=noisy, point_valid=np.ones(8, bool))
+    system.GetInputPort("current_features").FixValue(context, current)
+    simulator.Initialize()
+    y, _, status = outputs(system, context, 0.0)
+    assert np.abs(y - noisy).max() <= 1e-9
+    T = status.duration
+    for t in np.linspace(0.1, 0.9, 5) * T:
+        y, ydot, _ = outputs(system, context, t)
+        s, ds_dtau = time_scaling("quintic", t / T)
+        P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([s]))
+        assert np.abs(y - (P_true[0] + (1.0 - s) * offset)).max() <= 1e-6
+        h = 1e-6 if velocity == "instant" else PERIOD_S
+        y_next, _, _ = outputs(system, context, t + h)
+        if velocity == "instant":  # the derivative of the reference itself
+            y_prev, _, _ = outputs(system, context, t - h)
+            assert np.abs(ydot - (y_next - y_prev) / (2 * h)).max() <= 1e-3 * np.abs(ydot).max()
+        else:  # over the period it moves the reference by ydot T, to second order in T
+            assert np.abs(ydot * h - (y_next - y)).max() <= 0.02 * np.abs(y_next - y).max()
+    y, ydot, _ = outputs(system, context, T + 0.1)
+    assert np.abs(y - v1.points).max() <= 1e-9 and not ydot.any()
+    # A point the current frame does not see keeps H P1, and so does a plan without the setting.
+    current = ImageFeatures(points=noisy, point_valid=np.arange(8) != 3)
+    for cfg, unseen in ((config, [3]), (dataclasses.replace(config, start_at_current_image=False), list(range(8)))):
+        system, simulator, context = build(config=cfg)
+        fix(system, context, H, H_inf, desired_features(v1), request=1.0)
+        system.GetInputPort("current_features").FixValue(context, current)
+        simulator.Initialize()
+        y, _, _ = outputs(system, context, 0.0)
+        assert np.abs(y[unseen] - v0.points[unseen]).max() <= 1e-6
+        seen = [i for i in range(8) if i not in unseen]
+        assert not seen or np.abs(y[seen] - noisy[seen]).max() <= 1e-9
+
+
+def test_the_start_offset_setting_is_validated() -> None:
+    with pytest.raises(ValueError, match="start_at_current_image"):
+        TrajectoryGeneratorConfig(start_at_current_image=1)  # type: ignore[arg-type]
