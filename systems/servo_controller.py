@@ -428,13 +428,18 @@ class ServoController(LeafSystem):
     out: :func:`measured_noise2`, reading
     ``joint_state``; in any phase while the arm rests, where no J is needed, so
     that the first TRACK command already knows it), and the feedback gain falls
-    with it (``noise_gain_px``). A restarted filter starts from the error of
-    ``still_features`` (ImageFeatures of the N points, optional: the features
-    averaged over the frames they stood still in, e.g. FeatureAverager's, from
-    which a plan starts) where they are valid, and from the raw error elsewhere
-    or when unconnected: at the start of TRACK the arm is still, and one noisy
-    frame's error, fed back, swung IBUVS-R's tool 4-6 mm off its line within
-    half a second under 0.5 px of noise (Case I, seeds 0-3).
+    with it (``noise_gain_px``).
+
+    TRACK's filter starts from the error of ``still_features`` (ImageFeatures of
+    the N points, optional: the features averaged over the frames they stood
+    still in, e.g. FeatureAverager's, from which the plan starts) where they are
+    valid. At the start of TRACK the arm is still, and one noisy frame's error,
+    fed back at the full gain (the noise not yet measured), moved IBUVS-R's tool
+    6 mm off its line within 0.35 s under 0.5 px of noise (Case I, seed 1; 0.13 mm
+    with both). Elsewhere, in SETTLE and with the input unconnected, a restarted
+    filter starts from the raw error: SETTLE begins while the arm still moves, and
+    a window of frames that looked still lags (noise-free, Case I ended SETTLE
+    0.17 mm from the goal instead of 0.03 mm when SETTLE started from it too).
 
     Args:
         num_joints: n.
@@ -555,7 +560,7 @@ class ServoController(LeafSystem):
             gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
             # The feedback acts on the filtered error (before the filter's first update in this
             # phase, on the still features' error); rows it has no value for keep the raw one.
-            filtered = held.error if held.phase == int(phase) else self._seed_error(context, y_ref)
+            filtered = held.error if held.phase == int(phase) else self._seed_error(context, phase, y_ref)
             if filtered is not None:
                 y = np.where(np.isfinite(filtered), y_ref + filtered, y)
         qdot = servo_law(
@@ -609,16 +614,16 @@ class ServoController(LeafSystem):
             return
         y_ref = np.asarray(self._reference.Eval(context), dtype=float)
         error = y - y_ref
-        previous = held.error if same else self._seed_error(context, y_ref)
+        previous = held.error if same else self._seed_error(context, phase, y_ref)
         state.get_mutable_abstract_state(self._filter_state).set_value(
             _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha), features=y,
                          q=None if q is None else q.copy(), noise2=noise2)
         )
 
-    def _seed_error(self, context, y_ref: np.ndarray) -> np.ndarray | None:
-        """The error of the still features (``still_features``) where they are valid, NaN elsewhere;
-        None when that input is unconnected."""
-        if not self._still.HasValue(context):
+    def _seed_error(self, context, phase: Phase, y_ref: np.ndarray) -> np.ndarray | None:
+        """Where TRACK's filter starts: the error of the still features (``still_features``) where
+        they are valid, NaN elsewhere; None in SETTLE or when that input is unconnected."""
+        if phase is not Phase.TRACK or not self._still.HasValue(context):
             return None
         still: ImageFeatures = self._still.Eval(context)
         if still.num_points != self._num_points:

@@ -134,10 +134,10 @@ class TrajectoryGeneratorConfig:
             as y*(s) + (1 - s) r, r the current features less the plan's start H P1
             (:func:`start_offset`): the reference starts on the features the plan
             was made from and ends on the taught image. Under 0.5 px of noise the
-            residual r is a few tenths of a pixel, which along the image
-            Jacobian's weak directions is millimetres: a feedback closing it at
-            the start swung IBUVS-R's tool 4-6 mm off its line within half a
-            second (Case I, seeds 0-3). False: the plan starts at H P1.
+            residual r is 0.18-0.24 px RMS (Case I, seeds 0-3), which along the
+            image Jacobian's weak directions (a planar target's tilt against a
+            shift) is millimetres of the arm, and a feedback that closes it at
+            the start moves the arm that way. False: the plan starts at H P1.
     """
 
     max_image_speed_px_per_s: float = 90.0

@@ -548,11 +548,12 @@ def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam) -> None
     np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=0.06)
 
 
-def test_a_servoing_phase_starts_its_filter_on_the_still_features(cam) -> None:
+def test_track_starts_its_filter_on_the_still_features(cam) -> None:
     """A plan starts on the still frames' average (``still_features``). With it the first
     TRACK command does not act on the one noisy frame (1 px here) at all, and one period
     later it acts on alpha = T / (tau + T) of that frame's error, as the filter has weighed
-    it in; without it the first command is the law on the raw error."""
+    it in; without it the first command is the law on the raw error, and so is SETTLE's
+    first command either way (SETTLE starts while the arm still moves)."""
     T, tau = 0.05, ServoControllerConfig().error_filter_s
     alpha = T / (tau + T)
     noisy = cam.y(Q0) + np.random.default_rng(8).normal(0.0, 1.0, 16)
@@ -565,6 +566,10 @@ def test_a_servoing_phase_starts_its_filter_on_the_still_features(cam) -> None:
     np.testing.assert_allclose(show(noisy, Phase.TRACK), law(noisy, y), rtol=1e-12)
     assert np.linalg.norm(law(noisy, y)) > 1e-3
     _, simulator, _, y, show = filtered_rig(cam, still=True, joint_state=False)
+    settle = limit_joint_velocity(servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0),
+                                            ServoControllerConfig().effective_settle_gain,
+                                            sigma_threshold=2.0, max_damping=2.0), V_LIMIT)
+    np.testing.assert_allclose(show(noisy, Phase.SETTLE), settle, rtol=1e-12)
     assert np.all(show(noisy, Phase.TRACK) == 0.0)
     simulator.AdvanceTo(T)  # one periodic update (at t = 0; the one at T starts the next step)
     np.testing.assert_allclose(show(noisy, Phase.TRACK), law(y + alpha * (noisy - y), y), rtol=1e-9)
