@@ -26,7 +26,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from uvs.systems.immutable import Immutable
 
-from .features import ImageFeatures, empty_features
+from .features import ImageFeatures, empty_features, same_frame
 from .jacobian_estimator import JacobianEstimate
 from .phase import Phase
 from .robot_kinematics import TASK_DOF, RobotKinematics
@@ -319,16 +319,13 @@ def measured_noise2(previous: float, feature_change: np.ndarray, predicted_chang
     two frames' noise: the mean square
     of what is left, halved, is the noise variance (a running mean, weight ``beta``;
     the first value, previous NaN, starts it). Jacobian error adds its share while
-    the arm moves (1 % of a 1.5 px step: 1e-4 px^2). Features that did not change at
-    all are the same frame again (a camera slower than the control rate), not a
-    measurement: the previous value is kept.
+    the arm moves (1 % of a 1.5 px step: 1e-4 px^2). The caller leaves out a
+    repeated frame (:func:`~uvs.systems.features.same_frame`): it is no measurement.
     """
-    change = np.asarray(feature_change, dtype=float)
-    d = change - np.asarray(predicted_change, dtype=float)
-    finite = np.isfinite(d)
-    if not finite.any() or np.all(change[finite] == 0.0):
+    d = np.asarray(feature_change, dtype=float) - np.asarray(predicted_change, dtype=float)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
         return previous
-    d = d[finite]
     value = 0.5 * float(np.mean(d**2))
     return value if not math.isfinite(previous) else float(previous + beta * (value - previous))
 
@@ -338,6 +335,15 @@ def measured_noise2(previous: float, feature_change: np.ndarray, predicted_chang
 #: ~1400 px/rad), against noise of tenths of a pixel. A dynamic arm holding still moves
 #: ~5e-7 rad per period (median, Case I).
 AT_REST_RAD = 1e-5
+
+#: The noise is measured at rest from the second period at rest on (a camera a frame late
+#: still shows the last motion in the first).
+NOISE_REST_PERIODS = 2
+
+#: TRACK's filter starts from the still features only after this many periods at rest
+#: (0.25 s at 20 Hz): after a short hold (a re-plan on the way) the averaged window still
+#: holds frames of the motion and lags.
+SEED_REST_PERIODS = 5
 
 
 #: The noise-scheduled gain never falls below this fraction of the gain (SETTLE must still
@@ -363,9 +369,11 @@ class _FilterState(Immutable):
 
     phase: int = -1
     error: np.ndarray | None = None
-    features: np.ndarray | None = None  # y then
-    q: np.ndarray | None = None  # the joints then
+    frame: ImageFeatures | None = None  # the last new frame (a repeated one does not replace it)
+    q: np.ndarray | None = None  # the joints when it was taken
     noise2: float = math.nan  # the detector's noise measured so far (px^2 per coordinate)
+    noise_samples: int = 0  # measurements in noise2
+    rest_periods: int = 0  # consecutive control periods the joints have rested
 
 
 class ServoController(LeafSystem):
@@ -435,11 +443,15 @@ class ServoController(LeafSystem):
     still in, e.g. FeatureAverager's, from which the plan starts) where they are
     valid. At the start of TRACK the arm is still, and one noisy frame's error,
     fed back at the full gain (the noise not yet measured), moved IBUVS-R's tool
-    6 mm off its line within 0.35 s under 0.5 px of noise (Case I, seed 1; 0.13 mm
-    with both). Elsewhere, in SETTLE and with the input unconnected, a restarted
-    filter starts from the raw error: SETTLE begins while the arm still moves, and
-    a window of frames that looked still lags (noise-free, Case I ended SETTLE
-    0.17 mm from the goal instead of 0.03 mm when SETTLE started from it too).
+    6 mm off its line within 0.35 s under 0.5 px of noise (Case I, seed 1); with the
+    noise measured at rest and the filter started from the still frames, 0.13 mm.
+    Elsewhere a restarted filter starts from the raw error: in SETTLE, which begins
+    while the arm still moves, where a window of frames that looked still lags
+    (noise-free, Case I ended SETTLE 0.17 mm from the goal instead of 0.03 mm when
+    SETTLE started from it too); after fewer than ``SEED_REST_PERIODS`` periods at
+    rest (a re-plan's short hold); with the input unconnected. With
+    ``error_filter_s`` = 0 neither ``still_features`` nor ``joint_state`` is read
+    for this.
 
     Args:
         num_joints: n.
@@ -560,7 +572,8 @@ class ServoController(LeafSystem):
             gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
             # The feedback acts on the filtered error (before the filter's first update in this
             # phase, on the still features' error); rows it has no value for keep the raw one.
-            filtered = held.error if held.phase == int(phase) else self._seed_error(context, phase, y_ref)
+            filtered = (held.error if held.phase == int(phase)
+                        else self._seed_error(context, phase, y_ref, held.rest_periods))
             if filtered is not None:
                 y = np.where(np.isfinite(filtered), y_ref + filtered, y)
         qdot = servo_law(
@@ -590,47 +603,56 @@ class ServoController(LeafSystem):
 
     def _update_filter(self, context, state) -> None:
         phase = self._read_phase(context)
-        held = context.get_abstract_state(self._filter_state).get_value()
-        features = self._features_now(context)
-        y = features.point_vector()
+        held: _FilterState = context.get_abstract_state(self._filter_state).get_value()
+        frame = self._features_now(context)
+        y = frame.point_vector()
         q = (np.asarray(self._joint_state.Eval(context), dtype=float)[: self._n]
              if self._joint_state.HasValue(context) else None)
-        noise2 = held.noise2
         servoing = phase is not None and phase.servoing and not self._holding(context)
         same = servoing and held.phase == int(phase)
-        if held.features is not None and held.q is not None and q is not None:
-            dq = q - held.q
-            if np.all(np.abs(dq) <= AT_REST_RAD):
-                noise2 = measured_noise2(noise2, y - held.features, np.zeros_like(y), self._noise_beta)
-            elif same:
+        noise2, samples, rest = held.noise2, held.noise_samples, 0
+        anchor, anchor_q = frame, None if q is None else q.copy()
+        if held.q is not None and q is not None:
+            rest = held.rest_periods + 1 if np.all(np.abs(q - held.q) <= AT_REST_RAD) else 0
+        if same_frame(frame, held.frame):
+            # The same measurement again: nothing measured; the next new frame is compared
+            # with the last one and with the joints then.
+            anchor, anchor_q = held.frame, held.q
+        elif held.frame is not None and held.q is not None and q is not None:
+            predicted = None
+            if rest >= NOISE_REST_PERIODS:
+                predicted = np.zeros_like(y)
+            elif rest == 0 and same:
                 estimate: JacobianEstimate = self._jacobian.Eval(context)
                 J = np.asarray(estimate.J, dtype=float)
                 if estimate.initialized and J.shape == (y.size, self._n):
-                    noise2 = measured_noise2(noise2, y - held.features, J @ dq, self._noise_beta)
+                    predicted = J @ (q - held.q)
+            if predicted is not None:
+                # A running mean over the first samples, then over NOISE_WINDOW_S.
+                beta = max(self._noise_beta, 1.0 / (samples + 1))
+                noise2, samples = measured_noise2(noise2, y - held.frame.point_vector(), predicted, beta), samples + 1
+        kept = dict(frame=anchor, q=anchor_q, noise2=noise2, noise_samples=samples, rest_periods=rest)
         if not servoing:
             # The filter restarts; the noise measured so far is kept.
-            state.get_mutable_abstract_state(self._filter_state).set_value(
-                _FilterState(noise2=noise2, features=y, q=None if q is None else q.copy()))
+            state.get_mutable_abstract_state(self._filter_state).set_value(_FilterState(**kept))
             return
         y_ref = np.asarray(self._reference.Eval(context), dtype=float)
-        error = y - y_ref
-        previous = held.error if same else self._seed_error(context, phase, y_ref)
+        previous = held.error if same else self._seed_error(context, phase, y_ref, held.rest_periods)
         state.get_mutable_abstract_state(self._filter_state).set_value(
-            _FilterState(phase=int(phase), error=filter_error(previous, error, self._filter_alpha), features=y,
-                         q=None if q is None else q.copy(), noise2=noise2)
+            _FilterState(phase=int(phase), error=filter_error(previous, y - y_ref, self._filter_alpha), **kept)
         )
 
-    def _seed_error(self, context, phase: Phase, y_ref: np.ndarray) -> np.ndarray | None:
-        """Where TRACK's filter starts: the error of the still features (``still_features``) where
-        they are valid, NaN elsewhere; None in SETTLE or when that input is unconnected."""
-        if phase is not Phase.TRACK or not self._still.HasValue(context):
+    def _seed_error(self, context, phase: Phase, y_ref: np.ndarray, rest_periods: int) -> np.ndarray | None:
+        """Where TRACK's filter starts: the error of the still features (``still_features``), NaN
+        where they are invalid; None (the raw error) in SETTLE, when that input is unconnected or
+        when the arm has rested fewer than ``SEED_REST_PERIODS`` periods."""
+        if phase is not Phase.TRACK or rest_periods < SEED_REST_PERIODS or not self._still.HasValue(context):
             return None
         still: ImageFeatures = self._still.Eval(context)
         if still.num_points != self._num_points:
             raise ValueError(f"still_features have {still.num_points} points, the controller was built for "
                              f"{self._num_points}")
-        y = np.where(np.repeat(np.asarray(still.point_valid, dtype=bool), 2), still.point_vector(), np.nan)
-        return y - y_ref
+        return still.point_vector() - y_ref
 
     def _calc_command(self, context, output) -> None:
         phase = self._read_phase(context)

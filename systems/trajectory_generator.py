@@ -37,11 +37,11 @@ __all__ = [
     "TrajectoryGenerator",
     "TrajectoryGeneratorConfig",
     "blended_reference",
-    "start_offset",
     "image_speed_bound",
     "peak_image_rate",
     "plan_duration",
     "reference_velocity",
+    "start_offset",
     "time_scaling",
     "time_scaling_peak_rate",
 ]
@@ -180,7 +180,7 @@ def reference_velocity(
     t: float,
     period_s: float,
     kind: Literal["period", "start", "instant"] = "period",
-    start_offset: np.ndarray | None = None,
+    offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """The feedforward image velocity (N, 2) of a plan at time t, in px/s.
 
@@ -193,15 +193,15 @@ def reference_velocity(
             plan's direction at the middle of the coming period at the pace it
             keeps over the period; "start": the same at s(t); "instant": dy*/ds
             ds/dt at t (see :class:`TrajectoryGeneratorConfig`).
-        start_offset: (N, 2) r of a reference played as y*(s) + (1 - s) r
-            (see :func:`blended_reference`): its velocity is dy*/ds - r at the
-            same pace. None: zero.
+        offset: (N, 2) r of a reference played as y*(s) + (1 - s) r
+            (:func:`blended_reference`, r from :func:`start_offset`): its
+            velocity is dy*/ds - r at the same pace. None: zero.
     """
     if kind not in VELOCITY_KINDS:
         raise ValueError(f"kind: must be one of {', '.join(VELOCITY_KINDS)}, got {kind!r}")
     if not (period_s > 0 and math.isfinite(period_s)):
         raise ValueError(f"period_s: must be positive and finite, got {period_s}")
-    r = 0.0 if start_offset is None else np.asarray(start_offset, dtype=float)
+    r = 0.0 if offset is None else np.asarray(offset, dtype=float)
     s0, ds_dt = s_of_t(t)
     if kind == "instant":
         return (plan.derivative_at(s0) - r) * ds_dt
@@ -216,14 +216,15 @@ def start_offset(plan: ImageTrajectoryPlan, current: np.ndarray) -> np.ndarray:
     A plan starts at H P1, the current image up to the homography's residual. Under
     detector noise that residual is noise (of the current and the taught frames)
     spread over the points, and along the image Jacobian's weak directions (a planar
-    target's tilt plus shift) a few tenths of a pixel are millimetres of the arm: a
-    feedback that closes it at the start swings the planned frame off its line.
-    Played as y*(s) + (1 - s) r (:func:`blended_reference`), the reference starts
-    where the features are and still ends on the taught image.
+    target's tilt against a shift) a few tenths of a pixel are millimetres of the
+    arm, which a feedback closing it at the start moves. Played as
+    y*(s) + (1 - s) r (:func:`blended_reference`), the reference starts where the
+    features are and still ends on the taught image.
 
     Args:
-        plan: the frozen plan (N points).
-        current: (N, 2) the features the plan was made from (NaN: unknown).
+        plan: the frozen plan, P points (the plane marks, then any off-plane points).
+        current: (P, 2) the same points in the features the plan was made from
+            (NaN: not seen).
     """
     current = np.asarray(current, dtype=float).reshape(-1, 2)
     r = current - plan.evaluate_at(0.0)
@@ -382,7 +383,7 @@ class TrajectoryGenerator(LeafSystem):
         - desired_features
         - hand_eye_term
         - plan_request
-        - current_features (optional; needed when num_off_plane > 0)
+        - current_features (optional; needed to plan off-plane points)
         - feature_noise_px (optional)
         - camera_intrinsics (optional)
         output_ports:
@@ -397,7 +398,8 @@ class TrajectoryGenerator(LeafSystem):
     only read when frame="tool"; may stay unconnected for "camera"),
     ``current_features`` (ImageFeatures with the N plane marks, optional: the
     features the plan is made from, e.g. FeatureAverager's still frames; read
-    for the off-plane points and the start offset),
+    for the start offset, and needed when off-plane points are planned:
+    ``num_off_plane`` > 0 and ``plan_off_plane``),
     ``plan_request`` (vector of size 1) and ``feature_noise_px`` (vector of size
     1, optional): the features' measured noise in px RMS, which picks the image
     speed bound of each new plan (``image_speed_bound``: the clean bound at or
@@ -580,10 +582,7 @@ class TrajectoryGenerator(LeafSystem):
         if current is not None and current.num_points != self._n_plane:
             raise ValueError(f"current_features: {current.num_points} points, the generator was built for "
                              f"{self._n_plane}")
-        current_rows = None
-        if current is not None:
-            current_rows = np.where(np.asarray(current.point_valid, dtype=bool)[plane, None], current.points[plane],
-                                    np.nan)
+        current_rows = None if current is None else current.point_vector().reshape(-1, 2)[plane]
         if self._m and self._plan_off_plane:
             if current is None:
                 raise ValueError("input port current_features is not connected (needed for off-plane points)")

@@ -155,11 +155,11 @@ class UncalibratedServo(Diagram):
     Inside, each its own LeafSystem reachable by name (``GetSubsystemByName``):
     ``feature_detector`` (when built from an image), ``frame_sampler``, ``feature_gate`` (plane marks
     that do not fit the plane's homography are treated as not seen: outliers
-    rejected, ``config.gate``), ``servo_feature_selector``, ``feature_averager``,
-    ``still_feature_selector`` (the averaged frames' servo points: a plan starts on them,
-    and so does the controller's feedback filter), ``homography_estimator`` and
-    ``trajectory_generator`` (IBUVS-C/R), ``jacobian_estimator``, ``servo_controller``,
-    ``supervisor``, ``command_hold``.
+    rejected, ``config.gate``), ``servo_feature_selector``, for IBUVS-C/R
+    ``feature_averager``, ``still_feature_selector`` (the averaged frames' servo points:
+    a plan starts on them, and so does the controller's feedback filter),
+    ``homography_estimator`` and ``trajectory_generator``, then ``jacobian_estimator``,
+    ``servo_controller``, ``supervisor``, ``command_hold``.
 
     The task: TEACH checks the taught image (a plane mark it lacks, hidden or cut
     at the taught pose, has no goal: the task goes on with the others, as long

@@ -479,9 +479,6 @@ def test_measured_noise_is_the_detector_noise_whatever_the_arm_does() -> None:
     change = np.r_[np.full(4, np.nan), rng.normal(0, 0.5, 36) - rng.normal(0, 0.5, 36)]
     assert math.isfinite(measured_noise2(math.nan, change, np.zeros(40), 0.05))
     assert measured_noise2(0.3, np.full(40, np.nan), np.zeros(40), 0.05) == 0.3
-    # The same frame twice (a camera slower than the control rate) measures nothing.
-    assert measured_noise2(0.3, np.zeros(40), np.full(40, 0.2), 0.05) == 0.3
-    assert math.isnan(measured_noise2(math.nan, np.zeros(40), np.zeros(40), 0.05))
 
 
 def test_noise_scheduled_gain_falls_with_the_noise_and_is_the_gain_without_it() -> None:
@@ -531,45 +528,101 @@ def filtered_rig(cam, still: bool, joint_state: bool):
 
 
 def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam) -> None:
-    """Frames with 0.2 px of noise while the arm rests in PLAN: the first TRACK command
-    already runs at the gain scheduled for that noise (1 / (1 + 0.2^2 / 0.3^2) = 0.69 of it),
-    not at the full gain that would chase the noise until TRACK had measured it."""
+    """Frames with 0.2 px of noise while the arm rests in PLAN for 12 periods (a plan's hold
+    is ~10): the first TRACK command already runs at the gain scheduled for that noise
+    (1 / (1 + 0.2^2 / 0.3^2) = 0.69 of it), not at the full gain that would chase the noise
+    until TRACK had measured it."""
     from uvs.systems.servo_controller import noise_scheduled_gain
 
     ctrl, simulator, context, y, show = filtered_rig(cam, still=False, joint_state=True)
     rng = np.random.default_rng(5)
-    for k in range(60):
+    for k in range(12):
         show(y + rng.normal(0.0, 0.2, 16), Phase.PLAN)
         simulator.AdvanceTo((k + 1) * 0.05)
     noisy = y + rng.normal(0.0, 0.2, 16)
     out = show(noisy, Phase.TRACK)
-    expected = servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0),
-                         noise_scheduled_gain(1.0, 0.2**2, 0.3), sigma_threshold=2.0, max_damping=2.0)
-    np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=0.06)
+    gain = noise_scheduled_gain(1.0, 0.2**2, ServoControllerConfig().noise_gain_px)
+    expected = servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), gain, sigma_threshold=2.0,
+                         max_damping=2.0)
+    np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=0.1)
+
+
+def test_a_repeated_frame_is_no_noise_measurement_while_the_arm_moves(cam) -> None:
+    """Exact features of a moving arm from a camera at half the control rate (every frame
+    seen twice): the next new frame moved over two periods, and so did the joints it is
+    compared with, so the measured noise stays ~0 and SETTLE runs at the full gain (counting
+    one period's motion as noise would cut it to a third)."""
+    from uvs.systems.servo_controller import noise_scheduled_gain
+
+    ctrl, simulator, context, _, show = filtered_rig(cam, still=False, joint_state=True)
+    dq = np.array([0.002, -0.0016, 0.0024, 0.0, 0.002, -0.002])  # rad per period
+    frame_q = Q0
+    for k in range(20):
+        q = Q0 + k * dq
+        if k % 2 == 0:
+            frame_q = q
+        ctrl.GetInputPort("joint_state").FixValue(context, np.concatenate([q, np.zeros(6)]))
+        ctrl.GetInputPort("jacobian").FixValue(context, AbstractValue.Make(estimate(cam.J(q))))
+        show(cam.y(frame_q), Phase.SETTLE)
+        simulator.AdvanceTo((k + 1) * 0.05)
+    q = Q0 + 20 * dq
+    ctrl.GetInputPort("joint_state").FixValue(context, np.concatenate([q, np.zeros(6)]))
+    ctrl.GetInputPort("jacobian").FixValue(context, AbstractValue.Make(estimate(cam.J(q))))
+    ctrl.GetInputPort("reference_features").FixValue(context, cam.y(q) + 1.0)
+    ctrl.GetInputPort("features").FixValue(
+        context, AbstractValue.Make(ImageFeatures(points=cam.y(q).reshape(-1, 2), point_valid=np.ones(N, bool))))
+    held = context.get_abstract_state(0).get_value()
+    out = ctrl.GetOutputPort("joint_velocity_command").Eval(context)
+    # The filtered error lags the reference jump; the gain is what is checked: the law at
+    # gain 1 on the filter's own error.
+    expected = servo_law(cam.y(q) + 1.0 + held.error, cam.y(q) + 1.0, np.zeros(16), np.ones(16, bool), cam.J(q),
+                         noise_scheduled_gain(1.0, held.noise2, 0.3), sigma_threshold=2.0, max_damping=2.0)
+    assert held.noise2 < 1e-3, held.noise2  # so the gain is > 0.99
+    np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=1e-9)
 
 
 def test_track_starts_its_filter_on_the_still_features(cam) -> None:
-    """A plan starts on the still frames' average (``still_features``). With it the first
-    TRACK command does not act on the one noisy frame (1 px here) at all, and one period
-    later it acts on alpha = T / (tau + T) of that frame's error, as the filter has weighed
-    it in; without it the first command is the law on the raw error, and so is SETTLE's
-    first command either way (SETTLE starts while the arm still moves)."""
+    """A plan starts on the still frames' average (``still_features``, here 0.3 px off the
+    reference on every coordinate, one point not seen). After the arm has rested, the first
+    TRACK command acts on the still error, not on the one noisy frame (1 px here), and one
+    period later on the filter's blend of the two (alpha = T / (tau + T) of the frame); a
+    point the still frames lack starts from its raw error. Without the input, after too short
+    a rest, or in SETTLE (which starts while the arm still moves), the first command is the
+    law on the raw error."""
+    from uvs.systems.servo_controller import noise_scheduled_gain
+
     T, tau = 0.05, ServoControllerConfig().error_filter_s
     alpha = T / (tau + T)
-    noisy = cam.y(Q0) + np.random.default_rng(8).normal(0.0, 1.0, 16)
+    y = cam.y(Q0)
+    noisy = y + np.random.default_rng(8).normal(0.0, 1.0, 16)
+    still = ImageFeatures(points=(y + 0.3).reshape(-1, 2), point_valid=np.arange(N) != 2)
+    seed = np.where(np.repeat(still.point_valid, 2), y + 0.3, noisy)  # the raw frame where still lacks it
 
-    def law(y_fb: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return limit_joint_velocity(servo_law(y_fb, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), 1.0,
+    def law(y_fb: np.ndarray, gain: float = 1.0) -> np.ndarray:
+        return limit_joint_velocity(servo_law(y_fb, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), gain,
                                               sigma_threshold=2.0, max_damping=2.0), V_LIMIT)
 
-    _, simulator, _, y, show = filtered_rig(cam, still=False, joint_state=False)
-    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(noisy, y), rtol=1e-12)
-    assert np.linalg.norm(law(noisy, y)) > 1e-3
-    _, simulator, _, y, show = filtered_rig(cam, still=True, joint_state=False)
-    settle = limit_joint_velocity(servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0),
-                                            ServoControllerConfig().effective_settle_gain,
-                                            sigma_threshold=2.0, max_damping=2.0), V_LIMIT)
-    np.testing.assert_allclose(show(noisy, Phase.SETTLE), settle, rtol=1e-12)
-    assert np.all(show(noisy, Phase.TRACK) == 0.0)
-    simulator.AdvanceTo(T)  # one periodic update (at t = 0; the one at T starts the next step)
-    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(y + alpha * (noisy - y), y), rtol=1e-9)
+    def rested(periods: int, with_still: bool):
+        ctrl, simulator, context, _, show = filtered_rig(cam, still=False, joint_state=True)
+        if with_still:
+            ctrl.GetInputPort("still_features").FixValue(context, AbstractValue.Make(still))
+        for k in range(periods):  # exact frames at rest: no noise measured, the full gain
+            show(y, Phase.PLAN)
+            simulator.AdvanceTo((k + 1) * T)
+        return simulator, context, show
+
+    assert np.linalg.norm(law(noisy) - law(seed)) > 1e-4
+    _, _, show = rested(8, with_still=False)
+    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(noisy), rtol=1e-12)
+    _, _, show = rested(3, with_still=True)
+    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(noisy), rtol=1e-12)
+    _, _, show = rested(8, with_still=True)
+    np.testing.assert_allclose(show(noisy, Phase.SETTLE), law(noisy), rtol=1e-12)
+    simulator, context, show = rested(8, with_still=True)
+    np.testing.assert_allclose(show(noisy, Phase.TRACK), law(seed), rtol=1e-12)
+    simulator.AdvanceTo(9 * T)  # one periodic update in TRACK (the one at 9 T starts the next step)
+    # That update also measured the noisy frame's jump from the exact ones as noise (0.5 px^2).
+    noise2 = context.get_abstract_state(0).get_value().noise2
+    assert noise2 == pytest.approx(0.5 * np.mean((noisy - y) ** 2))
+    np.testing.assert_allclose(show(noisy, Phase.TRACK),
+                               law(seed + alpha * (noisy - seed), noise_scheduled_gain(1.0, noise2, 0.3)), rtol=1e-9)

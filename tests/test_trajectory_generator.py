@@ -486,18 +486,25 @@ def test_a_plan_starts_on_the_current_features_and_ends_on_the_taught_image(case
     y, _, status = outputs(system, context, 0.0)
     assert np.abs(y - noisy).max() <= 1e-9
     T = status.duration
+    # The same plan without the offset, for its feedforward.
+    plain, plain_sim, plain_context = build(config=dataclasses.replace(config, start_at_current_image=False))
+    fix(plain, plain_context, H, H_inf, desired_features(v1), request=1.0)
+    plain.GetInputPort("current_features").FixValue(plain_context, current)
+    plain_sim.Initialize()
     for t in np.linspace(0.1, 0.9, 5) * T:
         y, ydot, _ = outputs(system, context, t)
         s, ds_dtau = time_scaling("quintic", t / T)
         P_true, _ = syn.true_camera_trajectory(case.scene, case.X_WC0, case.X_WC1, np.array([s]))
         assert np.abs(y - (P_true[0] + (1.0 - s) * offset)).max() <= 1e-6
-        h = 1e-6 if velocity == "instant" else PERIOD_S
-        y_next, _, _ = outputs(system, context, t + h)
-        if velocity == "instant":  # the derivative of the reference itself
+        # The feedforward is the plan's less r at the same pace: ds/dt, or (s(t + T) - s(t)) / T.
+        _, ydot_plain, _ = outputs(plain, plain_context, t)
+        pace = ds_dtau / T if velocity == "instant" else (time_scaling("quintic", (t + PERIOD_S) / T)[0] - s) / PERIOD_S
+        assert np.abs((ydot - ydot_plain) - (-offset * pace)).max() <= 1e-9
+        if velocity == "instant":  # and it is the derivative of the reference itself
+            h = 1e-6
+            y_next, _, _ = outputs(system, context, t + h)
             y_prev, _, _ = outputs(system, context, t - h)
             assert np.abs(ydot - (y_next - y_prev) / (2 * h)).max() <= 1e-3 * np.abs(ydot).max()
-        else:  # over the period it moves the reference by ydot T, to second order in T
-            assert np.abs(ydot * h - (y_next - y)).max() <= 0.02 * np.abs(y_next - y).max()
     y, ydot, _ = outputs(system, context, T + 0.1)
     assert np.abs(y - v1.points).max() <= 1e-9 and not ydot.any()
     # A point the current frame does not see keeps H P1, and so does a plan without the setting.
