@@ -437,15 +437,19 @@ def test_a_mark_partly_hidden_at_the_taught_pose_is_left_out_of_the_goal() -> No
     assert r["camera_path_ratio"] <= 1.1 and r["camera_rotation_ratio"] <= 1.01
 
 
-# One rendered noisy run costs ~3 min here (185 s for Case II IBUVS-R): both planned methods
-# at 0.5 px; the 1.0 px bound is checked rendered by measurement (README) and in fast mode above.
+# One rendered noisy run costs ~2.5-3 min here: Case II with both planned methods and Case I
+# with IBUVS-R at 0.5 px; the 1.0 px bound is checked rendered by measurement (README) and in
+# fast mode above.
 @pytest.mark.slow
 # The issue asks 1.05 x the straight line at 0.5 px. IBUVS-C gave 1.034, then 1.051 (a new noise
 # draw once the block took its frames 1 us before each tick), and 1.025 since a noisy probe is
 # repeated at its largest amplitude. IBUVS-R, measured on the version that added it: 0.225 mm /
 # 0.0096 deg, tool path 1.0215 (Case I, the same seed: 0.209 mm, but 1.052, outside 1.05).
+# Since a plan and TRACK's feedback filter start on the still frames (seed 0): Case I IBUVS-R
+# 1.052 -> 1.031 (0.18 mm), Case I IBUVS-C 1.018 -> 1.010, Case II IBUVS-R 1.022 -> 1.016.
 @pytest.mark.parametrize("name, method, noise_px, max_path_ratio",
-                         [("case2", "ibuvs-c", 0.5, 1.05), ("case2", "ibuvs-r", 0.5, 1.05)])
+                         [("case2", "ibuvs-c", 0.5, 1.05), ("case2", "ibuvs-r", 0.5, 1.05),
+                          ("case1", "ibuvs-r", 0.5, 1.05)])
 def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bounds(
     name: str, method: str, noise_px: float, max_path_ratio: float
 ) -> None:
