@@ -137,7 +137,11 @@ class TrajectoryGeneratorConfig:
             residual r is 0.18-0.24 px RMS (Case I, seeds 0-3), which along the
             image Jacobian's weak directions (a planar target's tilt against a
             shift) is millimetres of the arm, and a feedback that closes it at
-            the start moves the arm that way. False: the plan starts at H P1.
+            the start moves the arm that way. Its share is small next to the
+            controller's (``still_features``): on 40 random starts at 0.5 px,
+            against the same version with False, planned-frame paths shorter on
+            19 / 22 (IBUVS-C / -R), longer on 14, median -0.001 / -0.002.
+            False: the plan starts at H P1.
     """
 
     max_image_speed_px_per_s: float = 90.0
