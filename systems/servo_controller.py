@@ -444,7 +444,7 @@ class ServoController(LeafSystem):
     valid. At the start of TRACK the arm is still, and one noisy frame's error,
     fed back at the full gain (the noise not yet measured), moved IBUVS-R's tool
     6 mm off its line within 0.35 s under 0.5 px of noise (Case I, seed 1); with the
-    noise measured at rest and the filter started from the still frames, 0.13 mm.
+    noise measured at rest and the filter started from the still frames, 1.1 mm.
     Elsewhere a restarted filter starts from the raw error: in SETTLE, which begins
     while the arm still moves, where a window of frames that looked still lags
     (noise-free, Case I ended SETTLE 0.17 mm from the goal instead of 0.03 mm when
