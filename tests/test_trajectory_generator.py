@@ -523,3 +523,35 @@ def test_a_plan_starts_on_the_current_features_and_ends_on_the_taught_image(case
 def test_the_start_offset_setting_is_validated() -> None:
     with pytest.raises(ValueError, match="start_at_current_image"):
         TrajectoryGeneratorConfig(start_at_current_image=1)  # type: ignore[arg-type]
+
+
+def test_a_plan_of_off_plane_points_starts_on_the_current_midpoints(case, truth) -> None:
+    """With the rig edges' midpoints planned too (plane + parallax from the current and the
+    desired midpoints), noisy current features: the reference starts on every current
+    feature, marks and midpoints, and ends on the desired ones; an edge the current frame
+    does not see has no reference."""
+    H, H_inf, v0, v1 = truth
+    rng = np.random.default_rng(21)
+    M = v0.segments.shape[0]
+    seen = np.arange(M) != 1
+
+    def features(v: syn.View, noise_px: float, segment_valid: np.ndarray) -> ImageFeatures:
+        return ImageFeatures(points=v.points + rng.normal(0.0, noise_px, v.points.shape), point_valid=np.ones(8, bool),
+                             segments=v.segments + rng.normal(0.0, noise_px, v.segments.shape),
+                             segment_valid=segment_valid, segment_direction=case.scene.segment_direction)
+
+    desired, current = features(v1, 0.0, np.ones(M, bool)), features(v0, 0.5, seen)
+    system = TrajectoryGenerator(8, "camera", CONFIG, num_off_plane=M, period_s=PERIOD_S)
+    simulator = Simulator(system)
+    context = simulator.get_mutable_context()
+    fix(system, context, H, H_inf, desired, request=1.0)
+    system.GetInputPort("current_features").FixValue(context, current)
+    simulator.Initialize()
+    y, _, status = outputs(system, context, 0.0)
+    start = np.vstack([current.points, current.segments.mean(axis=1)])
+    rows = np.r_[np.ones(8, bool), seen]
+    assert np.abs(y[rows] - start[rows]).max() <= 1e-9
+    assert np.all(np.isnan(y[~rows]))
+    y, _, _ = outputs(system, context, status.duration + 0.1)
+    end = np.vstack([desired.points, desired.segments.mean(axis=1)])
+    assert np.abs(y[rows] - end[rows]).max() <= 1e-9
