@@ -252,6 +252,15 @@ class ServoControllerConfig:
             it is a third, and the planned frame's path under that noise drops
             from 1.08-1.10 to 1.04-1.07 x its line (Case I/II), 1.24 to 1.17
             (median, 8 random starts and Case I/II, ideal camera).
+        track_noise_gain_px: the same for TRACK, where the feedforward carries the
+            arm and the feedback may fall further: 1 + (noise / this)^2, kept at
+            least ``MIN_TRACK_NOISE_GAIN_FRACTION`` (a sixth) of the gain; 0 uses
+            ``noise_gain_px`` and its floor. At 0.5 px TRACK's gain is then about a
+            sixth (a third before): on 40 random admissible starts at 0.5 px the
+            planned frame's path median / p95 fell from 1.056 / 1.28 to 1.036 /
+            1.20 (IBUVS-C) and 1.074 / 1.95 to 1.053 / 1.61 (IBUVS-R), shorter on
+            32 of 40 for each, longer on 7; counting what REFINE then walks,
+            1.085 -> 1.052 and 1.086 -> 1.068. Without noise the gain is unchanged.
         null_space_gain: redundant arms (n > 6): gain (1/s) of the joint-centring
             motion added in the tool Jacobian's null space in TRACK (it moves no
             feature; SETTLE waits for the joints to rest); 0 leaves the null space alone.
@@ -265,6 +274,7 @@ class ServoControllerConfig:
     min_valid_points: int = 4
     error_filter_s: float = 0.25
     noise_gain_px: float = 0.3
+    track_noise_gain_px: float = 0.2
     null_space_gain: float = 0.5
 
     def __post_init__(self) -> None:
@@ -284,6 +294,8 @@ class ServoControllerConfig:
             raise ValueError(f"error_filter_s: must be in [0, 5] s, got {self.error_filter_s}")
         if not (self.noise_gain_px >= 0.0 and math.isfinite(self.noise_gain_px)):
             raise ValueError(f"noise_gain_px: must be finite and >= 0, got {self.noise_gain_px}")
+        if not (self.track_noise_gain_px >= 0.0 and math.isfinite(self.track_noise_gain_px)):
+            raise ValueError(f"track_noise_gain_px: must be finite and >= 0, got {self.track_noise_gain_px}")
         if not (0.0 <= self.null_space_gain <= 10.0):
             raise ValueError(f"null_space_gain: must be in [0, 10] 1/s, got {self.null_space_gain}")
 
@@ -350,9 +362,14 @@ SEED_REST_PERIODS = 5
 #: converge within its timeout: at a tenth of the gain it did not, under 0.5 px).
 MIN_NOISE_GAIN_FRACTION = 1.0 / 3.0
 
+#: TRACK's floor (``ServoControllerConfig.track_noise_gain_px``): the feedforward carries
+#: the arm there, and SETTLE's floor still applies after it.
+MIN_TRACK_NOISE_GAIN_FRACTION = 1.0 / 6.0
 
-def noise_scheduled_gain(gain: float, noise2: float, noise_gain_px: float) -> float:
-    """gain / (1 + noise^2 / noise_gain_px^2), at least ``MIN_NOISE_GAIN_FRACTION`` x gain.
+
+def noise_scheduled_gain(gain: float, noise2: float, noise_gain_px: float,
+                         min_fraction: float = MIN_NOISE_GAIN_FRACTION) -> float:
+    """gain / (1 + noise^2 / noise_gain_px^2), at least ``min_fraction`` x gain.
 
     The feedback's bandwidth falls as the detector's noise grows: what it would chase
     is more and more noise (the feedforward keeps the arm on its plan). Unchanged
@@ -360,7 +377,7 @@ def noise_scheduled_gain(gain: float, noise2: float, noise_gain_px: float) -> fl
     """
     if noise_gain_px <= 0.0 or not math.isfinite(noise2):
         return gain
-    return gain * max(1.0 / (1.0 + noise2 / noise_gain_px**2), MIN_NOISE_GAIN_FRACTION)
+    return gain * max(1.0 / (1.0 + noise2 / noise_gain_px**2), min_fraction)
 
 
 @dataclass(frozen=True)
@@ -569,7 +586,10 @@ class ServoController(LeafSystem):
         gain = c.gain if phase is Phase.TRACK else c.effective_settle_gain
         if self._filter_state is not None:
             held = context.get_abstract_state(self._filter_state).get_value()
-            gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
+            if phase is Phase.TRACK and c.track_noise_gain_px > 0.0:
+                gain = noise_scheduled_gain(gain, held.noise2, c.track_noise_gain_px, MIN_TRACK_NOISE_GAIN_FRACTION)
+            else:
+                gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
             # The feedback acts on the filtered error (before the filter's first update in this
             # phase, on the still features' error); rows it has no value for keep the raw one.
             filtered = (held.error if held.phase == int(phase)

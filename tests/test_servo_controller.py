@@ -60,6 +60,7 @@ def with_singular_values(rng: np.random.Generator, s: np.ndarray, rows: int = 16
         ("min_valid_points", 4.5),
         ("noise_gain_px", -0.1),
         ("noise_gain_px", math.inf),
+        ("track_noise_gain_px", -0.1),
     ],
 )
 def test_config_rejects_bad_values_naming_the_field(field, value):
@@ -492,6 +493,8 @@ def test_noise_scheduled_gain_falls_with_the_noise_and_is_the_gain_without_it() 
     assert gains[0] > 0.99 * 2.0 and all(a > b for a, b in zip(gains, gains[1:]))
     # Never below a third of the gain (SETTLE must still converge).
     assert noise_scheduled_gain(2.0, 1.0, 0.3) == pytest.approx(2.0 / 3.0)
+    assert noise_scheduled_gain(2.0, 1.0, 0.2, min_fraction=1.0 / 6.0) == pytest.approx(2.0 / 6.0)
+    assert noise_scheduled_gain(2.0, 0.04, 0.2, min_fraction=1.0 / 6.0) == pytest.approx(1.0)
 
 
 # --------------------------------------------------------------------------
@@ -527,21 +530,31 @@ def filtered_rig(cam, still: bool, joint_state: bool):
     return ctrl, simulator, context, y, show
 
 
-def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam) -> None:
-    """Frames with 0.2 px of noise while the arm rests in PLAN for 12 periods (a plan's hold
-    is ~10): the first TRACK command already runs at the gain scheduled for that noise
-    (1 / (1 + 0.2^2 / 0.3^2) = 0.69 of it), not at the full gain that would chase the noise
-    until TRACK had measured it."""
-    from uvs.systems.servo_controller import noise_scheduled_gain
+@pytest.mark.parametrize("phase, noise_px", [(Phase.TRACK, 0.2), (Phase.SETTLE, 0.2), (Phase.TRACK, 0.5),
+                                             (Phase.SETTLE, 0.5)])
+def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam, phase: Phase, noise_px: float) -> None:
+    """Frames with 0.2 or 0.5 px of noise while the arm rests in PLAN for 12 periods (a
+    plan's hold is ~10): the first command already runs at the gain scheduled for that
+    noise, not at the full gain that would chase the noise until the servo had measured it.
+    TRACK's schedule falls further (0.2 px: 1 / (1 + 0.2^2 / 0.2^2) = 1/2, 0.5 px: its floor,
+    1/6) than SETTLE's (0.2 px: 1 / (1 + 0.2^2 / 0.3^2) = 0.69, 0.5 px: its floor, 1/3)."""
+    from uvs.systems.servo_controller import (MIN_NOISE_GAIN_FRACTION, MIN_TRACK_NOISE_GAIN_FRACTION,
+                                              noise_scheduled_gain)
 
     ctrl, simulator, context, y, show = filtered_rig(cam, still=False, joint_state=True)
     rng = np.random.default_rng(5)
     for k in range(12):
-        show(y + rng.normal(0.0, 0.2, 16), Phase.PLAN)
+        show(y + rng.normal(0.0, noise_px, 16), Phase.PLAN)
         simulator.AdvanceTo((k + 1) * 0.05)
-    noisy = y + rng.normal(0.0, 0.2, 16)
-    out = show(noisy, Phase.TRACK)
-    gain = noise_scheduled_gain(1.0, 0.2**2, ServoControllerConfig().noise_gain_px)
+    noisy = y + rng.normal(0.0, noise_px, 16)
+    out = show(noisy, phase)
+    config = ServoControllerConfig()
+    if phase is Phase.TRACK:
+        gain = noise_scheduled_gain(1.0, noise_px**2, config.track_noise_gain_px, MIN_TRACK_NOISE_GAIN_FRACTION)
+    else:
+        gain = noise_scheduled_gain(1.0, noise_px**2, config.noise_gain_px, MIN_NOISE_GAIN_FRACTION)
+    assert gain == pytest.approx({(Phase.TRACK, 0.2): 0.5, (Phase.SETTLE, 0.2): 1 / 1.444, (Phase.TRACK, 0.5): 1 / 6,
+                                  (Phase.SETTLE, 0.5): 1 / 3}[(phase, noise_px)], rel=1e-3)
     expected = servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), gain, sigma_threshold=2.0,
                          max_damping=2.0)
     np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=0.1)
@@ -589,7 +602,7 @@ def test_track_starts_its_filter_on_the_still_features(cam) -> None:
     point the still frames lack starts from its raw error. Without the input, after too short
     a rest, or in SETTLE (which starts while the arm still moves), the first command is the
     law on the raw error."""
-    from uvs.systems.servo_controller import noise_scheduled_gain
+    from uvs.systems.servo_controller import MIN_TRACK_NOISE_GAIN_FRACTION, noise_scheduled_gain
 
     T, tau = 0.05, ServoControllerConfig().error_filter_s
     alpha = T / (tau + T)
@@ -625,4 +638,6 @@ def test_track_starts_its_filter_on_the_still_features(cam) -> None:
     noise2 = context.get_abstract_state(0).get_value().noise2
     assert noise2 == pytest.approx(0.5 * np.mean((noisy - y) ** 2))
     np.testing.assert_allclose(show(noisy, Phase.TRACK),
-                               law(seed + alpha * (noisy - seed), noise_scheduled_gain(1.0, noise2, 0.3)), rtol=1e-9)
+                               law(seed + alpha * (noisy - seed),
+                                   noise_scheduled_gain(1.0, noise2, ServoControllerConfig().track_noise_gain_px,
+                                                        MIN_TRACK_NOISE_GAIN_FRACTION)), rtol=1e-9)
