@@ -253,8 +253,9 @@ class ServoControllerConfig:
             it is a third, and the planned frame's path under that noise drops
             from 1.08-1.10 to 1.04-1.07 x its line (Case I/II), 1.24 to 1.17
             (median, 8 random starts and Case I/II, ideal camera).
-        track_noise_gain_px: the same for TRACK, where the feedforward carries the
-            arm and the feedback may fall further: 1 + (noise / this)^2, kept at
+        track_noise_gain_px: the same for TRACK while a feedforward carries the
+            arm (a plan's ẏ*; classical IBUVS has none and keeps ``noise_gain_px``)
+            and the feedback may fall further: 1 + (noise / this)^2, kept at
             least ``MIN_TRACK_NOISE_GAIN_FRACTION`` (a sixth) of the gain; 0 uses
             ``noise_gain_px`` and its floor. At 0.5 px TRACK's gain is then about a
             sixth (a third before): on 40 random admissible starts at 0.5 px the
@@ -587,7 +588,8 @@ class ServoController(LeafSystem):
         gain = c.gain if phase is Phase.TRACK else c.effective_settle_gain
         if self._filter_state is not None:
             held = context.get_abstract_state(self._filter_state).get_value()
-            if phase is Phase.TRACK and c.track_noise_gain_px > 0.0:
+            # TRACK's own schedule needs a feedforward to carry the arm (not classical IBUVS).
+            if phase is Phase.TRACK and c.track_noise_gain_px > 0.0 and np.any(ydot_ref[rows] != 0.0):
                 gain = noise_scheduled_gain(gain, held.noise2, c.track_noise_gain_px, MIN_TRACK_NOISE_GAIN_FRACTION)
             else:
                 gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)

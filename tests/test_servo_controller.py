@@ -501,10 +501,14 @@ def test_noise_scheduled_gain_falls_with_the_noise_and_is_the_gain_without_it() 
 # How the feedback filter starts a servoing phase
 
 
-def filtered_rig(cam, still: bool, joint_state: bool):
+#: The feedforward of the filtered rig (px/s): a plan's (which TRACK's noise schedule needs), too small to matter.
+FF = np.full(16, 1e-6)
+
+
+def filtered_rig(cam, still: bool, joint_state: bool, feedforward: np.ndarray = FF):
     """The controller with its default error filter and noise schedule, stepped by a Simulator
     with inputs the test changes between periods: the arm at Q0, the reference on the true image
-    there, no feedforward."""
+    there, a small feedforward (zero: classical IBUVS)."""
     from pydrake.systems.analysis import Simulator
 
     ctrl = ServoController(6, N, ServoControllerConfig(gain=1.0), V_LIMIT, 0.05)
@@ -513,7 +517,7 @@ def filtered_rig(cam, still: bool, joint_state: bool):
     y = cam.y(Q0)
     ctrl.GetInputPort("jacobian").FixValue(context, AbstractValue.Make(estimate(cam.J(Q0))))
     ctrl.GetInputPort("reference_features").FixValue(context, y)
-    ctrl.GetInputPort("reference_velocity").FixValue(context, np.zeros(16))
+    ctrl.GetInputPort("reference_velocity").FixValue(context, np.asarray(feedforward, dtype=float))
     ctrl.GetInputPort("override_velocity").FixValue(context, np.zeros(6))
     if joint_state:
         ctrl.GetInputPort("joint_state").FixValue(context, np.concatenate([Q0, np.zeros(6)]))
@@ -530,18 +534,22 @@ def filtered_rig(cam, still: bool, joint_state: bool):
     return ctrl, simulator, context, y, show
 
 
-@pytest.mark.parametrize("phase, noise_px", [(Phase.TRACK, 0.2), (Phase.SETTLE, 0.2), (Phase.TRACK, 0.5),
-                                             (Phase.SETTLE, 0.5)])
-def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam, phase: Phase, noise_px: float) -> None:
+@pytest.mark.parametrize("phase, noise_px, classical", [(Phase.TRACK, 0.2, False), (Phase.SETTLE, 0.2, False),
+                                                        (Phase.TRACK, 0.5, False), (Phase.SETTLE, 0.5, False),
+                                                        (Phase.TRACK, 0.5, True)])
+def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam, phase: Phase, noise_px: float,
+                                                                     classical: bool) -> None:
     """Frames with 0.2 or 0.5 px of noise while the arm rests in PLAN for 12 periods (a
     plan's hold is ~10): the first command already runs at the gain scheduled for that
     noise, not at the full gain that would chase the noise until the servo had measured it.
     TRACK's schedule falls further (0.2 px: 1 / (1 + 0.2^2 / 0.2^2) = 1/2, 0.5 px: its floor,
-    1/6) than SETTLE's (0.2 px: 1 / (1 + 0.2^2 / 0.3^2) = 0.69, 0.5 px: its floor, 1/3)."""
+    1/6) than SETTLE's (0.2 px: 1 / (1 + 0.2^2 / 0.3^2) = 0.69, 0.5 px: its floor, 1/3),
+    while a feedforward carries the arm; classical IBUVS (none) keeps SETTLE's."""
     from uvs.systems.servo_controller import (MIN_NOISE_GAIN_FRACTION, MIN_TRACK_NOISE_GAIN_FRACTION,
                                               noise_scheduled_gain)
 
-    ctrl, simulator, context, y, show = filtered_rig(cam, still=False, joint_state=True)
+    ff = np.zeros(16) if classical else FF
+    ctrl, simulator, context, y, show = filtered_rig(cam, still=False, joint_state=True, feedforward=ff)
     rng = np.random.default_rng(5)
     for k in range(12):
         show(y + rng.normal(0.0, noise_px, 16), Phase.PLAN)
@@ -549,13 +557,14 @@ def test_the_noise_is_measured_while_the_arm_rests_before_it_servos(cam, phase: 
     noisy = y + rng.normal(0.0, noise_px, 16)
     out = show(noisy, phase)
     config = ServoControllerConfig()
-    if phase is Phase.TRACK:
+    if phase is Phase.TRACK and not classical:
         gain = noise_scheduled_gain(1.0, noise_px**2, config.track_noise_gain_px, MIN_TRACK_NOISE_GAIN_FRACTION)
     else:
         gain = noise_scheduled_gain(1.0, noise_px**2, config.noise_gain_px, MIN_NOISE_GAIN_FRACTION)
     assert gain == pytest.approx({(Phase.TRACK, 0.2): 0.5, (Phase.SETTLE, 0.2): 1 / 1.444, (Phase.TRACK, 0.5): 1 / 6,
-                                  (Phase.SETTLE, 0.5): 1 / 3}[(phase, noise_px)], rel=1e-3)
-    expected = servo_law(noisy, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), gain, sigma_threshold=2.0,
+                                  (Phase.SETTLE, 0.5): 1 / 3}[(phase, noise_px)] if not classical else 1 / 3, rel=1e-3)
+    ydot = ff if phase is Phase.TRACK else np.zeros(16)
+    expected = servo_law(noisy, y, ydot, np.ones(16, bool), cam.J(Q0), gain, sigma_threshold=2.0,
                          max_damping=2.0)
     np.testing.assert_allclose(out, limit_joint_velocity(expected, V_LIMIT), rtol=0.1)
 
@@ -611,8 +620,8 @@ def test_track_starts_its_filter_on_the_still_features(cam) -> None:
     still = ImageFeatures(points=(y + 0.3).reshape(-1, 2), point_valid=np.arange(N) != 2)
     seed = np.where(np.repeat(still.point_valid, 2), y + 0.3, noisy)  # the raw frame where still lacks it
 
-    def law(y_fb: np.ndarray, gain: float = 1.0) -> np.ndarray:
-        return limit_joint_velocity(servo_law(y_fb, y, np.zeros(16), np.ones(16, bool), cam.J(Q0), gain,
+    def law(y_fb: np.ndarray, gain: float = 1.0, ydot: np.ndarray = FF) -> np.ndarray:
+        return limit_joint_velocity(servo_law(y_fb, y, ydot, np.ones(16, bool), cam.J(Q0), gain,
                                               sigma_threshold=2.0, max_damping=2.0), V_LIMIT)
 
     def rested(periods: int, with_still: bool):
@@ -630,7 +639,7 @@ def test_track_starts_its_filter_on_the_still_features(cam) -> None:
     _, _, show = rested(3, with_still=True)
     np.testing.assert_allclose(show(noisy, Phase.TRACK), law(noisy), rtol=1e-12)
     _, _, show = rested(8, with_still=True)
-    np.testing.assert_allclose(show(noisy, Phase.SETTLE), law(noisy), rtol=1e-12)
+    np.testing.assert_allclose(show(noisy, Phase.SETTLE), law(noisy, ydot=np.zeros(16)), rtol=1e-12)
     simulator, context, show = rested(8, with_still=True)
     np.testing.assert_allclose(show(noisy, Phase.TRACK), law(seed), rtol=1e-12)
     simulator.AdvanceTo(9 * T)  # one periodic update in TRACK (the one at 9 T starts the next step)
