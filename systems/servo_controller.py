@@ -586,10 +586,11 @@ class ServoController(LeafSystem):
         if int(point_ok.sum()) < c.min_valid_points or not np.all(np.isfinite(J[rows])):
             return zero
         gain = c.gain if phase is Phase.TRACK else c.effective_settle_gain
+        fed_forward = bool(np.any(ydot_ref[rows] != 0.0))  # a plan carries the arm (not classical IBUVS)
         if self._filter_state is not None:
             held = context.get_abstract_state(self._filter_state).get_value()
-            # TRACK's own schedule needs a feedforward to carry the arm (not classical IBUVS).
-            if phase is Phase.TRACK and c.track_noise_gain_px > 0.0 and np.any(ydot_ref[rows] != 0.0):
+            # TRACK's own schedule needs a feedforward to carry the arm.
+            if phase is Phase.TRACK and c.track_noise_gain_px > 0.0 and fed_forward:
                 gain = noise_scheduled_gain(gain, held.noise2, c.track_noise_gain_px, MIN_TRACK_NOISE_GAIN_FRACTION)
             else:
                 gain = noise_scheduled_gain(gain, held.noise2, c.noise_gain_px)
@@ -612,7 +613,7 @@ class ServoController(LeafSystem):
             # The feedforward is held over the period: J half a period ahead maps it to the
             # image's motion over the period (JacobianEstimate.J_ahead, the midpoint rule).
             # The feedback, and with it the classical law (no feedforward), keeps J now.
-            J_feedforward=estimate.J_ahead if np.any(ydot_ref[rows] != 0.0) else None,
+            J_feedforward=estimate.J_ahead if fed_forward else None,
         )
         # TRACK only: SETTLE waits for every joint to come to rest.
         if self._null_space is not None and c.null_space_gain > 0.0 and phase is Phase.TRACK:
