@@ -1,10 +1,10 @@
-# The convergence domain (README "Where it converges") under noise: the first 100 of
-# the 300 random admissible starts of domain.yaml (the same draws), 0.5 px feature noise.
+# The convergence domain (README "Where it converges") under noise: the same 300
+# random admissible starts as domain.yaml (the same draws), at 0.5 px feature noise.
 #   uvs sweep models/studies/domain_noise.yaml --out results/domain_noise
 name: domain_noise
 methods: [ibuvs, ibuvs-c, ibuvs-r]
 base: case1            # the taught view and the station; the rest is drawn
-samples: 100
+samples: 300
 seed: 20261215
 admissible_only: true  # every mark seen at the start and the taught pose
 vary:
