@@ -447,9 +447,12 @@ def test_a_mark_partly_hidden_at_the_taught_pose_is_left_out_of_the_goal() -> No
 # 0.0096 deg, tool path 1.0215 (Case I, the same seed: 0.209 mm, but 1.052, outside 1.05).
 # Since a plan and TRACK's feedback filter start on the still frames (seed 0): Case I IBUVS-R
 # 1.052 -> 1.031 (0.18 mm), Case I IBUVS-C 1.018 -> 1.010, Case II IBUVS-R 1.022 -> 1.016.
+# At 1.0 px (seed 0, with TRACK's own noise schedule): Case I IBUVS-C / -R 0.37 / 0.34 mm,
+# path 1.025 / 1.090; Case II 0.61 / 0.37 mm, path 1.060 / 1.020; all <= 0.026 deg. The
+# issue bounds no path at 1.0 px: 1.15 here says "still short".
 @pytest.mark.parametrize("name, method, noise_px, max_path_ratio",
                          [("case2", "ibuvs-c", 0.5, 1.05), ("case2", "ibuvs-r", 0.5, 1.05),
-                          ("case1", "ibuvs-r", 0.5, 1.05)])
+                          ("case1", "ibuvs-r", 0.5, 1.05), ("case2", "ibuvs-r", 1.0, 1.15)])
 def test_rendered_runs_under_detector_noise_reach_the_taught_pose_within_the_bounds(
     name: str, method: str, noise_px: float, max_path_ratio: float
 ) -> None:
