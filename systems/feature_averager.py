@@ -8,13 +8,13 @@ frame, so nothing downstream lags.
 
 from __future__ import annotations
 
-import itertools
 import math
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from scipy.optimize import linear_sum_assignment
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from .features import ImageFeatures, empty_features
@@ -54,7 +54,10 @@ def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray
 
     Segment identity is per direction only (see ImageFeatures): within each
     direction the rows, and the order of each segment's end points, are matched
-    to the reference by least total end-point distance.
+    to the reference by least total end-point distance (an optimal assignment,
+    :func:`scipy.optimize.linear_sum_assignment`, over each pair's cost with its
+    end points in the better order). Where one frame sees fewer segments of a
+    direction than the other, each of those is matched to the row it fits best.
 
     Returns:
         (M, 2, 2) segments (NaN where ``other`` has no valid segment to match).
@@ -62,25 +65,22 @@ def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray
     out = np.full_like(np.asarray(reference.segments, dtype=float), np.nan)
     if other.num_segments != reference.num_segments:
         raise ValueError(f"the frames have {other.num_segments} and {reference.num_segments} segments")
+    ref_segments = np.asarray(reference.segments, dtype=float)
+    other_segments = np.asarray(other.segments, dtype=float)
     for d in np.unique(reference.segment_direction):
         rows = np.flatnonzero(reference.segment_direction == d)
-        ref_rows = [r for r in rows if reference.segment_valid[r]]
-        cand = [r for r in rows if other.segment_valid[r]]
-        if not ref_rows or not cand:
+        ref_rows = rows[np.asarray(reference.segment_valid, dtype=bool)[rows]]
+        cand = rows[np.asarray(other.segment_valid, dtype=bool)[rows]]
+        if not len(ref_rows) or not len(cand):
             continue
-        best, best_cost = None, math.inf
-        for perm in itertools.permutations(cand, min(len(ref_rows), len(cand))):
-            cost, pairs = 0.0, []
-            for r, c in zip(ref_rows, perm):
-                a, b = reference.segments[r], other.segments[c]
-                direct = float(np.sum((a - b) ** 2))
-                swapped = float(np.sum((a - b[::-1]) ** 2))
-                cost += min(direct, swapped)
-                pairs.append((r, b if direct <= swapped else b[::-1]))
-            if cost < best_cost:
-                best, best_cost = pairs, cost
-        for r, seg in best or ():
-            out[r] = seg
+        a = ref_segments[ref_rows][:, None]  # (R, 1, 2, 2)
+        b = other_segments[cand][None]  # (1, C, 2, 2)
+        direct = np.sum((a - b) ** 2, axis=(2, 3))
+        swapped = np.sum((a - b[:, :, ::-1]) ** 2, axis=(2, 3))
+        i, j = linear_sum_assignment(np.minimum(direct, swapped))
+        for r, c in zip(i, j):
+            segment = other_segments[cand[c]]
+            out[ref_rows[r]] = segment if direct[r, c] <= swapped[r, c] else segment[::-1]
     return out
 
 

@@ -136,6 +136,28 @@ def test_align_segments_undoes_a_scramble(truth):
     np.testing.assert_allclose(align_segments(truth, scrambled(truth, rng)), truth.segments)
 
 
+def test_align_segments_puts_the_segments_of_a_frame_that_lost_one_on_their_own_rows(truth):
+    """A frame that lost the first edge of each direction (and detected the rest in another
+    order, end points reversed): each edge it saw lands on its own row, the lost one is NaN."""
+    rng = np.random.default_rng(5)
+    lost = np.zeros(truth.num_segments, dtype=bool)
+    for d in np.unique(truth.segment_direction):
+        rows = np.flatnonzero(truth.segment_direction == d)
+        if len(rows) >= 2:
+            lost[rows[0]] = True
+    assert lost.any()  # the rig has directions with several edges
+    other = scrambled(noisy(truth, rng, sigma=0.2), rng)
+    # The frame's own rows of a direction are interchangeable: lose whichever row holds the true first edge.
+    held = align_segments(truth, other)
+    segments, valid = other.segments.copy(), other.segment_valid.copy()
+    for r in np.flatnonzero(lost):
+        j = int(np.argmin(np.sum((other.segments - held[r]) ** 2, axis=(1, 2))))
+        segments[j], valid[j] = np.nan, False
+    out = align_segments(truth, replace(other, segments=segments, segment_valid=valid))
+    assert np.all(np.isnan(out[lost]))
+    assert rms(out[~lost].reshape(-1, 2), truth.segments[~lost].reshape(-1, 2)) < 0.5
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="max_frames"):
         FeatureAveragerConfig(max_frames=0)
