@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from scipy.optimize import linear_sum_assignment
 from pydrake.systems.framework import LeafSystem, ValueProducer
+from scipy.optimize import linear_sum_assignment
 
 from .features import ImageFeatures, empty_features
 from .immutable import replace
@@ -57,20 +57,25 @@ def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray
     to the reference by least total end-point distance (an optimal assignment,
     :func:`scipy.optimize.linear_sum_assignment`, over each pair's cost with its
     end points in the better order). Where one frame sees fewer segments of a
-    direction than the other, each of those is matched to the row it fits best.
+    direction than the other, the assignment pairs as many as it can at the least
+    total cost; a segment that is not valid, or not finite, takes no part.
 
     Returns:
-        (M, 2, 2) segments (NaN where ``other`` has no valid segment to match).
+        (M, 2, 2) segments: row r is ``other``'s segment matched to ``reference``'s
+        row r, NaN where that row is not valid (or not finite) in ``reference`` or
+        is left unmatched.
     """
     out = np.full_like(np.asarray(reference.segments, dtype=float), np.nan)
     if other.num_segments != reference.num_segments:
         raise ValueError(f"the frames have {other.num_segments} and {reference.num_segments} segments")
     ref_segments = np.asarray(reference.segments, dtype=float)
     other_segments = np.asarray(other.segments, dtype=float)
+    ref_ok = np.asarray(reference.segment_valid, dtype=bool) & np.isfinite(ref_segments).all(axis=(1, 2))
+    other_ok = np.asarray(other.segment_valid, dtype=bool) & np.isfinite(other_segments).all(axis=(1, 2))
     for d in np.unique(reference.segment_direction):
         rows = np.flatnonzero(reference.segment_direction == d)
-        ref_rows = rows[np.asarray(reference.segment_valid, dtype=bool)[rows]]
-        cand = rows[np.asarray(other.segment_valid, dtype=bool)[rows]]
+        ref_rows = rows[ref_ok[rows]]
+        cand = rows[other_ok[rows]]
         if not len(ref_rows) or not len(cand):
             continue
         a = ref_segments[ref_rows][:, None]  # (R, 1, 2, 2)

@@ -438,8 +438,8 @@ def test_a_mark_partly_hidden_at_the_taught_pose_is_left_out_of_the_goal() -> No
 
 
 # One rendered noisy run costs ~2.5-3 min here: Case II with both planned methods and Case I
-# with IBUVS-R at 0.5 px; the 1.0 px bound is checked rendered by measurement (README) and in
-# fast mode above.
+# with IBUVS-R at 0.5 px, and Case II with IBUVS-R at 1.0 px (its bound is checked in fast
+# mode above too).
 @pytest.mark.slow
 # The issue asks 1.05 x the straight line at 0.5 px. IBUVS-C gave 1.034, then 1.051 (a new noise
 # draw once the block took its frames 1 us before each tick), and 1.025 since a noisy probe is

@@ -158,6 +158,25 @@ def test_align_segments_puts_the_segments_of_a_frame_that_lost_one_on_their_own_
     assert rms(out[~lost].reshape(-1, 2), truth.segments[~lost].reshape(-1, 2)) < 0.5
 
 
+def test_align_segments_matches_a_reference_that_lacks_an_edge_and_ignores_non_finite_ones(truth):
+    """The reference lost the second edge of each direction: the other frame's edges land on
+    the reference's remaining rows, the lost row is NaN; a valid but non-finite segment in the
+    other frame is no candidate (no error)."""
+    rng = np.random.default_rng(6)
+    lost = np.zeros(truth.num_segments, dtype=bool)
+    for d in np.unique(truth.segment_direction):
+        lost[np.flatnonzero(truth.segment_direction == d)[1]] = True
+    reference = replace(truth, segments=np.where(lost[:, None, None], np.nan, truth.segments), segment_valid=~lost)
+    other = scrambled(noisy(truth, rng, sigma=0.2), rng)
+    out = align_segments(reference, other)
+    assert np.all(np.isnan(out[lost]))
+    assert rms(out[~lost].reshape(-1, 2), truth.segments[~lost].reshape(-1, 2)) < 0.5
+    broken = other.segments.copy()
+    broken[0, 0, 0] = np.nan  # valid, but not finite
+    out = align_segments(truth, replace(other, segments=broken))
+    assert np.isfinite(out).all(axis=(1, 2)).sum() == truth.num_segments - 1
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="max_frames"):
         FeatureAveragerConfig(max_frames=0)
