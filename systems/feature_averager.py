@@ -65,10 +65,10 @@ def align_segments(reference: ImageFeatures, other: ImageFeatures) -> np.ndarray
         row r, NaN where that row is not valid (or not finite) in ``reference`` or
         is left unmatched.
     """
-    out = np.full_like(np.asarray(reference.segments, dtype=float), np.nan)
     if other.num_segments != reference.num_segments:
         raise ValueError(f"the frames have {other.num_segments} and {reference.num_segments} segments")
     ref_segments = np.asarray(reference.segments, dtype=float)
+    out = np.full_like(ref_segments, np.nan)
     other_segments = np.asarray(other.segments, dtype=float)
     ref_ok = np.asarray(reference.segment_valid, dtype=bool) & np.isfinite(ref_segments).all(axis=(1, 2))
     other_ok = np.asarray(other.segment_valid, dtype=bool) & np.isfinite(other_segments).all(axis=(1, 2))

@@ -245,12 +245,12 @@ class ServoControllerConfig:
             noise the planned frame's path drops from 1.24-1.34 to 1.08-1.11 x its
             straight line (Case II, ideal camera).
         noise_gain_px: the feedback gain (SETTLE; TRACK too with
-            ``track_noise_gain_px`` 0) is divided by
-            1 + (noise / noise_gain_px)^2, the noise being the detector's, which
-            the controller measures from the frames (what the arm's motion through
-            J does not explain), and kept at least a third of the gain; 0 disables
-            it (with ``track_noise_gain_px`` 0 as well, in TRACK too). Without noise (measured ~0.003 px) the gain is unchanged; at 0.5 px
-            it is a third, and the planned frame's path under that noise drops
+            ``track_noise_gain_px`` 0) is divided by 1 + (noise / noise_gain_px)^2,
+            the noise being the detector's, which the controller measures from the
+            frames (what the arm's motion through J does not explain), and kept at
+            least a third of the gain; 0 disables it (with ``track_noise_gain_px`` 0
+            as well, in TRACK too). Without noise (measured ~0.003 px) the gain is
+            unchanged; at 0.5 px it is a third, and the planned frame's path under that noise drops
             from 1.08-1.10 to 1.04-1.07 x its line (Case I/II), 1.24 to 1.17
             (median, 8 random starts and Case I/II, ideal camera).
         track_noise_gain_px: the same for TRACK while a feedforward carries the
