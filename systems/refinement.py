@@ -17,6 +17,16 @@ however wrong J is along its weak directions (:func:`refine_step`). REFINE ends,
 on that goal, when its standard error is within ``refine_tolerance_px`` (at once
 without noise) or after ``refine_cycles``.
 
+Under noise REFINE first checks J at the goal (the goal probe): when its first cycle
+measures the detector's noise (:func:`detector_noise`) above ``refine_probe_noise_px``,
+each joint turns in turn ``refine_probe_deg`` to either side of the dither's centre
+(less where a mark would leave the view), ``refine_probe_frames`` frames are averaged at
+rest at each side, and central differences give J there (:func:`goal_probe_jacobian`).
+Where the estimator's J is blind along a direction (:func:`lowest_gain` of the two
+below ``refine_probe_min_gain``: its correction there would be ~zero, the centre would
+stay millimetres off) the cycles use the J measured; elsewhere they keep the estimator's,
+which is fitted to far more samples. Noise-free features skip it.
+
 Each rig edge's midpoint counts across and along its edge apart (:func:`edge_rows`),
 each kind of row weighed by the noise the cycle measures in it (:func:`kind_weights`):
 where a midpoint sits along its edge depends on the bar's aliased ends, several times
@@ -45,7 +55,7 @@ from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.robot_kinematics import TASK_DOF
 from uvs.systems.servo_controller import damped_pseudoinverse
-from uvs.systems.supervisor_motion import joint_move
+from uvs.systems.supervisor_motion import joint_move, symmetric_amplitudes_in_view
 from uvs.systems.supervisor_state import Motion, SupervisorInputs, SupervisorState
 
 
@@ -67,6 +77,8 @@ class RefinePhase:
                             amplitude=amplitude)
             return replace(state, step="enter", step_started=t, motion=motion, refine_samples=(), refine_goals=())
         m = state.motion
+        if state.step.startswith("goal_probe"):
+            return self._goal_probe(state, inp)
         if state.step == "enter":
             if t - m.t0 >= period - 1e-9:
                 return replace(state, step="sample", refine_samples=())
@@ -83,7 +95,7 @@ class RefinePhase:
         Q = np.array([s_[0] for s_ in samples])
         Y = np.array([s_[1] for s_ in samples])
         rows = np.all([s_[2] for s_ in samples], axis=0)
-        J = np.asarray(inp.jacobian.J, dtype=float)
+        J = np.asarray(inp.jacobian.J if state.refine_jacobian is None else state.refine_jacobian, dtype=float)
         ref = np.asarray(inp.refined_reference, dtype=float)
         rows &= np.isfinite(ref) & np.all(np.isfinite(J), axis=1)
         # Marks as they are, each edge midpoint across and along its edge (see edge_rows),
@@ -110,6 +122,15 @@ class RefinePhase:
         weight = kind_weights(row_noise(Q, Y, J), kinds, rows) if self.dithered_reference else np.ones(len(e))
         cycle = state.refine_cycle + 1
         informative = rows.sum() >= 8  # enough rows for J+ of the pose
+        if informative and cfg.refine_probe_noise_px > 0 and not state.refine_probe_amplitudes:
+            # Noisy features: J is checked at the goal first (see SupervisorConfig.refine_probe_noise_px).
+            noise = detector_noise(Q, Y[:, rows])
+            if noise > cfg.refine_probe_noise_px:
+                state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px (detector "
+                                              f"noise {noise:.3f} px per frame, above refine_probe_noise_px "
+                                              f"{cfg.refine_probe_noise_px:g}: the goal probe first)")
+                state = replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=())
+                return self._start_goal_probe(state, inp, m.q_ref)
         if informative:
             step = refine_step(weight[rows] * e[rows], noise_px, len(samples), state.refine_averaged,
                                cfg.refine_noise_ratio)
@@ -139,6 +160,84 @@ class RefinePhase:
                            refine_goals=goals, motion=joint_move(inp.q, goal, t, cfg))
         return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(), refine_goals=goals,
                        motion=replace(m, q_ref=centre))
+
+    def _start_goal_probe(self, state: SupervisorState, inp: SupervisorInputs, centre: np.ndarray) -> SupervisorState:
+        """The goal probe, after the first cycle found the features noisy: each joint in turn to
+        either side of ``centre`` (the dither's), at rest, then back, where the cycles start
+        anew. When no joint can turn far enough in view the cycles go on at once."""
+        cfg, t, f = self.config, inp.t, inp.features
+        k = self.kinematics
+        centre = np.array(centre, dtype=float)
+        wanted = math.radians(cfg.refine_probe_deg)
+        J = np.asarray(inp.jacobian.J, dtype=float)[: 2 * f.num_points]
+        amplitudes = symmetric_amplitudes_in_view(f.points, f.point_valid, J, f.image_size, cfg.left_image_px,
+                                                  wanted, k.q_upper - centre - 1e-3, centre - k.q_lower - 1e-3)
+        amplitudes = np.where(amplitudes >= wanted / 3.0, amplitudes, 0.0)
+        state = replace(state, refine_probe_amplitudes=tuple(float(a) for a in amplitudes))
+        if not np.any(amplitudes > 0):
+            state = self._event(state, t, "goal probe skipped: no joint can turn a third of refine_probe_deg "
+                                          "with the marks in view; the cycles go on with the estimator's J")
+            dither = Motion(kind="dither", q_ref=centre, t0=t, duration=cfg.refine_samples * self.period_s,
+                            amplitude=state.motion.amplitude)
+            return replace(state, step="enter", step_started=t, motion=dither, refine_samples=())
+        probed = np.flatnonzero(amplitudes > 0)
+        degrees = np.degrees(amplitudes[probed])
+        size = (f"+-{degrees.max():.1f} deg" if degrees.max() - degrees.min() < 0.05
+                else f"+-{degrees.min():.1f}-{degrees.max():.1f} deg")
+        state = self._event(state, t, f"goal probe: measuring J at the dither's centre, joint(s) "
+                                      f"{', '.join(str(j) for j in probed)} by {size}, "
+                                      f"{cfg.refine_probe_frames} frames at rest a side")
+        state = replace(state, refine_probe_centre=centre, refine_probe_means=())
+        return self._goal_probe_leg(state, inp, 0)
+
+    def _goal_probe_legs(self, state: SupervisorState) -> list[tuple[int, float]]:
+        """(joint, signed amplitude) of each side the goal probe visits, in order."""
+        return [(j, sign * a) for j, a in enumerate(state.refine_probe_amplitudes) if a > 0 for sign in (1.0, -1.0)]
+
+    def _goal_probe_leg(self, state: SupervisorState, inp: SupervisorInputs, leg: int) -> SupervisorState:
+        joint, amplitude = self._goal_probe_legs(state)[leg]
+        target = np.array(state.refine_probe_centre, dtype=float)
+        target[joint] += amplitude
+        return replace(state, step="goal_probe_move", step_started=inp.t, index=leg, refine_samples=(),
+                       motion=joint_move(inp.q, target, inp.t, self.config))
+
+    def _goal_probe(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
+        """The goal probe's steps: a move to a side, then frames at rest there; after the last
+        side J is measured (:func:`goal_probe_jacobian`) and the arm returns to the centre,
+        where the dither starts again."""
+        cfg, t, m = self.config, inp.t, state.motion
+        arrived = t - m.t0 >= m.duration - 1e-9 and self._at_rest(inp)
+        if state.step == "goal_probe_move":
+            return replace(state, step="goal_probe_sample", step_started=t, refine_samples=()) if arrived else state
+        if state.step == "goal_probe_return":
+            if not arrived:
+                return state
+            dither = Motion(kind="dither", q_ref=np.array(state.refine_probe_centre, dtype=float), t0=t,
+                            duration=cfg.refine_samples * self.period_s,
+                            amplitude=np.radians(cfg.refine_amplitude_deg) if self.dithered_reference else 0.0)
+            return replace(state, step="enter", step_started=t, motion=dither, refine_samples=(), refine_goals=())
+        f = servo_features(inp.features)
+        samples = state.refine_samples + ((np.array(inp.q, dtype=float), f.point_vector(), f.row_valid()),)
+        if len(samples) < cfg.refine_probe_frames:
+            return replace(state, refine_samples=samples)
+        Q = np.array([s_[0] for s_ in samples])
+        Y = np.where(np.array([s_[2] for s_ in samples]), np.array([s_[1] for s_ in samples]), np.nan)
+        means = state.refine_probe_means + ((Q.mean(axis=0), Y.mean(axis=0)),)
+        state = replace(state, refine_probe_means=means, refine_samples=())
+        legs = self._goal_probe_legs(state)
+        if len(means) < len(legs):
+            return self._goal_probe_leg(state, inp, len(means))
+        J_old = np.asarray(inp.jacobian.J, dtype=float)
+        sides = [(joint, q_mean, y_mean) for (joint, _), (q_mean, y_mean) in zip(legs, means)]
+        J_goal = goal_probe_jacobian(J_old, sides)
+        gain = lowest_gain(J_old, J_goal)
+        blind = gain < cfg.refine_probe_min_gain
+        what = (f"the estimator's J is blind along a direction (J+ J_probe's lowest eigenvalue {gain:.2f}, below "
+                f"refine_probe_min_gain {cfg.refine_probe_min_gain:g}): the cycles use the J measured"
+                if blind else f"J+ J_probe's lowest eigenvalue {gain:.2f}: the estimator's J is kept")
+        state = self._event(state, t, f"goal probe: J measured ({len(legs) // 2} joints); {what}")
+        return replace(state, step="goal_probe_return", step_started=t, refine_jacobian=J_goal if blind else None,
+                       motion=joint_move(inp.q, state.refine_probe_centre, t, cfg))
 
 
 MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
@@ -353,3 +452,87 @@ def refine_step(e: np.ndarray, noise_px: float, samples: int, averaged: int, noi
     k = averaged + 1
     used = k - averaging_tail_start(k)
     return RefineStep(averaged=k, standard_error_px=math.sqrt(2.0) * standard_error / math.sqrt(used))
+
+
+def detector_noise(Q: np.ndarray, Y: np.ndarray) -> float:
+    """The detector's noise per coordinate and frame (px) in one REFINE cycle, without a J.
+
+    Each coordinate is fitted by its own least-squares line in the joints over the
+    cycle (y_i = y_0 + G (q_i - mean q), G free), so a wrong J cannot pass the
+    dither's motion off as noise; the residual's RMS with n - 1 - rank degrees of
+    freedom per coordinate is the noise (a 7-joint dither spans 6 directions: its
+    rank is what counts). Coordinates not finite in every sample are left out.
+
+    Args:
+        Q: (n, dof) joint positions of the cycle's samples.
+        Y: (n, m) their feature rows (NaN where not seen).
+
+    Returns:
+        The noise in px (0 when no coordinate, or no degree of freedom, is left).
+    """
+    Q = np.asarray(Q, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    Y = Y[:, np.all(np.isfinite(Y), axis=0)]
+    if Y.shape[1] == 0 or len(Q) < 2:
+        return 0.0
+    D = Q - Q.mean(axis=0)
+    Yc = Y - Y.mean(axis=0)
+    G, _, rank, _ = np.linalg.lstsq(D, Yc, rcond=None)
+    dof = len(Q) - 1 - int(rank)
+    if dof <= 0:
+        return 0.0
+    residual = np.sum((Yc - D @ G) ** 2, axis=0)
+    return float(np.sqrt(np.sum(residual) / (dof * Y.shape[1])))
+
+
+def goal_probe_jacobian(J: np.ndarray, sides: list[tuple[int, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The image Jacobian measured by central differences at the goal probe's sides.
+
+    For each joint j visited on both sides (+ and -, at rest, frames averaged),
+    column j is (y+ - y-) - J_others (q+ - q-)_others over (q+ - q-)_j: the other
+    joints' small differences between the two rests (the pull onto each pose) are
+    taken off with J's columns. Central differences cancel the second-order term. A
+    row not seen at both sides, and every joint not visited, keep J's values.
+
+    Args:
+        J: (m, dof) the estimator's J (for the other joints' differences, and the fallback).
+        sides: (joint, mean q (dof,), mean y (m,)) per side, the + side of a joint
+            before its - side.
+
+    Returns:
+        (m, dof) J with the measured columns' finite entries replaced.
+    """
+    J = np.asarray(J, dtype=float)
+    out = J.copy()
+    by_joint: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for joint, q_mean, y_mean in sides:
+        by_joint.setdefault(int(joint), []).append((np.asarray(q_mean, dtype=float), np.asarray(y_mean, dtype=float)))
+    for joint, pair in by_joint.items():
+        if len(pair) != 2:
+            raise ValueError(f"sides: joint {joint} needs one side each way, got {len(pair)}")
+        (q_plus, y_plus), (q_minus, y_minus) = pair
+        dq = q_plus - q_minus
+        if not abs(dq[joint]) > 1e-9:
+            raise ValueError(f"sides: joint {joint} did not move between its two sides ({dq[joint]:g} rad)")
+        others = dq.copy()
+        others[joint] = 0.0
+        with np.errstate(invalid="ignore"):
+            column = ((y_plus - y_minus) - np.nan_to_num(J) @ others) / dq[joint]
+        out[:, joint] = np.where(np.isfinite(column), column, J[:, joint])
+    return out
+
+
+def lowest_gain(J: np.ndarray, J_probe: np.ndarray) -> float:
+    """The lowest real part of the eigenvalues of J+ J_probe over the rows both know: what a
+    step by J+ does along its worst direction, if J_probe were the truth (1: J right; ~0:
+    J blind along a direction, its correction there none; < 0: the wrong way). J+ is of
+    rank 6 (the camera's pose), as REFINE's step; of a redundant arm's eigenvalues the 6
+    largest count (the others are ~0 by construction). NaN when fewer than 6 rows are known."""
+    J = np.asarray(J, dtype=float)
+    J_probe = np.asarray(J_probe, dtype=float)
+    rows = np.all(np.isfinite(J), axis=1) & np.all(np.isfinite(J_probe), axis=1)
+    if rows.sum() < TASK_DOF:
+        return math.nan
+    G = damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF) @ J_probe[rows]
+    eigenvalues = np.sort(np.linalg.eigvals(G).real)[::-1]
+    return float(eigenvalues[: min(TASK_DOF, len(eigenvalues))].min())

@@ -27,7 +27,7 @@ from uvs.systems.immutable import replace
 from uvs.systems.phase import Phase
 from uvs.systems.refinement import RefinePhase
 from uvs.systems.robot_kinematics import RobotKinematics, twist_between
-from uvs.systems.supervisor_motion import joint_move, motion_command
+from uvs.systems.supervisor_motion import joint_move, motion_command, probe_amplitudes_in_view
 from uvs.systems.supervisor_state import (
     METHODS,
     Motion,
@@ -76,56 +76,6 @@ def settle_test(
     allowance = 3.0 * math.sqrt(2.0) * (sigma if math.isfinite(sigma) else 0.0) / math.sqrt(n)
     at_rest = bool(np.all(np.abs(speeds.mean(axis=0)) < rest_speed_rad_s))
     return at_rest and rms <= tolerance_px + allowance, rms
-
-
-def probe_amplitudes_in_view(
-    points: np.ndarray, valid: np.ndarray, J_points: np.ndarray, image_size: tuple[int, int], margin_px: float,
-    wanted: float, least: float, room_up: np.ndarray, room_down: np.ndarray,
-) -> np.ndarray:
-    """Signed amplitude (rad) of each joint's probe, as large as ``wanted`` where the image allows.
-
-    The image Jacobian of an earlier probe predicts where the marks go when joint j
-    alone turns by a: ``p + a J_j``. Per joint the side (sign) whose largest amplitude
-    keeps every valid mark ``margin_px`` inside the image and the joint inside its
-    limits (``room_up`` / ``room_down``, rad) is larger is taken, and the amplitude is
-    ``wanted`` or that largest one, whichever is smaller, but never below ``least``
-    (the earlier probe's, which the marks survived) nor beyond the joint's room.
-
-    Args:
-        points: (N, 2) the marks at the probe's start (px).
-        valid: (N,) marks seen there.
-        J_points: (2N, n) their rows of the joint-space image Jacobian (px/rad), rows [u0, v0, ...].
-        image_size: (width, height).
-        margin_px: how far inside the image every mark must stay.
-        wanted: the amplitude asked for (rad, > 0).
-        least: the smallest amplitude given (rad, 0 < least <= wanted).
-        room_up, room_down: (n,) how far each joint may turn up / down (rad, >= 0).
-
-    Returns:
-        (n,) amplitudes (rad), each signed by its side.
-    """
-    p = np.asarray(points, dtype=float)
-    ok = np.asarray(valid, dtype=bool) & np.all(np.isfinite(p), axis=1)
-    J = np.asarray(J_points, dtype=float).reshape(p.shape[0], 2, -1)
-    lo = np.full(2, float(margin_px))
-    hi = np.asarray(image_size, dtype=float) - float(margin_px)
-    out = np.zeros(J.shape[2])
-    for j in range(J.shape[2]):
-        sides = []
-        for sign, room in ((1.0, max(float(room_up[j]), 0.0)), (-1.0, max(float(room_down[j]), 0.0))):
-            d = sign * J[ok, :, j]
-            q = p[ok]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                limits = np.where(d > 0, (hi - q) / d, np.where(d < 0, (q - lo) / -d, math.inf))
-            # A mark whose rows J does not know (NaN) could go anywhere: no room in view.
-            view = float(np.min(limits, initial=math.inf)) if np.all(np.isfinite(d)) else 0.0
-            reach = min(wanted, max(view, 0.0), room)
-            sides.append((reach, min(max(reach, least), room), sign))
-        # The side that reaches farthest in view, then (ties, e.g. no room in view either way) the
-        # one whose joint has room for the least amplitude.
-        _, amplitude, sign = max(sides, key=lambda side: (side[0], side[1]))
-        out[j] = sign * amplitude
-    return out
 
 
 SETTLE_PROGRESS = 0.8

@@ -194,3 +194,85 @@ def motion_command(
             qdot = kinematics.joint_velocity_for_tool_twist(q_mid, twist, damping=tool_motion_damping(J_mid), J_F=J_mid)
         return _capped(qdot, config)
     raise ValueError(f"unknown motion kind {motion.kind!r}")
+
+
+def view_reach(points: np.ndarray, valid: np.ndarray, J_points: np.ndarray, image_size: tuple[int, int],
+               margin_px: float) -> np.ndarray:
+    """How far (rad) each joint may turn up (column 0) and down (column 1), alone, with every
+    valid mark ``margin_px`` inside the image, as the image Jacobian predicts (``p + a J_j``).
+
+    Args:
+        points: (N, 2) the marks where the turn starts (px).
+        valid: (N,) marks seen there.
+        J_points: (2N, n) their rows of the joint-space image Jacobian (px/rad), rows [u0, v0, ...].
+        image_size: (width, height).
+        margin_px: how far inside the image every mark must stay.
+
+    Returns:
+        (n, 2) reaches, >= 0 (inf where no valid mark moves that way; 0 for a joint whose
+        rows of a valid mark J does not know: that mark could go anywhere).
+    """
+    p = np.asarray(points, dtype=float)
+    ok = np.asarray(valid, dtype=bool) & np.all(np.isfinite(p), axis=1)
+    J = np.asarray(J_points, dtype=float).reshape(p.shape[0], 2, -1)[ok]
+    q = p[ok]
+    lo = np.full(2, float(margin_px))
+    hi = np.asarray(image_size, dtype=float) - float(margin_px)
+    out = np.zeros((J.shape[2], 2))
+    for j in range(J.shape[2]):
+        for side, sign in enumerate((1.0, -1.0)):
+            d = sign * J[:, :, j]
+            if not np.all(np.isfinite(d)):
+                continue
+            with np.errstate(divide="ignore", invalid="ignore"):
+                limits = np.where(d > 0, (hi - q) / d, np.where(d < 0, (q - lo) / -d, math.inf))
+            out[j, side] = max(float(np.min(limits, initial=math.inf)), 0.0)
+    return out
+
+
+def probe_amplitudes_in_view(
+    points: np.ndarray, valid: np.ndarray, J_points: np.ndarray, image_size: tuple[int, int], margin_px: float,
+    wanted: float, least: float, room_up: np.ndarray, room_down: np.ndarray,
+) -> np.ndarray:
+    """Signed amplitude (rad) of each joint's probe, as large as ``wanted`` where the image allows.
+
+    Per joint the side (sign) whose largest amplitude keeps every valid mark
+    ``margin_px`` inside the image (:func:`view_reach`) and the joint inside its limits
+    (``room_up`` / ``room_down``, rad) is larger is taken, and the amplitude is
+    ``wanted`` or that largest one, whichever is smaller, but never below ``least``
+    (the earlier probe's, which the marks survived) nor beyond the joint's room.
+
+    Args:
+        points, valid, J_points, image_size, margin_px: as :func:`view_reach`.
+        wanted: the amplitude asked for (rad, > 0).
+        least: the smallest amplitude given (rad, 0 < least <= wanted).
+        room_up, room_down: (n,) how far each joint may turn up / down (rad, >= 0).
+
+    Returns:
+        (n,) amplitudes (rad), each signed by its side.
+    """
+    reach = view_reach(points, valid, J_points, image_size, margin_px)
+    out = np.zeros(reach.shape[0])
+    for j in range(reach.shape[0]):
+        sides = []
+        for side, sign, room in ((0, 1.0, max(float(room_up[j]), 0.0)), (1, -1.0, max(float(room_down[j]), 0.0))):
+            r = min(wanted, reach[j, side], room)
+            sides.append((r, min(max(r, least), room), sign))
+        # The side that reaches farthest in view, then (ties, e.g. no room in view either way) the
+        # one whose joint has room for the least amplitude.
+        _, amplitude, sign = max(sides, key=lambda side: (side[0], side[1]))
+        out[j] = sign * amplitude
+    return out
+
+
+def symmetric_amplitudes_in_view(
+    points: np.ndarray, valid: np.ndarray, J_points: np.ndarray, image_size: tuple[int, int], margin_px: float,
+    wanted: float, room_up: np.ndarray, room_down: np.ndarray,
+) -> np.ndarray:
+    """The amplitude (rad, >= 0) each joint may turn by to either side, alone: ``wanted``, or
+    less where a mark would come within ``margin_px`` of the image border
+    (:func:`view_reach`) or the joint would leave its limits (``room_up`` / ``room_down``)
+    on one side. Central differences (the REFINE goal probe) need both sides alike."""
+    reach = view_reach(points, valid, J_points, image_size, margin_px)
+    room = np.maximum(np.column_stack([np.asarray(room_up, dtype=float), np.asarray(room_down, dtype=float)]), 0.0)
+    return np.minimum(float(wanted), np.min(np.minimum(reach, room), axis=1))

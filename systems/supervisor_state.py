@@ -170,6 +170,33 @@ class SupervisorConfig:
             on the cycles are averaged, and REFINE ends on the mean of the
             centres they reach, the first few left out (Polyak-Ruppert
             averaging: its noise falls as 1 / sqrt(k) whatever J's error).
+        refine_probe_noise_px: REFINE's first cycle measures the detector's noise
+            per frame (:func:`~uvs.systems.refinement.detector_noise`, which needs
+            no J); above this it measures J at the dither's centre (the goal probe:
+            each joint in turn ``refine_probe_deg`` to either side,
+            ``refine_probe_frames`` frames averaged at rest at each, central
+            differences) and checks the estimator's J against it
+            (``refine_probe_min_gain``). Under noise the camera model fitted while
+            servoing can be wrong along the image's weakest directions by more
+            than their size: J+_model J_true had an eigenvalue of -0.005-0.09 on
+            the three of 300 starts at 0.5 px that REFINE left 1.8-5.7 mm off, so
+            REFINE's correction there was ~zero (the 0.25 deg dither moves the
+            image only 0.04-0.13 px along those directions, too little to see it).
+            A J measured at the goal (the noisy ideal camera, +-3 deg, 10 frames a
+            side) ended them 0.24-0.29 mm off. The cost: ~14 simulated s. Noise-free
+            features (exact: 0 px; rendered in Drake's default scene the dither
+            leaves 0.04 px of quantization) skip it; 0 disables it.
+        refine_probe_min_gain: the cycles use the goal probe's J when J+ J_probe
+            (J the estimator's) has an eigenvalue below this (J is blind along a
+            direction); else they keep the estimator's J, the more precise where it
+            sees: it is fitted to hundreds of samples, the probe's has ~2 px/rad of
+            noise per entry at 0.5 px. Using the probe's J always, 34 instead of 38
+            of 40 starts at 0.5 px ended within 0.5 mm.
+        refine_probe_deg: the goal probe's amplitude per joint, on either side
+            (less where a plane mark would come within ``left_image_px`` of the
+            border or the joint would reach its limit; a joint that cannot turn
+            by a third of it keeps the estimator's column of J).
+        refine_probe_frames: frames averaged at rest at each side of each joint.
         hand_eye_source: IBUVS-R's hand-eye term x (eq. 20): "homography"
             (eq. 17-18 from the calibration rotations, the paper's way),
             "model" (from the JacobianEstimator's fitted camera model at the
@@ -229,6 +256,10 @@ class SupervisorConfig:
     refine_gain: float = 0.8
     refine_tolerance_px: float = 0.02
     refine_noise_ratio: float = 3.0
+    refine_probe_noise_px: float = 0.15
+    refine_probe_min_gain: float = 0.5
+    refine_probe_deg: float = 3.0
+    refine_probe_frames: int = 10
     hand_eye_source: str = "auto"
     hand_eye_model_max_rms_px: float = 3.0
     plan_hold_s: float = 0.5
@@ -280,6 +311,11 @@ class SupervisorConfig:
         need(self.refine_tolerance_px > 0, "refine_tolerance_px", "must be positive")
         need(self.refine_noise_ratio > 0 and math.isfinite(self.refine_noise_ratio), "refine_noise_ratio",
              "must be positive and finite")
+        need(self.refine_probe_noise_px >= 0 and math.isfinite(self.refine_probe_noise_px), "refine_probe_noise_px",
+             "must be finite and >= 0 (0 disables the goal probe)")
+        need(0 < self.refine_probe_min_gain < 1, "refine_probe_min_gain", "must be in (0, 1)")
+        need(0 < self.refine_probe_deg <= 10, "refine_probe_deg", "must be in (0, 10]")
+        need(self.refine_probe_frames >= 1, "refine_probe_frames", "must be >= 1")
         need(self.hand_eye_source in ("auto", "model", "homography"), "hand_eye_source",
              "must be 'auto', 'model' or 'homography'")
         need(self.hand_eye_model_max_rms_px > 0, "hand_eye_model_max_rms_px", "must be positive")
@@ -349,6 +385,10 @@ class SupervisorState(Immutable):
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_goals: tuple[np.ndarray, ...] = ()  # the centres the averaged cycles reached (joints)
     refine_error_px: float = math.nan
+    refine_probe_centre: np.ndarray | None = None  # the goal probe's centre (joints) ...
+    refine_probe_amplitudes: tuple[float, ...] = ()  # ... each joint's amplitude (rad, 0: not probed) ...
+    refine_probe_means: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # ... (mean q, mean y) per side done
+    refine_jacobian: np.ndarray | None = None  # J measured by the goal probe, when REFINE uses it
     events: tuple[str, ...] = ()
     hold: str = ""  # why the arm holds still while tracking / settling ("" = it does not)
     hold_since: float = math.nan

@@ -698,7 +698,8 @@ def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_g
     errors = {"averaging": [], "fixed gain": []}
     for seed in (1, 2, 3):
         for name, noise_ratio in (("averaging", 3.0), ("fixed gain", 1e-9)):
-            config = SupervisorConfig(refine_cycles=20, refine_noise_ratio=noise_ratio)
+            # The goal probe off: REFINE's own averaging, with the true J.
+            config = SupervisorConfig(refine_cycles=20, refine_noise_ratio=noise_ratio, refine_probe_noise_px=0.0)
             state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, seed), ref)
             assert state.phase == Phase.DONE and state.refine_cycle == 20, (state.reason, state.events)
             errors[name].append(pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1])))
@@ -742,7 +743,8 @@ def test_refine_under_noise_reaches_the_goal_along_a_direction_j_overstates(worl
     J_model = U @ np.diag(S_model) @ Vt
     weak = Vt[-1]
     offset = weak * 0.0015 / np.linalg.norm(kin.tool_jacobian(poses[1])[3:] @ weak)  # 1.5 mm of the tool
-    config = SupervisorConfig(refine_cycles=40, refine_tolerance_px=1e-6)  # all 40 cycles
+    # All 40 cycles; the goal probe off (it would measure J: see the next test).
+    config = SupervisorConfig(refine_cycles=40, refine_tolerance_px=1e-6, refine_probe_noise_px=0.0)
     errors = []
     for seed in (11, 12, 13, 14):
         state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, seed), ref, J=J_model,
@@ -752,6 +754,181 @@ def test_refine_under_noise_reaches_the_goal_along_a_direction_j_overstates(worl
         errors.append(pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1]))[0])
     assert np.mean(errors) < 0.4e-3 and max(errors) < 0.5e-3, errors
 
+
+
+def _model_blind_along_the_weakest_direction(world, poses, eigenvalue: float):
+    """The true J at the goal, a model J that sees the true J's weakest joint direction move
+    the image mostly where it does not (its image direction turned out of the true J's
+    range, so that J+_model J_true = ``eigenvalue`` along it), and that joint direction."""
+    J = _goal_jacobian(world, poses)
+    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    out_of_range = np.linalg.svd(np.eye(len(J)) - U @ U.T)[0][:, 0]  # a unit image direction J cannot give
+    U_model = U.copy()
+    U_model[:, -1] = eigenvalue * U[:, -1] + math.sqrt(1.0 - eigenvalue**2) * out_of_range
+    return J, U_model @ np.diag(S) @ Vt, Vt[-1]
+
+
+def test_under_noise_refine_measures_j_at_the_goal_where_the_model_is_blind(world, poses):
+    """Under noise the camera model can be wrong along the true J's weakest direction by more
+    than its size (J+_model J_true = -0.005-0.09 there on the three of 300 noisy starts that
+    REFINE left 1.8-5.7 mm off). REFINE's correction there is then ~zero. The goal probe
+    measures J by central differences at the dither's centre (each joint +-3 deg, 10 frames
+    at rest a side), finds the model blind (J+_model J_probe's lowest eigenvalue below
+    refine_probe_min_gain) and uses its own J: from 3 mm along that direction at 0.5 px it
+    ends within the issue's 0.5 mm on each of three noise draws, where the model's J, whose
+    correction along that direction is a random walk, leaves it 1.5 mm off on average
+    (measured on five draws: 0.17-0.41 mm against 0.13-2.38 mm, mean 0.29 against 1.14). With
+    the true J the probe finds nothing wrong and keeps it."""
+    from uvs.diagrams.metrics import pose_errors
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
+                   for tau in dither_phases(16)], axis=0)
+    kin = world.kinematics
+    J_true, J_model, weak = _model_blind_along_the_weakest_direction(world, poses, 0.02)
+    offset = weak * 0.003 / np.linalg.norm(kin.tool_jacobian(poses[1])[3:] @ weak)  # 3 mm of the tool
+    errors = {"goal probe": [], "model J": []}
+    for seed in (31, 32, 33):
+        for name, threshold in (("goal probe", SupervisorConfig().refine_probe_noise_px), ("model J", 0.0)):
+            config = SupervisorConfig(refine_cycles=30, refine_probe_noise_px=threshold)
+            state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, seed), ref, J=J_model,
+                                              offset=offset)
+            assert state.phase == Phase.DONE, (state.reason, state.events)
+            errors[name].append(pose_errors(kin.tool_pose(q), kin.tool_pose(poses[1])))
+            probe = [e for e in state.events if "goal probe" in e]
+            if name == "goal probe":
+                assert len(probe) == 3 and "joint(s) 0, 1, 2, 3, 4, 5 by +-3.0 deg" in probe[1], probe
+                assert "blind along a direction" in probe[2], probe
+                # The J it measured is the true one to within what 10 noisy frames a side leave
+                # (0.5 px / sqrt(5) over 0.105 rad: ~2 px/rad per entry).
+                J_probe = state.refine_jacobian
+                assert np.sqrt(np.mean((J_probe - J_true) ** 2)) < 4.0, np.sqrt(np.mean((J_probe - J_true) ** 2))
+                gain = np.linalg.pinv(J_probe) @ J_true
+                assert np.min(np.linalg.eigvals(gain).real) > 0.5
+            else:
+                assert probe == [] and state.refine_jacobian is None
+    probed, model = np.array(errors["goal probe"]), np.array(errors["model J"])
+    assert np.all(probed[:, 0] < 0.5e-3) and np.all(probed[:, 1] < 0.05), errors
+    assert model[:, 0].mean() > 2 * probed[:, 0].mean() and model[:, 0].mean() > 0.5e-3, errors
+    # With the true J the probe finds it right and keeps it.
+    config = SupervisorConfig(refine_cycles=12)
+    state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, 34), ref)
+    probe = [e for e in state.events if "goal probe" in e]
+    assert state.phase == Phase.DONE and "the estimator's J is kept" in probe[-1] and state.refine_jacobian is None
+    gain = float(probe[-1].split("lowest eigenvalue ")[1].split(":")[0])
+    assert 0.7 < gain < 1.3, probe
+
+
+def test_the_goal_probe_is_left_out_without_noise_and_keeps_the_marks_in_view(world, poses):
+    """Noise-free (quantized) features do not probe: their detector noise is below
+    refine_probe_noise_px, and REFINE is as fast as without the probe. A mark near the border
+    limits the probe of the joints that would move it out."""
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+
+    def quantized(q, t=0.0):
+        f = world.features(q)
+        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
+
+    ref = np.mean([_servo_vector(quantized(poses[1] + dither_offsets(tau, a, 6)[0])) for tau in dither_phases(16)],
+                  axis=0)
+    config = SupervisorConfig(refine_cycles=6, refine_tolerance_px=0.01)
+    state, _, _ = _refine_from_offset(world, poses, config, quantized, ref)
+    assert state.phase == Phase.DONE and state.refine_cycle <= 6 and state.refine_jacobian is None, state.events
+    assert not any("goal probe" in e for e in state.events)
+    # Quantized to 1/8 px, a cycle's detector noise is ~1/8 / sqrt(12) = 0.036 px: below refine_probe_noise_px.
+    from uvs.systems.refinement import detector_noise
+
+    Q = np.array([poses[1] + dither_offsets(tau, a, 6)[0] for tau in dither_phases(16)])
+    noise = detector_noise(Q, np.array([_servo_vector(quantized(q)) for q in Q]))
+    assert 0.01 < noise < SupervisorConfig().refine_probe_noise_px, noise
+    # The amplitudes: the wanted one, less where a mark would leave (a mark 40 px from the right
+    # border, moved right by joint 0 at 300 px/rad: 25 px / 300 = 0.083 rad leave it 15 px in).
+    from uvs.systems.supervisor_motion import symmetric_amplitudes_in_view
+
+    p = np.array([[600.0, 240.0], [320.0, 240.0]])
+    J = np.zeros((4, 2))
+    J[0::2, 0] = 300.0
+    J[1::2, 1] = 10.0
+    amps = symmetric_amplitudes_in_view(p, np.ones(2, bool), J, (640, 480), 15.0, 0.1, np.full(2, 1.0),
+                                        np.array([1.0, 0.05]))
+    np.testing.assert_allclose(amps, [25.0 / 300.0, 0.05])  # the view caps joint 0, the limit joint 1
+
+
+def test_detector_noise_needs_no_jacobian_and_counts_the_dithers_rank() -> None:
+    """The noise per frame from a cycle's samples, whatever the (unknown) linear map, also for
+    a 7-joint dither whose joints span 6 directions."""
+    from uvs.systems.dither import dither_offsets, dither_phases
+    from uvs.systems.refinement import detector_noise
+
+    rng = np.random.default_rng(5)
+    a = np.radians(0.25)
+    for dof in (6, 7):
+        Q = np.array([dither_offsets(tau, a, dof)[0] for tau in dither_phases(16)]) + 0.3
+        estimates = []
+        for _ in range(40):
+            G = rng.normal(0.0, 3000.0, (30, dof))  # a J far from any model's
+            Y = 300.0 + Q @ G.T + rng.normal(0.0, 0.5, (16, 30))
+            estimates.append(detector_noise(Q, Y))
+        assert np.mean(estimates) == pytest.approx(0.5, rel=0.05), (dof, np.mean(estimates))
+    Y[:, 4] = np.nan  # a coordinate not seen throughout is left out
+    assert detector_noise(Q, Y) == pytest.approx(0.5, rel=0.25)
+    assert detector_noise(Q, 300.0 + Q @ G.T) < 1e-6  # exact features: none
+
+
+
+def test_lowest_gain_says_where_a_jacobian_is_blind(world, poses) -> None:
+    from uvs.systems.refinement import lowest_gain
+
+    J_true, J_model, _ = _model_blind_along_the_weakest_direction(world, poses, 0.05)
+    assert lowest_gain(J_true, J_true) == pytest.approx(1.0)
+    assert lowest_gain(J_model, J_true) == pytest.approx(0.05, abs=1e-6)
+    assert lowest_gain(-J_true, J_true) == pytest.approx(-1.0)  # the wrong way
+    # A redundant arm (7 joints): the 6 largest eigenvalues count, the 7th is ~0 by construction.
+    J7 = np.column_stack([J_true, J_true @ np.linspace(0.1, 0.6, 6)])
+    assert lowest_gain(J7, J7) == pytest.approx(1.0)
+    unknown = J_true.copy()
+    unknown[:-4] = np.nan  # fewer than 6 rows both know
+    assert math.isnan(lowest_gain(unknown, J_true))
+
+def test_goal_probe_jacobian_takes_central_differences_and_the_other_joints_moves_off() -> None:
+    from uvs.systems.refinement import goal_probe_jacobian
+
+    rng = np.random.default_rng(8)
+    m, dof = 12, 3
+    A = rng.normal(0.0, 200.0, (m, dof))  # the true J at the centre c
+    B = rng.normal(0.0, 500.0, (m, dof))  # each joint's curvature
+    c = np.array([0.1, -0.4, 1.2])
+
+    def y(q):
+        d = q - c
+        return 100.0 + A @ d + B @ d**2
+
+    J_model = A + rng.normal(0.0, 40.0, A.shape)
+    sides = []
+    for j in (0, 2):  # joint 1 not visited
+        for sign in (1.0, -1.0):
+            q = c.copy()
+            q[j] += sign * 0.05
+            q += rng.normal(0.0, 1e-5, dof)  # the other joints' pull onto the pose
+            sides.append((j, q, y(q)))
+    sides[0][2][3] = np.nan  # row 3 not seen at joint 0's + side
+    J = goal_probe_jacobian(J_model, sides)
+    for j in (0, 2):
+        rows = np.arange(m) != 3 if j == 0 else np.ones(m, bool)
+        # Curvature cancels; the others' 1e-5 rad (times the model's 40 px/rad error, times the
+        # curvature) over 0.1 rad leave ~1e-2 px/rad.
+        np.testing.assert_allclose(J[rows, j], A[rows, j], atol=0.05)
+    assert J[3, 0] == J_model[3, 0]  # a row not seen at both sides keeps the model's
+    np.testing.assert_array_equal(J[:, 1], J_model[:, 1])  # a joint not visited too
+    # One-sided differences would carry the curvature: B a = 500 x 0.05 = 25 px/rad.
+    assert np.max(np.abs(((sides[1][2] - y(c)) / -0.05 - A[:, 0])[np.arange(m) != 3])) > 5.0
+    with pytest.raises(ValueError, match="joint 0 needs one side each way"):
+        goal_probe_jacobian(J_model, sides[:1])
+    with pytest.raises(ValueError, match="did not move"):
+        goal_probe_jacobian(J_model, [(0, c, y(c)), (0, c, y(c))])
 
 def test_cycle_intercept_recovers_the_centre_and_the_noise_of_a_lagging_dither() -> None:
     from uvs.systems.refinement import cycle_intercept
@@ -806,7 +983,7 @@ def test_a_cycle_with_nothing_to_correct_by_keeps_the_average(world, poses):
     def J(t: float) -> np.ndarray:  # unknown over two cycles' ends, half way
         return np.full_like(J_true, np.nan) if 12.0 <= t < 13.6 else J_true
 
-    config = SupervisorConfig(refine_cycles=30, refine_tolerance_px=1e-6)
+    config = SupervisorConfig(refine_cycles=30, refine_tolerance_px=1e-6, refine_probe_noise_px=0.0)
     state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, 21), ref, J=J)
     cycles = [e for e in state.events if "refine cycle" in e]
     blind = [e for e in cycles if "no correction" in e]
