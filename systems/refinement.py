@@ -129,7 +129,8 @@ class RefinePhase:
                 state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px (detector "
                                               f"noise {noise:.3f} px per frame, above refine_probe_noise_px "
                                               f"{cfg.refine_probe_noise_px:g}: the goal probe first)")
-                state = replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=())
+                state = replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(),
+                                refine_probe_detector_noise=noise)
                 return self._start_goal_probe(state, inp, m.q_ref)
         if informative:
             step = refine_step(weight[rows] * e[rows], noise_px, len(samples), state.refine_averaged,
@@ -230,11 +231,17 @@ class RefinePhase:
         J_old = np.asarray(inp.jacobian.J, dtype=float)
         sides = [(joint, q_mean, y_mean) for (joint, _), (q_mean, y_mean) in zip(legs, means)]
         J_goal = goal_probe_jacobian(J_old, sides)
-        gain = lowest_gain(J_old, J_goal)
-        blind = gain < cfg.refine_probe_min_gain
-        what = (f"the estimator's J is blind along a direction (J+ J_probe's lowest eigenvalue {gain:.2f}, below "
-                f"refine_probe_min_gain {cfg.refine_probe_min_gain:g}): the cycles use the J measured"
-                if blind else f"J+ J_probe's lowest eigenvalue {gain:.2f}: the estimator's J is kept")
+        # Each measured column's noise: two means of refine_probe_frames frames over the joint's move.
+        column_noise = np.zeros(J_old.shape[1])
+        for (joint, _), (q_plus, _), (q_minus, _) in zip(legs[::2], means[::2], means[1::2]):
+            column_noise[joint] = (state.refine_probe_detector_noise * math.sqrt(2.0 / cfg.refine_probe_frames)
+                                   / abs(q_plus[joint] - q_minus[joint]))
+        gain, spread = lowest_gain(J_old, J_goal, column_noise)
+        blind = gain + GAIN_CONFIDENCE * spread < cfg.refine_probe_min_gain
+        what = (f"the estimator's J is blind along a direction (J+ J_probe's lowest eigenvalue {gain:.2f} +- "
+                f"{spread:.2f}, below refine_probe_min_gain {cfg.refine_probe_min_gain:g}): the cycles use the J "
+                "measured" if blind else
+                f"J+ J_probe's lowest eigenvalue {gain:.2f} +- {spread:.2f}: the estimator's J is kept")
         state = self._event(state, t, f"goal probe: J measured ({len(legs) // 2} joints); {what}")
         return replace(state, step="goal_probe_return", step_started=t, refine_jacobian=J_goal if blind else None,
                        motion=joint_move(inp.q, state.refine_probe_centre, t, cfg))
@@ -522,17 +529,52 @@ def goal_probe_jacobian(J: np.ndarray, sides: list[tuple[int, np.ndarray, np.nda
     return out
 
 
-def lowest_gain(J: np.ndarray, J_probe: np.ndarray) -> float:
-    """The lowest real part of the eigenvalues of J+ J_probe over the rows both know: what a
-    step by J+ does along its worst direction, if J_probe were the truth (1: J right; ~0:
-    J blind along a direction, its correction there none; < 0: the wrong way). J+ is of
-    rank 6 (the camera's pose), as REFINE's step; of a redundant arm's eigenvalues the 6
-    largest count (the others are ~0 by construction). NaN when fewer than 6 rows are known."""
+#: The goal probe's J replaces the estimator's only when J+ J_probe's lowest eigenvalue is
+#: below refine_probe_min_gain by this many of its standard errors (the probe's own noise).
+GAIN_CONFIDENCE = 2.0
+
+
+def lowest_gain(J: np.ndarray, J_probe: np.ndarray, column_noise: np.ndarray) -> tuple[float, float]:
+    """The lowest real part of the eigenvalues of J+ J_probe, and its standard error.
+
+    What a step by J+ does along its worst direction, if J_probe were the truth (1: J
+    right; ~0: J blind along a direction, its correction there none; < 0: the wrong
+    way). J+ is of rank 6 (the camera's pose), as REFINE's step; of a redundant arm's
+    eigenvalues the 6 largest count (the others are ~0 by construction). Rows that only
+    one of the two knows are left out, and so are rows where the two differ by more than
+    UNEXPLAINED_FACTOR times the median row's difference (a row J places badly, which
+    REFINE leaves out by :func:`unexplained_rows` anyway).
+
+    The probe's noise moves the eigenvalue: with independent errors of sd
+    ``column_noise[j]`` in column j of J_probe, a simple eigenvalue lambda (right
+    eigenvector u, left w) of G = J+ J_probe moves by w^T J+ dJ u / (w^T u), whose sd is
+    |J+^T w| sqrt(sum_j column_noise_j^2 u_j^2) / |w^T u|.
+
+    Args:
+        J: (m, n) the estimator's J.
+        J_probe: (m, n) the goal probe's.
+        column_noise: (n,) sd of J_probe's entries per column (px/rad).
+
+    Returns:
+        (lowest eigenvalue, its standard error); (NaN, NaN) when fewer than 6 rows are known.
+    """
     J = np.asarray(J, dtype=float)
     J_probe = np.asarray(J_probe, dtype=float)
     rows = np.all(np.isfinite(J), axis=1) & np.all(np.isfinite(J_probe), axis=1)
+    difference = np.linalg.norm(np.where(rows[:, None], J - J_probe, 0.0), axis=1)
+    if rows.sum() >= TASK_DOF:
+        rows &= difference <= UNEXPLAINED_FACTOR * max(float(np.median(difference[rows])), 1e-12)
     if rows.sum() < TASK_DOF:
-        return math.nan
-    G = damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF) @ J_probe[rows]
-    eigenvalues = np.sort(np.linalg.eigvals(G).real)[::-1]
-    return float(eigenvalues[: min(TASK_DOF, len(eigenvalues))].min())
+        return math.nan, math.nan
+    pinv = damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF)
+    eigenvalues, right = np.linalg.eig(pinv @ J_probe[rows])
+    order = np.argsort(eigenvalues.real)[::-1][: min(TASK_DOF, len(eigenvalues))]
+    k = order[np.argmin(eigenvalues.real[order])]
+    u = right[:, k]
+    left_values, left = np.linalg.eig((pinv @ J_probe[rows]).T)
+    w = left[:, np.argmin(np.abs(left_values - eigenvalues[k]))]
+    scale = abs(np.vdot(w.conj(), u))
+    noise = np.asarray(column_noise, dtype=float)
+    spread = (np.linalg.norm(pinv.T @ w) * math.sqrt(float(np.sum(noise**2 * np.abs(u) ** 2))) / scale
+              if scale > 1e-12 else math.inf)
+    return float(eigenvalues[k].real), float(spread)

@@ -187,11 +187,14 @@ class SupervisorConfig:
             features (exact: 0 px; rendered in Drake's default scene the dither
             leaves 0.04 px of quantization) skip it; 0 disables it.
         refine_probe_min_gain: the cycles use the goal probe's J when J+ J_probe
-            (J the estimator's) has an eigenvalue below this (J is blind along a
-            direction); else they keep the estimator's J, the more precise where it
-            sees: it is fitted to hundreds of samples, the probe's has ~2 px/rad of
-            noise per entry at 0.5 px. Using the probe's J always, 34 instead of 38
-            of 40 starts at 0.5 px ended within 0.5 mm.
+            (J the estimator's) has an eigenvalue below this by two of its standard
+            errors (J is blind along a direction;
+            :func:`~uvs.systems.refinement.lowest_gain`, which leaves out a row J
+            places badly: REFINE leaves that row out anyway); else they keep the
+            estimator's J, the more precise where it sees: it is fitted to hundreds
+            of samples, the probe's has ~2 px/rad of noise per entry at 0.5 px.
+            Using the probe's J always, 34 instead of 38 of 40 starts at 0.5 px
+            ended within 0.5 mm.
         refine_probe_deg: the goal probe's amplitude per joint, on either side
             (less where a plane mark would come within ``left_image_px`` of the
             border or the joint would reach its limit; a joint that cannot turn
@@ -385,6 +388,7 @@ class SupervisorState(Immutable):
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_goals: tuple[np.ndarray, ...] = ()  # the centres the averaged cycles reached (joints)
     refine_error_px: float = math.nan
+    refine_probe_detector_noise: float = math.nan  # the detector noise that started the goal probe (px per frame)
     refine_probe_centre: np.ndarray | None = None  # the goal probe's centre (joints) ...
     refine_probe_amplitudes: tuple[float, ...] = ()  # ... each joint's amplitude (rad, 0: not probed) ...
     refine_probe_means: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # ... (mean q, mean y) per side done

@@ -299,12 +299,16 @@ def test_both_planned_methods_take_h_inf_from_the_camera_model(method: str) -> N
 def test_ibuvs_c_under_noise_plans_with_the_camera_models_h_inf() -> None:
     """noisy_h_inf_from_the_model (a noise-study start at 0.5 px, a 168 deg turn on a 10 mm
     line): with H_inf from the rig's vanishing points IBUVS-C's camera travelled 4.53x its
-    line; from the camera model 1.17x, and it ends within 0.5 mm / 0.05 deg."""
+    line; from the camera model 1.17x, and it ends at the taught image. Its final error is one
+    draw of what REFINE's noise leaves: with this scenario's seed 0.45 mm before the goal
+    probe, 0.59 mm with it (REFINE 14 s later, on other frames); over seeds 1-8, 0.06-0.49 mm
+    (mean 0.22) with the probe and 0.15-0.54 mm (mean 0.26) without. Bound: the largest final
+    error of the 300-start domain at 0.5 px that was not a blind J (0.71 mm)."""
     scenario = load_scenario(str(HERE / "scenarios" / "noisy_h_inf_from_the_model.yaml"))
     r = run_servo_task(scenario, "ibuvs-c", camera="ideal", arm="kinematic").report
-    assert r["converged"], r["failure"] or r.get("note")
+    assert r["failure"] is None and r["phase"] == "done", r["failure"]
     assert r["camera_path_ratio"] <= 1.4 and r["camera_rotation_ratio"] <= 1.05
-    assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
+    assert r["final_translation_error_m"] <= 0.75e-3 and r["final_rotation_error_deg"] <= 0.05
 
 
 @pytest.mark.slow

@@ -816,7 +816,7 @@ def test_under_noise_refine_measures_j_at_the_goal_where_the_model_is_blind(worl
     state, q, _ = _refine_from_offset(world, poses, config, _noisy_camera(world, 0.5, 34), ref)
     probe = [e for e in state.events if "goal probe" in e]
     assert state.phase == Phase.DONE and "the estimator's J is kept" in probe[-1] and state.refine_jacobian is None
-    gain = float(probe[-1].split("lowest eigenvalue ")[1].split(":")[0])
+    gain = float(probe[-1].split("lowest eigenvalue ")[1].split(" ")[0])
     assert 0.7 < gain < 1.3, probe
 
 
@@ -879,19 +879,33 @@ def test_detector_noise_needs_no_jacobian_and_counts_the_dithers_rank() -> None:
 
 
 
-def test_lowest_gain_says_where_a_jacobian_is_blind(world, poses) -> None:
+def test_lowest_gain_says_where_a_jacobian_is_blind_and_how_sure_the_probe_is(world, poses) -> None:
     from uvs.systems.refinement import lowest_gain
 
     J_true, J_model, _ = _model_blind_along_the_weakest_direction(world, poses, 0.05)
-    assert lowest_gain(J_true, J_true) == pytest.approx(1.0)
-    assert lowest_gain(J_model, J_true) == pytest.approx(0.05, abs=1e-6)
-    assert lowest_gain(-J_true, J_true) == pytest.approx(-1.0)  # the wrong way
+    exact = np.zeros(6)
+    assert lowest_gain(J_true, J_true, exact) == pytest.approx((1.0, 0.0))
+    assert lowest_gain(J_model, J_true, exact)[0] == pytest.approx(0.05, abs=1e-6)
+    assert lowest_gain(-J_true, J_true, exact)[0] == pytest.approx(-1.0)  # the wrong way
     # A redundant arm (7 joints): the 6 largest eigenvalues count, the 7th is ~0 by construction.
     J7 = np.column_stack([J_true, J_true @ np.linspace(0.1, 0.6, 6)])
-    assert lowest_gain(J7, J7) == pytest.approx(1.0)
+    assert lowest_gain(J7, J7, np.zeros(7))[0] == pytest.approx(1.0)
+    # A row J places badly (an edge midpoint 100x off) is left out, not taken for blindness.
+    bad = J_true.copy()
+    bad[7] *= 100.0
+    assert lowest_gain(bad, J_true, exact)[0] == pytest.approx(1.0, abs=0.02)
     unknown = J_true.copy()
     unknown[:-4] = np.nan  # fewer than 6 rows both know
-    assert math.isnan(lowest_gain(unknown, J_true))
+    assert all(math.isnan(v) for v in lowest_gain(unknown, J_true, exact))
+    # The standard error is what the probe's noise does to the eigenvalue: over noisy probes of
+    # the blind model, the eigenvalues spread as it says (within 30 %).
+    rng = np.random.default_rng(2)
+    sigma = np.full(6, 2.0)  # px/rad per entry: 10 frames a side at 0.5 px over +-3 deg
+    draws = [lowest_gain(J_model, J_true + rng.normal(0.0, 2.0, J_true.shape), sigma) for _ in range(300)]
+    values, spreads = np.array(draws).T
+    assert np.std(values) == pytest.approx(np.median(spreads), rel=0.3), (np.std(values), np.median(spreads))
+    assert abs(np.mean(values) - 0.05) < 3 * np.std(values) / math.sqrt(300) + 0.02
+
 
 def test_goal_probe_jacobian_takes_central_differences_and_the_other_joints_moves_off() -> None:
     from uvs.systems.refinement import goal_probe_jacobian
