@@ -22,10 +22,13 @@ measures the detector's noise (:func:`detector_noise`) above ``refine_probe_nois
 each joint turns in turn ``refine_probe_deg`` to either side of the dither's centre
 (less where a mark would leave the view), ``refine_probe_frames`` frames are averaged at
 rest at each side, and central differences give J there (:func:`goal_probe_jacobian`).
-Where the estimator's J is blind along a direction (:func:`lowest_gain` of the two
-below ``refine_probe_min_gain``: its correction there would be ~zero, the centre would
-stay millimetres off) the cycles use the J measured; elsewhere they keep the estimator's,
-which is fitted to far more samples. Noise-free features skip it.
+The rows of the estimator's J that the probe contradicts by far more than its own noise
+(:func:`rows_the_probe_contradicts`: a rig edge's midpoint the camera model misplaced,
+hundreds of px/rad off, which the dither's small motion cannot show under noise) are left
+out of the cycles. Where the rest is still blind along a direction (:func:`lowest_gain`
+below ``refine_probe_min_gain`` by two of its standard errors: the correction there would
+be ~zero) the cycles use the J measured; elsewhere they keep the estimator's, which is
+fitted to far more samples. Noise-free features skip it.
 
 Each rig edge's midpoint counts across and along its edge apart (:func:`edge_rows`),
 each kind of row weighed by the noise the cycle measures in it (:func:`kind_weights`):
@@ -70,12 +73,10 @@ class RefinePhase:
         cfg = self.config
         t = inp.t
         period = cfg.refine_samples * self.period_s
-        amplitude = np.radians(cfg.refine_amplitude_deg) if self.dithered_reference else 0.0
         if state.step == "":
             # One cycle to enter the orbit, then sample the next ones.
-            motion = Motion(kind="dither", q_ref=np.array(inp.q, dtype=float), t0=t, duration=period,
-                            amplitude=amplitude)
-            return replace(state, step="enter", step_started=t, motion=motion, refine_samples=(), refine_goals=())
+            return replace(state, step="enter", step_started=t, motion=self._dither(inp.q, t), refine_samples=(),
+                           refine_goals=())
         m = state.motion
         if state.step.startswith("goal_probe"):
             return self._goal_probe(state, inp)
@@ -122,16 +123,18 @@ class RefinePhase:
         weight = kind_weights(row_noise(Q, Y, J), kinds, rows) if self.dithered_reference else np.ones(len(e))
         cycle = state.refine_cycle + 1
         informative = rows.sum() >= 8  # enough rows for J+ of the pose
-        if informative and cfg.refine_probe_noise_px > 0 and not state.refine_probe_amplitudes:
-            # Noisy features: J is checked at the goal first (see SupervisorConfig.refine_probe_noise_px).
-            noise = detector_noise(Q, Y[:, rows])
+        if informative and cfg.refine_probe_noise_px > 0 and math.isnan(state.refine_probe_detector_noise):
+            # Once, on the first informative cycle: noisy features get J checked at the goal first
+            # (see SupervisorConfig.refine_probe_noise_px). The marks' rows: the edges' alias more.
+            noise = detector_noise(Q, Y[:, rows & (kinds == MARK)])
+            state = replace(state, refine_probe_detector_noise=noise)
             if noise > cfg.refine_probe_noise_px:
-                state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px (detector "
-                                              f"noise {noise:.3f} px per frame, above refine_probe_noise_px "
-                                              f"{cfg.refine_probe_noise_px:g}: the goal probe first)")
-                state = replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(),
-                                refine_probe_detector_noise=noise)
-                return self._start_goal_probe(state, inp, m.q_ref)
+                probe = self._start_goal_probe(state, inp, cycle, rms, noise)
+                if probe is not None:
+                    return probe
+                state = self._event(state, t, f"goal probe skipped (detector noise {noise:.3f} px per frame): no "
+                                              "joint can turn a third of refine_probe_deg with the marks in view "
+                                              "and inside its limits; the cycles go on with the estimator's J")
         if informative:
             step = refine_step(weight[rows] * e[rows], noise_px, len(samples), state.refine_averaged,
                                cfg.refine_noise_ratio)
@@ -162,33 +165,45 @@ class RefinePhase:
         return replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(), refine_goals=goals,
                        motion=replace(m, q_ref=centre))
 
-    def _start_goal_probe(self, state: SupervisorState, inp: SupervisorInputs, centre: np.ndarray) -> SupervisorState:
+    def _dither(self, centre: np.ndarray, t: float) -> Motion:
+        """REFINE's dither cycle around ``centre`` from t (amplitude 0 with one taught image)."""
+        cfg = self.config
+        return Motion(kind="dither", q_ref=np.array(centre, dtype=float), t0=t,
+                      duration=cfg.refine_samples * self.period_s,
+                      amplitude=math.radians(cfg.refine_amplitude_deg) if self.dithered_reference else 0.0)
+
+    def _start_goal_probe(self, state: SupervisorState, inp: SupervisorInputs, cycle: int, rms: float,
+                          noise: float) -> SupervisorState | None:
         """The goal probe, after the first cycle found the features noisy: each joint in turn to
-        either side of ``centre`` (the dither's), at rest, then back, where the cycles start
-        anew. When no joint can turn far enough in view the cycles go on at once."""
+        either side of the dither's centre, at rest, then back, where the cycles start anew
+        (this cycle's correction is not made). None when no joint can turn a third of
+        ``refine_probe_deg`` with every mark ``left_image_px`` inside the image (as the
+        estimator's J predicts) and inside its limits."""
         cfg, t, f = self.config, inp.t, inp.features
         k = self.kinematics
-        centre = np.array(centre, dtype=float)
+        centre = np.array(state.motion.q_ref, dtype=float)
         wanted = math.radians(cfg.refine_probe_deg)
-        J = np.asarray(inp.jacobian.J, dtype=float)[: 2 * f.num_points]
-        amplitudes = symmetric_amplitudes_in_view(f.points, f.point_valid, J, f.image_size, cfg.left_image_px,
-                                                  wanted, k.q_upper - centre - 1e-3, centre - k.q_lower - 1e-3)
+        J = np.asarray(inp.jacobian.J, dtype=float)
+        amplitudes = symmetric_amplitudes_in_view(f.points, f.point_valid, J[: 2 * f.num_points], f.image_size,
+                                                  cfg.left_image_px, wanted, k.q_upper - centre - 1e-3,
+                                                  centre - k.q_lower - 1e-3)
         amplitudes = np.where(amplitudes >= wanted / 3.0, amplitudes, 0.0)
-        state = replace(state, refine_probe_amplitudes=tuple(float(a) for a in amplitudes))
         if not np.any(amplitudes > 0):
-            state = self._event(state, t, "goal probe skipped: no joint can turn a third of refine_probe_deg "
-                                          "with the marks in view; the cycles go on with the estimator's J")
-            dither = Motion(kind="dither", q_ref=centre, t0=t, duration=cfg.refine_samples * self.period_s,
-                            amplitude=state.motion.amplitude)
-            return replace(state, step="enter", step_started=t, motion=dither, refine_samples=())
+            return None
         probed = np.flatnonzero(amplitudes > 0)
         degrees = np.degrees(amplitudes[probed])
         size = (f"+-{degrees.max():.1f} deg" if degrees.max() - degrees.min() < 0.05
                 else f"+-{degrees.min():.1f}-{degrees.max():.1f} deg")
+        state = self._event(state, t, f"refine cycle {cycle}: dithered feature error {rms:.4f} px (detector noise "
+                                      f"{noise:.3f} px per frame, above refine_probe_noise_px "
+                                      f"{cfg.refine_probe_noise_px:g}: the goal probe first)")
         state = self._event(state, t, f"goal probe: measuring J at the dither's centre, joint(s) "
                                       f"{', '.join(str(j) for j in probed)} by {size}, "
                                       f"{cfg.refine_probe_frames} frames at rest a side")
-        state = replace(state, refine_probe_centre=centre, refine_probe_means=())
+        # The estimator's J at the centre, against which the probe's is judged (it changes with q).
+        state = replace(state, refine_cycle=cycle, refine_error_px=rms, refine_samples=(), refine_probe_centre=centre,
+                        refine_probe_amplitudes=tuple(float(a) for a in amplitudes), refine_probe_means=(),
+                        refine_probe_estimate=J)
         return self._goal_probe_leg(state, inp, 0)
 
     def _goal_probe_legs(self, state: SupervisorState) -> list[tuple[int, float]]:
@@ -199,7 +214,7 @@ class RefinePhase:
         joint, amplitude = self._goal_probe_legs(state)[leg]
         target = np.array(state.refine_probe_centre, dtype=float)
         target[joint] += amplitude
-        return replace(state, step="goal_probe_move", step_started=inp.t, index=leg, refine_samples=(),
+        return replace(state, step="goal_probe_move", step_started=inp.t, refine_samples=(),
                        motion=joint_move(inp.q, target, inp.t, self.config))
 
     def _goal_probe(self, state: SupervisorState, inp: SupervisorInputs) -> SupervisorState:
@@ -207,16 +222,16 @@ class RefinePhase:
         side J is measured (:func:`goal_probe_jacobian`) and the arm returns to the centre,
         where the dither starts again."""
         cfg, t, m = self.config, inp.t, state.motion
+        # At rest once the move's time is up (the differences use the joints measured there, so
+        # the pull's last fraction of a milliradian does not need waiting for).
         arrived = t - m.t0 >= m.duration - 1e-9 and self._at_rest(inp)
         if state.step == "goal_probe_move":
             return replace(state, step="goal_probe_sample", step_started=t, refine_samples=()) if arrived else state
         if state.step == "goal_probe_return":
             if not arrived:
                 return state
-            dither = Motion(kind="dither", q_ref=np.array(state.refine_probe_centre, dtype=float), t0=t,
-                            duration=cfg.refine_samples * self.period_s,
-                            amplitude=np.radians(cfg.refine_amplitude_deg) if self.dithered_reference else 0.0)
-            return replace(state, step="enter", step_started=t, motion=dither, refine_samples=(), refine_goals=())
+            return replace(state, step="enter", step_started=t, motion=self._dither(state.refine_probe_centre, t),
+                           refine_samples=(), refine_goals=())
         f = servo_features(inp.features)
         samples = state.refine_samples + ((np.array(inp.q, dtype=float), f.point_vector(), f.row_valid()),)
         if len(samples) < cfg.refine_probe_frames:
@@ -228,7 +243,7 @@ class RefinePhase:
         legs = self._goal_probe_legs(state)
         if len(means) < len(legs):
             return self._goal_probe_leg(state, inp, len(means))
-        J_old = np.asarray(inp.jacobian.J, dtype=float)
+        J_old = np.asarray(state.refine_probe_estimate, dtype=float)
         sides = [(joint, q_mean, y_mean) for (joint, _), (q_mean, y_mean) in zip(legs, means)]
         J_goal = goal_probe_jacobian(J_old, sides)
         # Each measured column's noise: two means of refine_probe_frames frames over the joint's move.
@@ -236,16 +251,37 @@ class RefinePhase:
         for (joint, _), (q_plus, _), (q_minus, _) in zip(legs[::2], means[::2], means[1::2]):
             column_noise[joint] = (state.refine_probe_detector_noise * math.sqrt(2.0 / cfg.refine_probe_frames)
                                    / abs(q_plus[joint] - q_minus[joint]))
-        gain, spread = lowest_gain(J_old, J_goal, column_noise)
+        # Rows the probe contradicts are left out (the feature misplaced by the estimator's model,
+        # or one whose image moves unlike a line: neither J serves it); then, if the rest is
+        # blind along a direction, the probe's J is used whole.
+        wrong = rows_the_probe_contradicts(J_old, J_goal, column_noise)
+        J_fixed = np.where(wrong[:, None], np.nan, J_old)
+        gain, spread = lowest_gain(J_fixed, J_goal, column_noise)
         blind = gain + GAIN_CONFIDENCE * spread < cfg.refine_probe_min_gain
-        what = (f"the estimator's J is blind along a direction (J+ J_probe's lowest eigenvalue {gain:.2f} +- "
-                f"{spread:.2f}, below refine_probe_min_gain {cfg.refine_probe_min_gain:g}): the cycles use the J "
-                "measured" if blind else
-                f"J+ J_probe's lowest eigenvalue {gain:.2f} +- {spread:.2f}: the estimator's J is kept")
-        state = self._event(state, t, f"goal probe: J measured ({len(legs) // 2} joints); {what}")
-        return replace(state, step="goal_probe_return", step_started=t, refine_jacobian=J_goal if blind else None,
+        what = []
+        if wrong.any():
+            names = ", ".join(_row_name(i, inp.features.num_points) for i in np.flatnonzero(wrong))
+            what.append(f"the estimator's row(s) {names} contradicted ({_max_row_difference(J_old, J_goal, wrong):.0f} "
+                        f"px/rad off; the probe's noise {np.linalg.norm(column_noise):.1f}): left out")
+        what.append(f"J+ J_probe's lowest eigenvalue {gain:.2f} +- {spread:.2f}"
+                    + (f", below refine_probe_min_gain {cfg.refine_probe_min_gain:g}: the estimator's J is blind "
+                       "along a direction, the cycles use the J measured" if blind else
+                       f": {'the rest of ' if wrong.any() else ''}the estimator's J is kept"))
+        J_used = J_goal if blind else (J_fixed if wrong.any() else None)
+        state = self._event(state, t, f"goal probe: J measured ({len(legs) // 2} joints); {'; '.join(what)}")
+        return replace(state, step="goal_probe_return", step_started=t, refine_jacobian=J_used,
                        motion=joint_move(inp.q, state.refine_probe_centre, t, cfg))
 
+
+
+def _row_name(row: int, num_points: int) -> str:
+    """A servo-feature row's name: P3.u, E1.v (marks first, then the edge midpoints)."""
+    feature, axis = divmod(int(row), 2)
+    return (f"P{feature}" if feature < num_points else f"E{feature - num_points}") + (".u", ".v")[axis]
+
+
+def _max_row_difference(J: np.ndarray, J_probe: np.ndarray, rows: np.ndarray) -> float:
+    return float(np.max(np.linalg.norm((np.asarray(J) - np.asarray(J_probe))[rows], axis=1)))
 
 MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
 """The kinds of :func:`edge_rows`."""
@@ -529,6 +565,45 @@ def goal_probe_jacobian(J: np.ndarray, sides: list[tuple[int, np.ndarray, np.nda
     return out
 
 
+#: A row of the estimator's J that differs from the goal probe's by more than this many times
+#: the median row's difference, and by more than PROBE_ROW_NOISE_FACTOR times the probe's own
+#: noise, is one the estimator got wrong (:func:`rows_the_probe_contradicts`).
+PROBE_ROW_FACTOR = 10.0
+PROBE_ROW_NOISE_FACTOR = 5.0
+
+
+def rows_the_probe_contradicts(J: np.ndarray, J_probe: np.ndarray, column_noise: np.ndarray) -> np.ndarray:
+    """The rows of the estimator's J that the goal probe shows wrong.
+
+    Under noise the camera model can place one rig edge's midpoint badly: on the three of
+    300 starts at 0.5 px that REFINE left 1.8-5.7 mm off, that edge's two rows were
+    195-724 px/rad off the probe's (the median row 5-8 px/rad off, the probe's noise
+    ~4.6 px/rad per row), and with them J+_model J_probe had an eigenvalue of -0.01-0.09
+    (without them 0.90-0.98). The 0.25 deg dither moves such a row's prediction by only
+    1-3 px, within what REFINE's own test (:func:`unexplained_rows`) lets pass as noise
+    at 0.5 px; the probe's +-3 deg moves it by tens of pixels.
+
+    Args:
+        J: (m, n) the estimator's J.
+        J_probe: (m, n) the goal probe's.
+        column_noise: (n,) sd of J_probe's entries per column (px/rad).
+
+    Returns:
+        (m,) True where both know the row and it differs from the probe's by more than
+        PROBE_ROW_FACTOR times the median row's difference and PROBE_ROW_NOISE_FACTOR
+        times the probe's noise per row (the norm of ``column_noise``).
+    """
+    J = np.asarray(J, dtype=float)
+    J_probe = np.asarray(J_probe, dtype=float)
+    rows = np.all(np.isfinite(J), axis=1) & np.all(np.isfinite(J_probe), axis=1)
+    if not rows.any():
+        return rows
+    difference = np.linalg.norm(np.where(rows[:, None], J - J_probe, 0.0), axis=1)
+    limit = max(PROBE_ROW_FACTOR * float(np.median(difference[rows])),
+                PROBE_ROW_NOISE_FACTOR * float(np.linalg.norm(np.asarray(column_noise, dtype=float))))
+    return rows & (difference > limit)
+
+
 #: The goal probe's J replaces the estimator's only when J+ J_probe's lowest eigenvalue is
 #: below refine_probe_min_gain by this many of its standard errors (the probe's own noise).
 GAIN_CONFIDENCE = 2.0
@@ -539,42 +614,45 @@ def lowest_gain(J: np.ndarray, J_probe: np.ndarray, column_noise: np.ndarray) ->
 
     What a step by J+ does along its worst direction, if J_probe were the truth (1: J
     right; ~0: J blind along a direction, its correction there none; < 0: the wrong
-    way). J+ is of rank 6 (the camera's pose), as REFINE's step; of a redundant arm's
-    eigenvalues the 6 largest count (the others are ~0 by construction). Rows that only
-    one of the two knows are left out, and so are rows where the two differ by more than
-    UNEXPLAINED_FACTOR times the median row's difference (a row J places badly, which
-    REFINE leaves out by :func:`unexplained_rows` anyway).
+    way). J+ is of rank 6 (the camera's pose), as REFINE's step: with J = U S V^T over
+    its 6 largest singular values, J+ J_probe = V S^-1 U^T J_probe, whose eigenvalues
+    other than a redundant arm's structural zero are those of the 6 x 6
+    A = S^-1 U^T J_probe V. REFINE weighs its rows and leaves out some; this judges
+    J on the rows both know, unweighted.
 
     The probe's noise moves the eigenvalue: with independent errors of sd
-    ``column_noise[j]`` in column j of J_probe, a simple eigenvalue lambda (right
-    eigenvector u, left w) of G = J+ J_probe moves by w^T J+ dJ u / (w^T u), whose sd is
-    |J+^T w| sqrt(sum_j column_noise_j^2 u_j^2) / |w^T u|.
+    ``column_noise[j]`` in column j of J_probe, a simple eigenvalue lambda of A (right
+    eigenvector u, left w) moves by (U S^-1 w)^T dJ (V u) / (w^T u), whose sd is
+    |U S^-1 w| sqrt(sum_j column_noise_j^2 (V u)_j^2) / |w^T u| (for a complex
+    eigenvalue the modulus of the complex move: up to sqrt(2) more than its real part's).
 
     Args:
-        J: (m, n) the estimator's J.
+        J: (m, n) the estimator's J (n >= 6).
         J_probe: (m, n) the goal probe's.
         column_noise: (n,) sd of J_probe's entries per column (px/rad).
 
     Returns:
-        (lowest eigenvalue, its standard error); (NaN, NaN) when fewer than 6 rows are known.
+        (lowest eigenvalue, its standard error); (NaN, NaN) when fewer than 6 rows are
+        known or J has not rank 6 on them.
     """
     J = np.asarray(J, dtype=float)
     J_probe = np.asarray(J_probe, dtype=float)
-    rows = np.all(np.isfinite(J), axis=1) & np.all(np.isfinite(J_probe), axis=1)
-    difference = np.linalg.norm(np.where(rows[:, None], J - J_probe, 0.0), axis=1)
-    if rows.sum() >= TASK_DOF:
-        rows &= difference <= UNEXPLAINED_FACTOR * max(float(np.median(difference[rows])), 1e-12)
-    if rows.sum() < TASK_DOF:
-        return math.nan, math.nan
-    pinv = damped_pseudoinverse(J[rows], 0.0, 0.0, TASK_DOF)
-    eigenvalues, right = np.linalg.eig(pinv @ J_probe[rows])
-    order = np.argsort(eigenvalues.real)[::-1][: min(TASK_DOF, len(eigenvalues))]
-    k = order[np.argmin(eigenvalues.real[order])]
-    u = right[:, k]
-    left_values, left = np.linalg.eig((pinv @ J_probe[rows]).T)
-    w = left[:, np.argmin(np.abs(left_values - eigenvalues[k]))]
-    scale = abs(np.vdot(w.conj(), u))
     noise = np.asarray(column_noise, dtype=float)
-    spread = (np.linalg.norm(pinv.T @ w) * math.sqrt(float(np.sum(noise**2 * np.abs(u) ** 2))) / scale
-              if scale > 1e-12 else math.inf)
+    rows = np.all(np.isfinite(J), axis=1) & np.all(np.isfinite(J_probe), axis=1)
+    if rows.sum() < TASK_DOF or J.shape[1] < TASK_DOF:
+        return math.nan, math.nan
+    U, S, Vt = np.linalg.svd(J[rows], full_matrices=False)
+    U, S, V = U[:, :TASK_DOF], S[:TASK_DOF], Vt[:TASK_DOF].T
+    if not S[-1] > 1e-9 * S[0]:
+        return math.nan, math.nan
+    A = (U.T @ J_probe[rows] @ V) / S[:, None]
+    eigenvalues, right = np.linalg.eig(A)
+    k = int(np.argmin(eigenvalues.real))
+    left_values, left = np.linalg.eig(A.T)
+    w = left[:, int(np.argmin(np.abs(left_values - eigenvalues[k])))]
+    u = right[:, k]
+    scale = abs(np.dot(w, u))
+    if not scale > 1e-12:
+        return float(eigenvalues[k].real), math.inf
+    spread = np.linalg.norm(U @ (w / S)) * math.sqrt(float(np.sum(noise**2 * np.abs(V @ u) ** 2))) / scale
     return float(eigenvalues[k].real), float(spread)

@@ -175,26 +175,26 @@ class SupervisorConfig:
             no J); above this it measures J at the dither's centre (the goal probe:
             each joint in turn ``refine_probe_deg`` to either side,
             ``refine_probe_frames`` frames averaged at rest at each, central
-            differences) and checks the estimator's J against it
-            (``refine_probe_min_gain``). Under noise the camera model fitted while
-            servoing can be wrong along the image's weakest directions by more
-            than their size: J+_model J_true had an eigenvalue of -0.005-0.09 on
-            the three of 300 starts at 0.5 px that REFINE left 1.8-5.7 mm off, so
-            REFINE's correction there was ~zero (the 0.25 deg dither moves the
-            image only 0.04-0.13 px along those directions, too little to see it).
-            A J measured at the goal (the noisy ideal camera, +-3 deg, 10 frames a
-            side) ended them 0.24-0.29 mm off. The cost: ~14 simulated s. Noise-free
-            features (exact: 0 px; rendered in Drake's default scene the dither
-            leaves 0.04 px of quantization) skip it; 0 disables it.
+            differences) and checks the estimator's J against it: rows it
+            contradicts are left out, and a J still blind along a direction is
+            replaced (``refine_probe_min_gain``). Under noise the camera model
+            fitted while servoing can misplace a rig edge's midpoint: on the three
+            of 300 starts at 0.5 px that REFINE left 1.8-5.7 mm off, one edge's two
+            rows were 340-720 px/rad off, which made J+_model J_true's lowest
+            eigenvalue -0.005-0.09 (REFINE's correction along it ~zero); the 0.25
+            deg dither moves such a row's prediction by 1-3 px, within the noise.
+            With the goal probe they end 0.18-0.45 mm off (fast mode). The cost:
+            ~14 simulated s. The noise is the marks' (the edges' rows alias more):
+            noise-free features (exact: 0 px; rendered in Drake's default scene the
+            dither leaves a few hundredths of a pixel) skip it; 0 disables it.
         refine_probe_min_gain: the cycles use the goal probe's J when J+ J_probe
-            (J the estimator's) has an eigenvalue below this by two of its standard
-            errors (J is blind along a direction;
-            :func:`~uvs.systems.refinement.lowest_gain`, which leaves out a row J
-            places badly: REFINE leaves that row out anyway); else they keep the
-            estimator's J, the more precise where it sees: it is fitted to hundreds
-            of samples, the probe's has ~2 px/rad of noise per entry at 0.5 px.
-            Using the probe's J always, 34 instead of 38 of 40 starts at 0.5 px
-            ended within 0.5 mm.
+            (J the estimator's, less the rows the probe contradicts) has an
+            eigenvalue below this by two of its standard errors (J is blind along
+            a direction: :func:`~uvs.systems.refinement.lowest_gain`); else they
+            keep the estimator's J, the more precise where it sees: it is fitted
+            to hundreds of samples, the probe's has ~2 px/rad of noise per entry
+            at 0.5 px. Using the probe's J always, 34 instead of 38 of 40 starts at
+            0.5 px ended within 0.5 mm.
         refine_probe_deg: the goal probe's amplitude per joint, on either side
             (less where a plane mark would come within ``left_image_px`` of the
             border or the joint would reach its limit; a joint that cannot turn
@@ -388,8 +388,9 @@ class SupervisorState(Immutable):
     refine_samples: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     refine_goals: tuple[np.ndarray, ...] = ()  # the centres the averaged cycles reached (joints)
     refine_error_px: float = math.nan
-    refine_probe_detector_noise: float = math.nan  # the detector noise that started the goal probe (px per frame)
+    refine_probe_detector_noise: float = math.nan  # REFINE's first detector noise (px per frame; NaN: not yet)
     refine_probe_centre: np.ndarray | None = None  # the goal probe's centre (joints) ...
+    refine_probe_estimate: np.ndarray | None = None  # ... the estimator's J there ...
     refine_probe_amplitudes: tuple[float, ...] = ()  # ... each joint's amplitude (rad, 0: not probed) ...
     refine_probe_means: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # ... (mean q, mean y) per side done
     refine_jacobian: np.ndarray | None = None  # J measured by the goal probe, when REFINE uses it

@@ -272,7 +272,7 @@ def test_noisy_random_starts_where_the_probe_went_wrong_now_reach_the_taught_pos
     """Two starts of the noise study, with their noise draws (see the scenario files): the first
     probe's camera model not fitted (before: IBUVS-C timed out in TRACK after 120 s, IBUVS-R
     failed a calibration rotation), and a repeated probe that turned a mark out of view
-    (before: "feature lost: P3"). Measured now: 0.26 / 0.34 mm (IBUVS-C / -R at 0.5 px), 1.06 mm
+    (before: "feature lost: P3"). Measured now: 0.33 / 0.33 mm (IBUVS-C / -R at 0.5 px), 0.70 mm
     (1.0 px); the planned frame's path 1.16 / 1.07 and 1.09."""
     scenario = load_scenario(str(HERE / "scenarios" / f"{name}.yaml"))
     r = run_servo_task(scenario, method, camera="ideal", arm="kinematic").report
@@ -317,11 +317,14 @@ def test_refine_leaves_out_a_row_that_j_does_not_explain(method: str) -> None:
     """A noise-study start whose camera model placed a rig edge's midpoint badly (see the
     scenario file): REFINE leaves that row out and ends within the issue's 0.5 px bounds.
     Before: 1.15 mm (IBUVS-C) and 8.2 mm / 0.37 deg (IBUVS-R), the cycles' noise measured as
-    24 px per frame. Measured now: 0.23 mm / 0.009 deg and 0.27 mm / 0.011 deg."""
+    24 px per frame. Measured now (the goal probe leaves the row out): 0.41 mm / 0.016 deg and
+    0.33 mm / 0.013 deg (0.23 / 0.27 mm when REFINE's cycles left it out, 14 s earlier on other frames)."""
     scenario = load_scenario(str(HERE / "scenarios" / "refine_row_j_does_not_explain.yaml"))
     r = run_servo_task(scenario, method, camera="ideal", arm="kinematic").report
     assert r["failure"] is None and r["phase"] == "done", r["failure"]
-    assert any("J does not explain left out" in e for e in r["events"])
+    # Left out by REFINE's cycles, or (under noise, first) by the goal probe, which sees the row's
+    # prediction tens of pixels off where the dither saw 1-3 px.
+    assert any("J does not explain left out" in e or ("goal probe" in e and "contradicted" in e) for e in r["events"])
     assert r["final_translation_error_m"] <= 0.5e-3 and r["final_rotation_error_deg"] <= 0.05
 
 

@@ -857,6 +857,30 @@ def test_the_goal_probe_is_left_out_without_noise_and_keeps_the_marks_in_view(wo
     np.testing.assert_allclose(amps, [25.0 / 300.0, 0.05])  # the view caps joint 0, the limit joint 1
 
 
+
+def test_the_noise_is_judged_once_and_a_probe_with_no_room_is_skipped(world, poses):
+    """The goal probe is decided on REFINE's first cycle only: noise that grows later (here
+    0.05 px, then 0.5 px from 3 s on) does not start it in the middle of the averaging. And
+    where no joint can turn a third of refine_probe_deg with the marks in view (a J that
+    predicts 100x the image motion), the probe is skipped, said, and the cycles go on."""
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
+                   for tau in dither_phases(16)], axis=0)
+    quiet, loud = _noisy_camera(world, 0.05, 41), _noisy_camera(world, 0.5, 42)
+    config = SupervisorConfig(refine_cycles=12, refine_tolerance_px=1e-6)
+    state, _, _ = _refine_from_offset(world, poses, config, lambda q, t: quiet(q) if t < 3.0 else loud(q), ref)
+    assert state.phase == Phase.DONE and state.refine_cycle == 12, state.events
+    assert not any("goal probe" in e for e in state.events) and state.refine_probe_detector_noise < 0.15
+    J_loud = 100.0 * _goal_jacobian(world, poses)
+    state, _, _ = _refine_from_offset(world, poses, SupervisorConfig(refine_cycles=4), _noisy_camera(world, 0.5, 43),
+                                      ref, J=J_loud)
+    probe = [e for e in state.events if "goal probe" in e]
+    assert state.phase == Phase.DONE and state.refine_cycle == 4, state.events
+    assert len(probe) == 1 and "goal probe skipped" in probe[0] and state.refine_jacobian is None, probe
+    assert state.refine_probe_amplitudes == (), state.refine_probe_amplitudes
+
 def test_detector_noise_needs_no_jacobian_and_counts_the_dithers_rank() -> None:
     """The noise per frame from a cycle's samples, whatever the (unknown) linear map, also for
     a 7-joint dither whose joints span 6 directions."""
@@ -890,10 +914,11 @@ def test_lowest_gain_says_where_a_jacobian_is_blind_and_how_sure_the_probe_is(wo
     # A redundant arm (7 joints): the 6 largest eigenvalues count, the 7th is ~0 by construction.
     J7 = np.column_stack([J_true, J_true @ np.linspace(0.1, 0.6, 6)])
     assert lowest_gain(J7, J7, np.zeros(7))[0] == pytest.approx(1.0)
-    # A row J places badly (an edge midpoint 100x off) is left out, not taken for blindness.
-    bad = J_true.copy()
-    bad[7] *= 100.0
-    assert lowest_gain(bad, J_true, exact)[0] == pytest.approx(1.0, abs=0.02)
+    # ... and a blind direction whose eigenvalue is negative is found, not the structural zero.
+    _, J_wrong, _ = _model_blind_along_the_weakest_direction(world, poses, -0.3)
+    J7_wrong = np.column_stack([J_wrong, J_wrong @ np.linspace(0.1, 0.6, 6)])
+    gain, spread = lowest_gain(J7_wrong, J7, np.full(7, 2.0))
+    assert gain == pytest.approx(-0.3, abs=1e-6) and 0.0 < spread < math.inf
     unknown = J_true.copy()
     unknown[:-4] = np.nan  # fewer than 6 rows both know
     assert all(math.isnan(v) for v in lowest_gain(unknown, J_true, exact))
@@ -906,6 +931,36 @@ def test_lowest_gain_says_where_a_jacobian_is_blind_and_how_sure_the_probe_is(wo
     assert np.std(values) == pytest.approx(np.median(spreads), rel=0.3), (np.std(values), np.median(spreads))
     assert abs(np.mean(values) - 0.05) < 3 * np.std(values) / math.sqrt(300) + 0.02
 
+
+
+def test_the_probe_finds_the_rows_the_estimator_placed_badly(world, poses) -> None:
+    """One edge's midpoint misplaced by the camera model (its two rows 300 px/rad off, as on
+    the three noisy starts REFINE left millimetres off) reads as a blind J (J+ J_probe's lowest
+    eigenvalue near 0, beyond the probe's noise); the probe names those rows, and without them
+    the rest of J is not blind. A probe's own noise (2 px/rad per entry) names none."""
+    from uvs.systems.refinement import lowest_gain, rows_the_probe_contradicts
+
+    rng = np.random.default_rng(4)
+    J_true = _goal_jacobian(world, poses)
+    sigma = np.full(6, 2.0)
+    J_probe = J_true + rng.normal(0.0, 2.0, J_true.shape)
+    J_model = J_true + rng.normal(0.0, 3.0, J_true.shape)  # a good model: a few px/rad off
+    assert not rows_the_probe_contradicts(J_model, J_probe, sigma).any()
+    n_p = world.features(poses[1]).num_points
+    edge = [2 * n_p + 6, 2 * n_p + 7]  # E3's midpoint (u, v)
+    bad = J_model.copy()
+    bad[edge] += rng.normal(0.0, 300.0, (2, 6))
+    # With those rows J reads as blind, beyond the probe's noise (the decision REFINE makes) ...
+    gain, spread = lowest_gain(bad, J_probe, sigma)
+    assert gain + 2.0 * spread < SupervisorConfig().refine_probe_min_gain, (gain, spread)
+    wrong = rows_the_probe_contradicts(bad, J_probe, sigma)
+    assert list(np.flatnonzero(wrong)) == edge
+    # ... and without them (REFINE leaves them out) it does not.
+    gain, spread = lowest_gain(np.where(wrong[:, None], np.nan, bad), J_probe, sigma)
+    assert gain + 2.0 * spread > SupervisorConfig().refine_probe_min_gain, (gain, spread)
+    # Rows either does not know are never named.
+    bad[edge[0]] = np.nan
+    assert list(np.flatnonzero(rows_the_probe_contradicts(bad, J_probe, sigma))) == edge[1:]
 
 def test_goal_probe_jacobian_takes_central_differences_and_the_other_joints_moves_off() -> None:
     from uvs.systems.refinement import goal_probe_jacobian
