@@ -261,8 +261,9 @@ class RefinePhase:
         what = []
         if wrong.any():
             names = ", ".join(_row_name(i, inp.features.num_points) for i in np.flatnonzero(wrong))
-            what.append(f"the estimator's row(s) {names} contradicted ({_max_row_difference(J_old, J_goal, wrong):.0f} "
-                        f"px/rad off; the probe's noise {np.linalg.norm(column_noise):.1f}): left out")
+            off = float(np.max(np.linalg.norm((J_old - J_goal)[wrong], axis=1)))
+            what.append(f"the estimator's row(s) {names} contradicted ({off:.0f} px/rad off; the probe's noise "
+                        f"{np.linalg.norm(column_noise):.1f}): left out")
         what.append(f"J+ J_probe's lowest eigenvalue {gain:.2f} +- {spread:.2f}"
                     + (f", below refine_probe_min_gain {cfg.refine_probe_min_gain:g}: the estimator's J is blind "
                        "along a direction, the cycles use the J measured" if blind else
@@ -273,15 +274,11 @@ class RefinePhase:
                        motion=joint_move(inp.q, state.refine_probe_centre, t, cfg))
 
 
-
 def _row_name(row: int, num_points: int) -> str:
     """A servo-feature row's name: P3.u, E1.v (marks first, then the edge midpoints)."""
     feature, axis = divmod(int(row), 2)
     return (f"P{feature}" if feature < num_points else f"E{feature - num_points}") + (".u", ".v")[axis]
 
-
-def _max_row_difference(J: np.ndarray, J_probe: np.ndarray, rows: np.ndarray) -> float:
-    return float(np.max(np.linalg.norm((np.asarray(J) - np.asarray(J_probe))[rows], axis=1)))
 
 MARK, ACROSS_EDGE, ALONG_EDGE = 0, 1, 2
 """The kinds of :func:`edge_rows`."""

@@ -254,13 +254,13 @@ def probe_amplitudes_in_view(
     reach = view_reach(points, valid, J_points, image_size, margin_px)
     out = np.zeros(reach.shape[0])
     for j in range(reach.shape[0]):
-        sides = []
-        for side, sign, room in ((0, 1.0, max(float(room_up[j]), 0.0)), (1, -1.0, max(float(room_down[j]), 0.0))):
-            r = min(wanted, reach[j, side], room)
-            sides.append((r, min(max(r, least), room), sign))
+        options = []
+        for column, sign, room in ((0, 1.0, max(float(room_up[j]), 0.0)), (1, -1.0, max(float(room_down[j]), 0.0))):
+            r = min(wanted, reach[j, column], room)
+            options.append((r, min(max(r, least), room), sign))
         # The side that reaches farthest in view, then (ties, e.g. no room in view either way) the
         # one whose joint has room for the least amplitude.
-        _, amplitude, sign = max(sides, key=lambda side: (side[0], side[1]))
+        _, amplitude, sign = max(options, key=lambda option: (option[0], option[1]))
         out[j] = sign * amplitude
     return out
 

@@ -176,8 +176,9 @@ class UncalibratedServo(Diagram):
     it with q̇ = J⁺ (ẏ* - λ (y - y*)) and the online Jacobian; SETTLE regulates
     onto the taught image; REFINE averages the detector's pixel quantization
     away with a small joint dither (under detector noise, after measuring J at
-    the goal with a probe of each joint: where the online J is blind along a
-    direction, the measured one is used). On a redundant arm (n > 6), conditioning is
+    the goal with a probe of each joint: the online J's rows it contradicts are
+    left out, and where the rest is blind along a direction the measured J is
+    used). On a redundant arm (n > 6), conditioning is
     judged in the 6-D task space and the null space keeps the joints centred.
 
     Args:

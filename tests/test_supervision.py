@@ -542,6 +542,27 @@ def _noisy_camera(world, sigma: float, seed: int):
     return measure
 
 
+def _dithered_reference(world, poses, camera=None) -> np.ndarray:
+    """The taught servo features averaged over REFINE's dither at the goal, as ``camera(q)``
+    (default: the world's exact features) sees them."""
+    from uvs.systems.dither import dither_offsets, dither_phases
+
+    camera = world.features if camera is None else camera
+    a = np.radians(SupervisorConfig().refine_amplitude_deg)
+    return np.mean([_servo_vector(camera(poses[1] + dither_offsets(tau, a, 6)[0])) for tau in dither_phases(16)],
+                   axis=0)
+
+
+def _quantized(world):
+    """``camera(q, t)``: the world's features rounded to 1/8 px, as a deterministic detector quantizes."""
+
+    def camera(q, t=0.0):
+        f = world.features(q)
+        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
+
+    return camera
+
+
 def _refine_from_offset(world, poses, config, measure, ref, dithered=True, J=None, offset=None):
     """Runs REFINE from a pose 1.5 mm / 0.1 deg off the goal (or ``offset`` in joints) with
     ``measure(q, t)`` as the camera and ``J`` (an array or a function of t) as its Jacobian
@@ -577,17 +598,10 @@ def test_refine_averages_the_dither_and_lands_on_the_taught_pose(world, poses, d
     or, with one taught image, holding still (the error of the frames at rest is zero at the
     taught pose; quantization leaves a dead zone of 1/16 px around it)."""
     from uvs.diagrams.metrics import pose_errors
-    from uvs.systems.dither import dither_offsets, dither_phases
 
     config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
-
-    def quantized(q, t=0.0):
-        f = world.features(q)
-        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
-
-    a = np.radians(config.refine_amplitude_deg)
-    ref = (np.mean([_servo_vector(quantized(poses[1] + dither_offsets(tau, a, 6)[0])) for tau in dither_phases(16)],
-                   axis=0) if dithered else _servo_vector(quantized(poses[1])))
+    quantized = _quantized(world)
+    ref = _dithered_reference(world, poses, quantized) if dithered else _servo_vector(quantized(poses[1]))
     state, q, dither_amplitudes = _refine_from_offset(world, poses, config, quantized, ref, dithered)
     assert state.phase == Phase.DONE, state.reason
     assert 1 <= state.refine_cycle <= 6
@@ -631,12 +645,9 @@ def test_dithered_refine_weighs_the_edges_ends_by_their_measured_noise(world, po
     with the dither) and weigh them by it: closer to the taught pose than plain least squares,
     which averages the slides' leftovers into the pose (0.47 mm / 0.024 deg; weighed: 0.02 mm, measured)."""
     from uvs.diagrams.metrics import pose_errors
-    from uvs.systems.dither import dither_offsets, dither_phases
 
     config = SupervisorConfig(refine_cycles=6, refine_samples=16, refine_tolerance_px=0.01)
-    a = np.radians(config.refine_amplitude_deg)
-    ref = np.mean([_servo_vector(_ends_slid(world, poses[1] + dither_offsets(tau, a, 6)[0]))
-                   for tau in dither_phases(16)], axis=0)
+    ref = _dithered_reference(world, poses, lambda q: _ends_slid(world, q))
     state, q, _ = _refine_from_offset(world, poses, config, lambda q, t: _ends_slid(world, q), ref, True)
     assert state.phase == Phase.DONE, state.reason
     err_m, err_deg = pose_errors(world.kinematics.tool_pose(q), world.kinematics.tool_pose(poses[1]))
@@ -689,11 +700,8 @@ def test_refine_under_noise_averages_its_cycles_and_stops_when_the_estimate_is_g
     0.87-1.42 mm at 30 cycles). With little noise (0.05 px) it stops as soon as the averaged
     estimate is within ``refine_tolerance_px``, as a noise-free refinement does."""
     from uvs.diagrams.metrics import pose_errors
-    from uvs.systems.dither import dither_offsets, dither_phases
 
-    a = np.radians(SupervisorConfig().refine_amplitude_deg)
-    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
-                   for tau in dither_phases(16)], axis=0)
+    ref = _dithered_reference(world, poses)
     kin = world.kinematics
     errors = {"averaging": [], "fixed gain": []}
     for seed in (1, 2, 3):
@@ -730,11 +738,8 @@ def test_refine_under_noise_reaches_the_goal_along_a_direction_j_overstates(worl
     cycles, four noise draws (an exact reference): 0.20-0.27 mm (mean 0.24), where the 1/k gain ended
     0.35-0.70 mm (mean 0.58)."""
     from uvs.diagrams.metrics import pose_errors
-    from uvs.systems.dither import dither_offsets, dither_phases
 
-    a = np.radians(SupervisorConfig().refine_amplitude_deg)
-    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
-                   for tau in dither_phases(16)], axis=0)
+    ref = _dithered_reference(world, poses)
     kin = world.kinematics
     J = _goal_jacobian(world, poses)
     U, S, Vt = np.linalg.svd(J, full_matrices=False)
@@ -780,11 +785,8 @@ def test_under_noise_refine_measures_j_at_the_goal_where_the_model_is_blind(worl
     (measured on five draws: 0.17-0.41 mm against 0.13-2.38 mm, mean 0.29 against 1.14). With
     the true J the probe finds nothing wrong and keeps it."""
     from uvs.diagrams.metrics import pose_errors
-    from uvs.systems.dither import dither_offsets, dither_phases
 
-    a = np.radians(SupervisorConfig().refine_amplitude_deg)
-    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
-                   for tau in dither_phases(16)], axis=0)
+    ref = _dithered_reference(world, poses)
     kin = world.kinematics
     J_true, J_model, weak = _model_blind_along_the_weakest_direction(world, poses, 0.02)
     offset = weak * 0.003 / np.linalg.norm(kin.tool_jacobian(poses[1])[3:] @ weak)  # 3 mm of the tool
@@ -827,13 +829,8 @@ def test_the_goal_probe_is_left_out_without_noise_and_keeps_the_marks_in_view(wo
     from uvs.systems.dither import dither_offsets, dither_phases
 
     a = np.radians(SupervisorConfig().refine_amplitude_deg)
-
-    def quantized(q, t=0.0):
-        f = world.features(q)
-        return replace(f, points=np.round(f.points * 8) / 8, segments=np.round(f.segments * 8) / 8)
-
-    ref = np.mean([_servo_vector(quantized(poses[1] + dither_offsets(tau, a, 6)[0])) for tau in dither_phases(16)],
-                  axis=0)
+    quantized = _quantized(world)
+    ref = _dithered_reference(world, poses, quantized)
     config = SupervisorConfig(refine_cycles=6, refine_tolerance_px=0.01)
     state, _, _ = _refine_from_offset(world, poses, config, quantized, ref)
     assert state.phase == Phase.DONE and state.refine_cycle <= 6 and state.refine_jacobian is None, state.events
@@ -863,11 +860,7 @@ def test_the_noise_is_judged_once_and_a_probe_with_no_room_is_skipped(world, pos
     0.05 px, then 0.5 px from 3 s on) does not start it in the middle of the averaging. And
     where no joint can turn a third of refine_probe_deg with the marks in view (a J that
     predicts 100x the image motion), the probe is skipped, said, and the cycles go on."""
-    from uvs.systems.dither import dither_offsets, dither_phases
-
-    a = np.radians(SupervisorConfig().refine_amplitude_deg)
-    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
-                   for tau in dither_phases(16)], axis=0)
+    ref = _dithered_reference(world, poses)
     quiet, loud = _noisy_camera(world, 0.05, 41), _noisy_camera(world, 0.5, 42)
     config = SupervisorConfig(refine_cycles=12, refine_tolerance_px=1e-6)
     state, _, _ = _refine_from_offset(world, poses, config, lambda q, t: quiet(q) if t < 3.0 else loud(q), ref)
@@ -1042,11 +1035,8 @@ def test_a_cycle_with_nothing_to_correct_by_keeps_the_average(world, poses):
     """A REFINE cycle under noise whose rows J cannot give (here J unknown at its end) corrects
     nothing and says so; it neither counts nor restarts the averaging of the others."""
     from uvs.diagrams.metrics import pose_errors
-    from uvs.systems.dither import dither_offsets, dither_phases
 
-    a = np.radians(SupervisorConfig().refine_amplitude_deg)
-    ref = np.mean([_servo_vector(world.features(poses[1] + dither_offsets(tau, a, 6)[0]))
-                   for tau in dither_phases(16)], axis=0)
+    ref = _dithered_reference(world, poses)
     J_true = _goal_jacobian(world, poses)
 
     def J(t: float) -> np.ndarray:  # unknown over two cycles' ends, half way
