@@ -147,10 +147,12 @@ class UncalibratedServo(Diagram):
     edges' midpoints); ``phase`` (1) the phase as a number (see Phase), for
     loggers.
 
-    The block reads its camera once per control period, ``FRAME_LEAD_S`` (1 µs)
-    before each tick (``frame_sampler``): every system of the tick works on that
-    one frame, detected once, however the user's plant orders its own updates at
-    the tick.
+    The block reads its camera and ``joint_state`` once per control period,
+    ``FRAME_LEAD_S`` (1 µs) before each tick (``frame_sampler``): every system of the
+    tick works on that one frame, detected once, and on the joints it was seen at,
+    however the user's plant orders its own updates at the tick (a plant whose step
+    falls a rounding error before the tick would otherwise give joints one step ahead
+    of the frame).
 
     Inside, each its own LeafSystem reachable by name (``GetSubsystemByName``):
     ``feature_detector`` (when built from an image), ``frame_sampler``, ``feature_gate`` (plane marks
@@ -281,15 +283,16 @@ class UncalibratedServo(Diagram):
             features = None  # the exported input "features", connected to the gate below
         _check_taught(taught, method, "taught_image" if from_image else "taught_features",
                       config.supervisor.min_visible_points)
-        # One frame per tick, taken just before it: every system of the tick sees the same one.
-        sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(period, taught))
+        # One frame per tick, and the joints it was seen at, taken just before it: every system of
+        # the tick sees the same pair, whenever the user's plant steps.
+        sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(period, taught, joint_state_size=2 * n))
         if features is None:
-            builder.ExportInput(sampler.get_input_port(), "features")
+            builder.ExportInput(sampler.GetInputPort("features"), "features")
         else:
-            builder.Connect(features, sampler.get_input_port())
+            builder.Connect(features, sampler.GetInputPort("features"))
         # Every system reads the gated features: outlier marks are not seen.
         gate = builder.AddNamedSystem("feature_gate", FeatureGate(taught, config.gate, period))
-        builder.Connect(sampler.get_output_port(), gate.get_input_port())
+        builder.Connect(sampler.GetOutputPort("features"), gate.get_input_port())
         features = gate.get_output_port()
         selector = builder.AddNamedSystem(
             "servo_feature_selector", ServoFeatureSelector(taught.num_points, taught.num_segments, size)
@@ -333,13 +336,9 @@ class UncalibratedServo(Diagram):
         )
         hold = builder.AddNamedSystem("command_hold", ZeroOrderHold(period, n))
 
-        joint_state_ports = [
-            estimator.GetInputPort("joint_state"), supervisor.GetInputPort("joint_state"),
-            controller.GetInputPort("joint_state"),
-        ]
-        builder.ExportInput(joint_state_ports[0], "joint_state")
-        for port in joint_state_ports[1:]:
-            builder.ConnectInput("joint_state", port)
+        builder.ExportInput(sampler.GetInputPort("joint_state"), "joint_state")
+        for system in (estimator, supervisor, controller):
+            builder.Connect(sampler.GetOutputPort("joint_state"), system.GetInputPort("joint_state"))
         phase = supervisor.GetOutputPort("phase")
         builder.Connect(servo, estimator.GetInputPort("features"))
         builder.Connect(phase, estimator.GetInputPort("phase"))

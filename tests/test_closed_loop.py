@@ -167,6 +167,28 @@ def test_a_fast_turn_is_tracked_through_the_jacobian_half_a_period_ahead() -> No
     assert r["ee_path_ratio"] <= 1.005 and r["ee_rotation_ratio"] <= 1.005
 
 
+
+def test_on_a_plant_stepping_between_ticks_the_camera_model_finds_the_mount() -> None:
+    """fast_turn_short_line, IBUVS-R, exact features on the station's dynamic arm: a
+    MultibodyPlant stepped every 1 ms, whose step time falls a rounding error before some
+    ticks (34 of the first 200), so that it steps first there. The block pairs each frame
+    with the joints sampled at the same instant; with the joints read live at the tick
+    (one plant step ahead of the frame on those ticks) its camera model put the camera
+    2.8 mm from where it is on the tool at plan time and 0.53 mm at the end, and the tool
+    path was 1.0142 x its line (settling to 0.01 px, as here; 1.0073 at the default
+    0.05 px); now 0.00 mm and 1.0039 (1.0009)."""
+    scenario = with_servo(load_scenario(str(HERE / "scenarios" / "fast_turn_short_line.yaml")),
+                          supervisor__converged_rms_px=0.01)
+    result = run_servo_task(scenario, "ibuvs-r", camera="ideal", arm="dynamic")
+    r = result.report
+    assert r["converged"], r["failure"] or r.get("note")
+    estimator = result.loop.subsystem("jacobian_estimator")
+    model = estimator.GetOutputPort("jacobian").Eval(estimator.GetMyContextFromRoot(result.context)).model
+    assert model is not None
+    X_FC = scenario.X_FC().GetAsMatrix4()
+    assert np.linalg.norm(model.X_FC[:3, 3] - X_FC[:3, 3]) <= 0.05e-3, model.X_FC[:3, 3] - X_FC[:3, 3]
+    assert r["ee_path_ratio"] <= 1.006 and r["ee_rotation_ratio"] <= 1.003
+
 def _true_view_margin(scenario, result) -> float:
     """The smallest distance of a plate mark from the image border over the servo's run, on
     the true projections from the camera poses the simulator logged."""
