@@ -21,7 +21,7 @@ def add_parser(subparsers) -> None:
         description=(
             "Runs one uncalibrated servo task in the Drake simulation with the rendered "
             "eye-in-hand camera: teach (the desired image) -> probe (initial image Jacobian) "
-            "-> calibrate (ibuvs-r: two pure tool rotations; ibuvs-c too under detector noise) -> plan -> track -> settle. "
+            "-> calibrate (two pure tool rotations: ibuvs-r's hand-eye term, samples for ibuvs-c's camera model) -> plan -> track -> settle. "
             "Methods: ibuvs (classical regulation, the baseline), ibuvs-c (shortest camera "
             "path, eq. 12), ibuvs-r (shortest tool path, eq. 20). Prints progress; writes a "
             "JSON report (--json) and, with --out, PNG figures, the time series (log.npz) and "

@@ -1,8 +1,8 @@
-"""CALIBRATE (IBUVS-R; IBUVS-C under noise): the pure tool rotations for the hand-eye term of eq. 20, and that term.
+"""CALIBRATE (IBUVS-R; IBUVS-C too): the pure tool rotations for the hand-eye term of eq. 20, and that term.
 
-IBUVS-C makes the same rotations when its probe was repeated (noisy features,
-``SupervisorConfig.noisy_model_rotations``): not for a hand-eye term, which it does not
-need, but as samples for the camera model that gives its Jacobian; it then plans.
+IBUVS-C makes the same rotations (``SupervisorConfig.model_rotations``): not for a
+hand-eye term, which it does not need, but as samples for the camera model that gives
+its Jacobian and its H_inf; it then plans.
 
 A mix-in of :class:`~uvs.systems.supervision.SupervisorLogic` (it uses the logic's
 ``_event``, ``_fail``, ``_enter``, ``_arrived``, ``_returned``, ``_probe_again`` and ``period_s``).
@@ -289,7 +289,7 @@ class CalibrationPhase:
         t = inp.t
         if not self._hand_eye_needed:
             state = self._event(state, t, f"calibration rotations done ({len(state.calibration_angles_deg)}): "
-                                          f"samples for the camera model under noise (IBUVS-C needs no hand-eye term)")
+                                          f"samples for the camera model (IBUVS-C needs no hand-eye term)")
             return self._enter(state, Phase.PLAN, t, motion=Motion())
         est0 = estimate_homographies(inp.features, inp.desired)
         if not est0.quality.ok:

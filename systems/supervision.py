@@ -455,9 +455,10 @@ class SupervisorLogic(CalibrationPhase, RefinePhase):
         if self.method == "ibuvs-r":
             return self._enter(state, Phase.CALIBRATE, t, step="wait_jacobian", index=0, motion=Motion())
         if self.method == "ibuvs-c":
-            if state.probe_repeated and self.config.noisy_model_rotations:
-                # The probe was repeated (noisy features): IBUVS-C's camera model gets the
-                # calibration rotations too (see SupervisorConfig.noisy_model_rotations).
+            rotations = self.config.model_rotations
+            if rotations == "always" or (rotations == "noisy" and state.probe_repeated):
+                # IBUVS-C's camera model gets the calibration rotations too, as samples (see
+                # SupervisorConfig.model_rotations).
                 return self._enter(state, Phase.CALIBRATE, t, step="wait_jacobian", index=0, motion=Motion())
             return self._enter(state, Phase.PLAN, t, motion=Motion())
         return self._enter(state, Phase.TRACK, t, motion=Motion())

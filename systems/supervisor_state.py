@@ -15,6 +15,9 @@ from uvs.systems.phase import Phase
 
 METHODS = ("ibuvs", "ibuvs-c", "ibuvs-r")
 
+#: ``SupervisorConfig.model_rotations``: when IBUVS-C makes the calibration rotations.
+MODEL_ROTATIONS = ("always", "noisy", "never")
+
 
 @dataclass(frozen=True)
 class SupervisorConfig:
@@ -63,14 +66,21 @@ class SupervisorConfig:
             largest distance from its line fell from 15.4 to 8.3 mm (median) and
             its path from 1.038 / 1.092 to 1.026 / 1.073 x the line (median / max).
             Clean features keep ``calibration_angle_deg`` (and its time).
-        noisy_model_rotations: IBUVS-C makes the calibration rotations too (at
-            ``noisy_calibration_angle_deg``) after a repeated probe, as samples for the
-            camera model behind its Jacobian (it needs no hand-eye term); without them
-            that model has the probe alone. On Case I / II at 0.5 px (8 noise seeds
-            each, ideal camera, dynamic arm) the camera's largest distance from its
-            line fell from 18.8 to 12.2 mm (median) and its path from 1.035 / 1.073 to
-            1.030 / 1.053 x the line (median / max); rendered Case I IBUVS-C at 0.5 px
-            had been 1.057-1.066 on three seeds. False: IBUVS-C never calibrates.
+        model_rotations: when IBUVS-C makes the calibration rotations too, as
+            samples for the camera model behind its Jacobian and its H_inf (it needs no
+            hand-eye term); without them that model has the probe's small joint motions
+            alone. "always" (the default): after every probe, at
+            ``calibration_angle_deg`` (``noisy_calibration_angle_deg`` after a repeated
+            probe). Rendered, noise-free, on six random starts of the README's domain
+            the camera's path went 1.0027 -> 1.0004, 1.0103 -> 1.0034, 1.0423 -> 1.0136,
+            1.0008 -> 0.9987 and 1.0058 -> 1.0054 x its line, and on the sixth no axis
+            could turn with the marks in view (1.0247 both ways): the probe alone left
+            the model's H_inf 2-5 px off there. It costs ~5 simulated s; exact features
+            (fast mode) have an exact model either way. "noisy": only after a repeated
+            probe (noisy features: on Case I / II at 0.5 px, 8 noise seeds each, ideal
+            camera, dynamic arm, the camera's largest distance from its line fell from
+            18.8 to 12.2 mm, median, and its path from 1.035 / 1.073 to 1.030 / 1.053 x
+            the line, median / max). "never": IBUVS-C never calibrates.
         min_calibration_angle_deg: smaller achievable rotations fail the task.
         calibration_rate_deg_per_s: rotation speed cap during calibration.
         keep_in_view_px: calibration rotations keep every feature this far
@@ -220,7 +230,7 @@ class SupervisorConfig:
     calibration_axes: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     calibration_angle_deg: float = 25.0
     noisy_calibration_angle_deg: float = 40.0
-    noisy_model_rotations: bool = True
+    model_rotations: str = "always"
     min_calibration_angle_deg: float = 8.0
     calibration_rate_deg_per_s: float = 30.0
     keep_in_view_px: float = 15.0
@@ -285,7 +295,8 @@ class SupervisorConfig:
              "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
         need(self.min_calibration_angle_deg <= self.noisy_calibration_angle_deg < 90, "noisy_calibration_angle_deg",
              "need min_calibration_angle_deg <= noisy_calibration_angle_deg < 90")
-        need(isinstance(self.noisy_model_rotations, bool), "noisy_model_rotations", "must be true or false")
+        need(self.model_rotations in MODEL_ROTATIONS, "model_rotations",
+             f"must be one of {', '.join(MODEL_ROTATIONS)}, got {self.model_rotations!r}")
         need(self.calibration_rate_deg_per_s > 0 and math.isfinite(self.calibration_rate_deg_per_s),
              "calibration_rate_deg_per_s", "must be positive and finite")
         need(self.rest_joint_tol_rad <= self.return_tol_rad < 0.1, "return_tol_rad",

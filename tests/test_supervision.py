@@ -1505,10 +1505,10 @@ def test_rows_that_j_does_not_explain_are_found_and_noisy_rows_are_not() -> None
     assert not unexplained_rows(row_noise(Q, Y, wrong), kinds, rows & (np.arange(len(kinds)) != 17)).any()
 
 
-def test_ibuvs_c_makes_the_calibration_rotations_only_after_a_repeated_probe() -> None:
-    """Noisy features (the probe was repeated): IBUVS-C's camera model gets the calibration
-    rotations as samples, then it plans with no hand-eye term; clean features plan at once,
-    and so does ``noisy_model_rotations=False``."""
+def test_ibuvs_c_makes_the_calibration_rotations_as_model_rotations_says() -> None:
+    """IBUVS-C's camera model gets the calibration rotations as samples after every probe
+    ("always", the default), or only after a repeated one (noisy features, "noisy"), or
+    never; then it plans with no hand-eye term."""
     kin = RobotKinematics()
     q0 = np.radians([114.0, -87.0, -108.0, -85.0, 88.0, 189.0])
     marks = np.array([[200.0, 100.0], [240.0, 200.0], [280.0, 300.0], [300.0, 380.0]])
@@ -1524,9 +1524,12 @@ def test_ibuvs_c_makes_the_calibration_rotations_only_after_a_repeated_probe() -
                                 motion=Motion(kind="joint", q_ref=q0))
         return logic.step(state, inputs)
 
-    assert after_probe(1.0).phase is Phase.PLAN
+    assert after_probe(1.0).phase is Phase.CALIBRATE
     assert after_probe(4.0).phase is Phase.CALIBRATE
-    assert after_probe(4.0, SupervisorConfig(noisy_model_rotations=False)).phase is Phase.PLAN
+    assert after_probe(1.0, SupervisorConfig(model_rotations="noisy")).phase is Phase.PLAN
+    assert after_probe(4.0, SupervisorConfig(model_rotations="noisy")).phase is Phase.CALIBRATE
+    for probe_scale in (1.0, 4.0):
+        assert after_probe(probe_scale, SupervisorConfig(model_rotations="never")).phase is Phase.PLAN
     # Its rotations done, IBUVS-C plans: no homographies, no hand-eye term.
     logic = SupervisorLogic("ibuvs-c", kin, SupervisorConfig(), 0.05)
     done = SupervisorState(phase=Phase.CALIBRATE, history=(("calibrate", 0.0),), step="next", index=2, q_start=q0,
@@ -1534,5 +1537,5 @@ def test_ibuvs_c_makes_the_calibration_rotations_only_after_a_repeated_probe() -
     planned = logic.step(done, inputs)
     assert planned.phase is Phase.PLAN and planned.hand_eye_source == "" and planned.hand_eye_term is None
     assert "IBUVS-C needs no hand-eye term" in planned.events[-1]
-    with pytest.raises(ValueError, match="noisy_model_rotations"):
-        SupervisorConfig(noisy_model_rotations=1)
+    with pytest.raises(ValueError, match="model_rotations"):
+        SupervisorConfig(model_rotations="sometimes")
