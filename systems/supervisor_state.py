@@ -295,8 +295,7 @@ class SupervisorConfig:
              "need 0 < min_calibration_angle_deg <= calibration_angle_deg < 90")
         need(self.min_calibration_angle_deg <= self.noisy_calibration_angle_deg < 90, "noisy_calibration_angle_deg",
              "need min_calibration_angle_deg <= noisy_calibration_angle_deg < 90")
-        need(self.model_rotations in MODEL_ROTATIONS, "model_rotations",
-             f"must be one of {', '.join(MODEL_ROTATIONS)}, got {self.model_rotations!r}")
+        need(self.model_rotations in MODEL_ROTATIONS, "model_rotations", f"must be one of {', '.join(MODEL_ROTATIONS)}")
         need(self.calibration_rate_deg_per_s > 0 and math.isfinite(self.calibration_rate_deg_per_s),
              "calibration_rate_deg_per_s", "must be positive and finite")
         need(self.rest_joint_tol_rad <= self.return_tol_rad < 0.1, "return_tol_rad",
