@@ -167,7 +167,6 @@ def test_a_fast_turn_is_tracked_through_the_jacobian_half_a_period_ahead() -> No
     assert r["ee_path_ratio"] <= 1.005 and r["ee_rotation_ratio"] <= 1.005
 
 
-
 def test_on_a_plant_stepping_between_ticks_the_camera_model_finds_the_mount() -> None:
     """fast_turn_short_line, IBUVS-R, exact features on the station's dynamic arm: a
     MultibodyPlant stepped every 1 ms, whose step time falls a rounding error before some
@@ -188,6 +187,7 @@ def test_on_a_plant_stepping_between_ticks_the_camera_model_finds_the_mount() ->
     X_FC = scenario.X_FC().GetAsMatrix4()
     assert np.linalg.norm(model.X_FC[:3, 3] - X_FC[:3, 3]) <= 0.05e-3, model.X_FC[:3, 3] - X_FC[:3, 3]
     assert r["ee_path_ratio"] <= 1.006 and r["ee_rotation_ratio"] <= 1.003
+
 
 def _true_view_margin(scenario, result) -> float:
     """The smallest distance of a plate mark from the image border over the servo's run, on

@@ -760,7 +760,6 @@ def test_refine_under_noise_reaches_the_goal_along_a_direction_j_overstates(worl
     assert np.mean(errors) < 0.4e-3 and max(errors) < 0.5e-3, errors
 
 
-
 def _model_blind_along_the_weakest_direction(world, poses, eigenvalue: float):
     """The true J at the goal, a model J that sees the true J's weakest joint direction move
     the image mostly where it does not (its image direction turned out of the true J's
@@ -854,7 +853,6 @@ def test_the_goal_probe_is_left_out_without_noise_and_keeps_the_marks_in_view(wo
     np.testing.assert_allclose(amps, [25.0 / 300.0, 0.05])  # the view caps joint 0, the limit joint 1
 
 
-
 def test_the_noise_is_judged_once_and_a_probe_with_no_room_is_skipped(world, poses):
     """The goal probe is decided on REFINE's first cycle only: noise that grows later (here
     0.05 px, then 0.5 px from 3 s on) does not start it in the middle of the averaging. And
@@ -873,6 +871,7 @@ def test_the_noise_is_judged_once_and_a_probe_with_no_room_is_skipped(world, pos
     assert state.phase == Phase.DONE and state.refine_cycle == 4, state.events
     assert len(probe) == 1 and "goal probe skipped" in probe[0] and state.refine_jacobian is None, probe
     assert state.refine_probe_amplitudes == (), state.refine_probe_amplitudes
+
 
 def test_detector_noise_needs_no_jacobian_and_counts_the_dithers_rank() -> None:
     """The noise per frame from a cycle's samples, whatever the (unknown) linear map, also for
@@ -893,7 +892,6 @@ def test_detector_noise_needs_no_jacobian_and_counts_the_dithers_rank() -> None:
     Y[:, 4] = np.nan  # a coordinate not seen throughout is left out
     assert detector_noise(Q, Y) == pytest.approx(0.5, rel=0.25)
     assert detector_noise(Q, 300.0 + Q @ G.T) < 1e-6  # exact features: none
-
 
 
 def test_lowest_gain_says_where_a_jacobian_is_blind_and_how_sure_the_probe_is(world, poses) -> None:
@@ -925,7 +923,6 @@ def test_lowest_gain_says_where_a_jacobian_is_blind_and_how_sure_the_probe_is(wo
     assert abs(np.mean(values) - 0.05) < 3 * np.std(values) / math.sqrt(300) + 0.02
 
 
-
 def test_the_probe_finds_the_rows_the_estimator_placed_badly(world, poses) -> None:
     """One edge's midpoint misplaced by the camera model (its two rows 300 px/rad off, as on
     the three noisy starts REFINE left millimetres off) reads as a blind J (J+ J_probe's lowest
@@ -954,6 +951,7 @@ def test_the_probe_finds_the_rows_the_estimator_placed_badly(world, poses) -> No
     # Rows either does not know are never named.
     bad[edge[0]] = np.nan
     assert list(np.flatnonzero(rows_the_probe_contradicts(bad, J_probe, sigma))) == edge[1:]
+
 
 def test_goal_probe_jacobian_takes_central_differences_and_the_other_joints_moves_off() -> None:
     from uvs.systems.refinement import goal_probe_jacobian
@@ -991,6 +989,7 @@ def test_goal_probe_jacobian_takes_central_differences_and_the_other_joints_move
         goal_probe_jacobian(J_model, sides[:1])
     with pytest.raises(ValueError, match="did not move"):
         goal_probe_jacobian(J_model, [(0, c, y(c)), (0, c, y(c))])
+
 
 def test_cycle_intercept_recovers_the_centre_and_the_noise_of_a_lagging_dither() -> None:
     from uvs.systems.refinement import cycle_intercept
